@@ -1,0 +1,42 @@
+# Two entry points, each usable on a fresh clone with nothing installed:
+#   make demo   set up .venv and run the main job on the built-in default
+#   make test   set up .venv and run the test suite
+# Set-up steps leave stamp files in .venv, so a second run starts in seconds.
+
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip --disable-pip-version-check -q
+# DDS stays on this machine; each run gets its own domain (0-101 are valid).
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export ROS_DOMAIN_ID ?= $(shell shuf -i 1-100 -n 1)
+
+.PHONY: demo test test-slow bench clean
+
+$(VENV)/.created:
+	$(PYTHON) -m venv $(VENV)
+	touch $@
+
+# torch first and pinned: the CPU build; anything unpinned pulls a CUDA build.
+$(VENV)/.torch: $(VENV)/.created
+	$(PIP) install torch==2.13.0 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "import torch" && touch $@
+
+$(VENV)/.installed: $(VENV)/.torch pyproject.toml
+	$(PIP) install -e ".[test,hdf5]" 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "import dytact_core, dytact_nodes, rclpy, numba, smplx" && touch $@
+
+demo: $(VENV)/.installed
+	$(VENV)/bin/dytact demo
+
+test: $(VENV)/.installed
+	$(PY) -m pytest -q
+
+test-slow: $(VENV)/.installed
+	$(PY) -m pytest -q -m slow
+
+bench: $(VENV)/.installed
+	for b in bench/*.py; do $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache

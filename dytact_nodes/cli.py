@@ -1,0 +1,48 @@
+"""The `dytact` command line.
+
+Each subcommand lives next to the code it drives, in a module exposing
+`register(subparsers)`. Those modules stay light at import time (heavy
+imports happen inside the handlers), so `dytact --help` is fast and core
+commands work even where ROS is broken.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from dytact_core.errors import DytactError
+
+# Modules that add subcommands, in --help order.
+COMMAND_MODULES = [
+    "dytact_core.synth.cli",
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dytact",
+        description="DyTact: dynamic hand-object contact from multi-view video.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except DytactError as exc:
+        print(f"dytact {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dytact {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
