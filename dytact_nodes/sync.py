@@ -1,0 +1,235 @@
+"""Time synchronization of several topics, replacing ``message_filters`` (not shipped as a wheel).
+
+Pure Python, no ROS imports: messages enter as ``(topic, stamp_ns, payload)``
+and leave as :class:`SyncSet` objects holding one message per topic. Two
+policies, with ``message_filters``' semantics:
+
+``exact`` (TimeSynchronizer)
+    A set is emitted as soon as every topic has a message with the same
+    stamp. Emitting a set discards every older incomplete set, so sets come
+    out in stamp order.
+``approximate`` (ApproximateEpsilonTime)
+    Each topic keeps a stamp-ordered queue. Whenever every queue is
+    non-empty, the queue fronts are a candidate; the pivot is the earliest
+    front. If every front lies within ``epsilon_ns`` of the pivot the set is
+    emitted (stamped with the pivot) and the fronts are consumed; otherwise
+    the pivot message can never be matched and is dropped.
+
+Both bound their memory by count (``queue_size`` per topic) and age
+(``max_age_ns`` behind the newest stamp seen); every message that does not
+end up in a set is counted in :attr:`Synchronizer.drops` under its reason:
+
+``duplicate``   same topic and stamp as a message already held or emitted
+``late``        older than (or, exact policy, as old as) the last emitted set
+``queue_full``  pushed out by the count bound
+``too_old``     pushed out by the age bound
+``unmatched``   could not be matched (approximate: fronts span more than epsilon;
+                exact: an older set left incomplete when a newer one completed)
+``flushed``     still held when :meth:`Synchronizer.flush` was called
+``unknown_topic``  not one of the synchronized topics
+
+Time is integer nanoseconds.
+"""
+from __future__ import annotations
+
+import bisect
+import operator
+from collections import Counter
+from typing import Any, NamedTuple, Sequence
+
+from dytact_core.errors import SyncError
+
+POLICIES = ("exact", "approximate")
+DROP_REASONS = ("duplicate", "late", "queue_full", "too_old", "unmatched", "flushed", "unknown_topic")
+
+
+class Stamped(NamedTuple):
+    """One message held by the synchronizer."""
+
+    stamp_ns: int
+    payload: Any
+
+
+class SyncSet(NamedTuple):
+    """One synchronized set: ``messages[topic]`` for every synchronized topic."""
+
+    stamp_ns: int
+    messages: dict[str, Stamped]
+
+
+class Synchronizer:
+    """Group messages from ``topics`` into sets by stamp.
+
+    Parameters
+    ----------
+    topics : sequence of str
+        The topics to synchronize (at least one, no repeats).
+    policy : {"exact", "approximate"}
+    epsilon_ns : int
+        Approximate policy: largest allowed distance from the pivot (ns).
+    queue_size : int
+        Messages held per topic (exact: incomplete stamps held).
+    max_age_ns : int, optional
+        Drop held messages older than the newest stamp seen minus this (ns).
+    """
+
+    def __init__(
+        self,
+        topics: Sequence[str],
+        *,
+        policy: str = "exact",
+        epsilon_ns: int = 0,
+        queue_size: int = 10,
+        max_age_ns: int | None = None,
+    ) -> None:
+        topics = list(topics)
+        if not topics or len(set(topics)) != len(topics):
+            raise SyncError(f"topics {topics} must be a non-empty list without repeats")
+        if policy not in POLICIES:
+            raise SyncError(f"policy {policy!r} is not one of {POLICIES}")
+        if int(epsilon_ns) < 0:
+            raise SyncError(f"epsilon_ns {epsilon_ns} must be >= 0")
+        if policy == "exact" and epsilon_ns:
+            raise SyncError(f"epsilon_ns {epsilon_ns} needs policy 'approximate' (exact matches stamps)")
+        if int(queue_size) < 1:
+            raise SyncError(f"queue_size {queue_size} must be >= 1")
+        if max_age_ns is not None and int(max_age_ns) < 0:
+            raise SyncError(f"max_age_ns {max_age_ns} must be >= 0")
+        self.topics = topics
+        self.policy = policy
+        self.epsilon_ns = int(epsilon_ns)
+        self.queue_size = int(queue_size)
+        self.max_age_ns = None if max_age_ns is None else int(max_age_ns)
+        self.drops: Counter[str] = Counter()
+        self.emitted = 0
+        self.received = 0
+        self._newest: int | None = None
+        self._last_emitted: int | None = None
+        # approximate: per-topic stamp-ordered queues; exact: stamp -> {topic: Stamped}
+        self._queues: dict[str, list[Stamped]] = {t: [] for t in topics}
+        self._pending: dict[int, dict[str, Stamped]] = {}
+
+    # -- state ---------------------------------------------------------------
+
+    @property
+    def held(self) -> int:
+        """Messages currently held."""
+        if self.policy == "exact":
+            return sum(len(v) for v in self._pending.values())
+        return sum(len(q) for q in self._queues.values())
+
+    def _drop(self, reason: str, n: int = 1) -> None:
+        if n:
+            self.drops[reason] += n
+
+    # -- input ---------------------------------------------------------------
+
+    def add(self, topic: str, stamp_ns: int, payload: Any = None) -> list[SyncSet]:
+        """Feed one message; return the sets it completed (usually zero or one).
+
+        Raises
+        ------
+        SyncError
+            ``stamp_ns`` is not a non-negative integer.
+        """
+        try:
+            stamp = operator.index(stamp_ns)
+        except TypeError:
+            stamp = -1
+        if isinstance(stamp_ns, bool) or stamp < 0:
+            raise SyncError(f"topic {topic!r}: stamp {stamp_ns!r} is not a non-negative integer of ns")
+        stamp_ns = stamp
+        self.received += 1
+        if topic not in self._queues:
+            self._drop("unknown_topic")
+            return []
+        if self._last_emitted is not None and (
+                stamp_ns < self._last_emitted or (self.policy == "exact" and stamp_ns == self._last_emitted)):
+            self._drop("duplicate" if self.policy == "exact" and stamp_ns == self._last_emitted else "late")
+            return []
+        self._newest = stamp_ns if self._newest is None else max(self._newest, stamp_ns)
+        if self.policy == "exact":
+            out = self._add_exact(topic, Stamped(stamp_ns, payload))
+        else:
+            out = self._add_approximate(topic, Stamped(stamp_ns, payload))
+        self._expire()
+        return out
+
+    def flush(self) -> int:
+        """Drop everything still held (counted as ``flushed``); return how many."""
+        n = self.held
+        self._drop("flushed", n)
+        self._pending.clear()
+        for q in self._queues.values():
+            q.clear()
+        return n
+
+    # -- exact ---------------------------------------------------------------
+
+    def _add_exact(self, topic: str, msg: Stamped) -> list[SyncSet]:
+        slot = self._pending.get(msg.stamp_ns)
+        if slot is not None and topic in slot:
+            self._drop("duplicate")
+            return []
+        if slot is None:
+            slot = self._pending[msg.stamp_ns] = {}
+        slot[topic] = msg
+        if len(slot) == len(self.topics):
+            stamp = msg.stamp_ns
+            del self._pending[stamp]
+            for older in [s for s in self._pending if s < stamp]:
+                self._drop("unmatched", len(self._pending.pop(older)))
+            self._last_emitted = stamp
+            self.emitted += 1
+            return [SyncSet(stamp, {t: slot[t] for t in self.topics})]
+        while len(self._pending) > self.queue_size:
+            oldest = min(self._pending)
+            self._drop("queue_full", len(self._pending.pop(oldest)))
+        return []
+
+    # -- approximate ---------------------------------------------------------
+
+    def _add_approximate(self, topic: str, msg: Stamped) -> list[SyncSet]:
+        queue = self._queues[topic]
+        stamps = [m.stamp_ns for m in queue]
+        at = bisect.bisect_left(stamps, msg.stamp_ns)
+        if at < len(queue) and queue[at].stamp_ns == msg.stamp_ns:
+            self._drop("duplicate")
+            return []
+        queue.insert(at, msg)
+        if len(queue) > self.queue_size:
+            queue.pop(0)
+            self._drop("queue_full")
+        return self._process()
+
+    def _process(self) -> list[SyncSet]:
+        out = []
+        while all(self._queues.values()):
+            fronts = {t: q[0] for t, q in self._queues.items()}
+            pivot_topic = min(self.topics, key=lambda t: fronts[t].stamp_ns)
+            pivot = fronts[pivot_topic].stamp_ns
+            if max(m.stamp_ns for m in fronts.values()) - pivot <= self.epsilon_ns:
+                for q in self._queues.values():
+                    q.pop(0)
+                self._last_emitted = pivot
+                self.emitted += 1
+                out.append(SyncSet(pivot, fronts))
+            else:
+                self._queues[pivot_topic].pop(0)
+                self._drop("unmatched")
+        return out
+
+    # -- age bound -------------------------------------------------------------
+
+    def _expire(self) -> None:
+        if self.max_age_ns is None or self._newest is None:
+            return
+        horizon = self._newest - self.max_age_ns
+        if self.policy == "exact":
+            for stamp in [s for s in self._pending if s < horizon]:
+                self._drop("too_old", len(self._pending.pop(stamp)))
+        else:
+            for q in self._queues.values():
+                while q and q[0].stamp_ns < horizon:
+                    q.pop(0)
+                    self._drop("too_old")
