@@ -1,0 +1,280 @@
+"""A triangle-mesh z-buffer renderer in numpy, for synthetic ground-truth images.
+
+It shares no code with the surfel rasterizer (dytact_core.render): images
+rendered here are the "real" observations a fit is measured against.
+
+Rasterization is vectorised per triangle: every triangle expands into the
+pixel centres of its clipped bounding box, each candidate gets screen-space
+edge-function barycentrics, and a lexicographic sort on (pixel, depth) keeps
+the nearest fragment per pixel. Barycentrics are perspective-corrected, so
+interpolated attributes (canonical positions for textures, normals) are the
+exact values at the surface point seen through the pixel centre.
+
+Shading is deferred: :func:`render_scene` rasterizes at `supersample` times
+the resolution, looks up albedo and normal per covered sub-pixel, applies
+Lambertian shading with one fixed directional light plus ambient, and
+box-filters down, which anti-aliases edges and texture boundaries.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from dytact_core.cameras import Camera
+from dytact_core.errors import RenderError
+
+# Candidate (triangle, pixel) pairs per chunk: bounds peak memory (~100 B each).
+_CHUNK_CANDIDATES = 2_000_000
+
+
+@dataclass(frozen=True)
+class Fragments:
+    """Nearest surface per pixel.
+
+    Attributes
+    ----------
+    face : (H, W) int64 face index, -1 where nothing covers the pixel centre
+    bary : (H, W, 3) float64 perspective-correct barycentrics (0 where face = -1)
+    depth : (H, W) float64 camera z, inf where face = -1
+    """
+
+    face: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+
+
+def scaled_camera_matrix(camera: Camera, scale: int) -> np.ndarray:
+    """(3, 3) K of the same camera sampled `scale` times finer (pixel centres stay at +0.5)."""
+    K = camera.K.copy()
+    K[:2] *= scale
+    return K
+
+
+def rasterize_mesh(
+    vertices: np.ndarray,  # [V, 3] world
+    faces: np.ndarray,  # [F, 3]
+    camera: Camera,
+    scale: int = 1,
+    cull_backfaces: bool = True,
+    near: float = 1e-3,
+) -> Fragments:
+    """Z-buffer a triangle mesh into a (scale H, scale W) fragment buffer.
+
+    Parameters
+    ----------
+    vertices : (V, 3) world coordinates
+    faces : (F, 3) vertex indices; with `cull_backfaces`, faces whose
+        counter-clockwise normal points away from the camera are skipped
+        (correct for closed, outward-oriented meshes)
+    camera : pinhole camera; the buffer is `scale` times its resolution
+    near : triangles with any vertex closer than this are dropped (none of the
+        synthetic scenes comes near a camera)
+
+    Returns
+    -------
+    Fragments at (scale * height, scale * width)
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise RenderError(f"rasterize_mesh: field 'vertices' has shape {vertices.shape}, expected [V, 3]")
+    if faces.ndim != 2 or faces.shape[1] != 3 or faces.dtype.kind not in "iu":
+        raise RenderError(f"rasterize_mesh: field 'faces' has shape {faces.shape} dtype {faces.dtype}, "
+                          f"expected integer [F, 3]")
+    if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+        raise RenderError(f"rasterize_mesh: field 'faces' indexes vertex {faces.max()} of {len(vertices)}")
+    if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
+        raise RenderError(f"rasterize_mesh: field 'scale' must be a positive integer, got {scale!r}")
+    W, H = camera.width * scale, camera.height * scale
+    K = scaled_camera_matrix(camera, scale)
+    pc = vertices @ camera.R.T + camera.t  # [V, 3] camera frame
+    tri = pc[faces]  # [F, 3, 3]
+    keep = np.all(tri[:, :, 2] > near, axis=1)
+    if cull_backfaces:
+        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        keep &= np.einsum("fi,fi->f", normal, tri[:, 0]) < 0
+    face_ids = np.nonzero(keep)[0]
+    tri = tri[face_ids]
+    z = tri[:, :, 2]  # [F', 3]
+    uv = (tri @ K.T)[:, :, :2] / z[:, :, None]  # [F', 3, 2]
+
+    # Pixel index range whose centres (i + 0.5) fall inside the bounding box.
+    lo = np.ceil(uv.min(axis=1) - 0.5)
+    hi = np.floor(uv.max(axis=1) - 0.5)
+    lo = np.maximum(lo, 0)
+    hi = np.minimum(hi, [W - 1, H - 1])
+    ok = np.all(hi >= lo, axis=1)
+    face_ids, tri, z, uv, lo, hi = face_ids[ok], tri[ok], z[ok], uv[ok], lo[ok].astype(np.int64), hi[ok].astype(np.int64)
+    bw = hi[:, 0] - lo[:, 0] + 1
+    bh = hi[:, 1] - lo[:, 1] + 1
+    counts = bw * bh
+
+    zbuf = np.full(H * W, np.inf)
+    fbuf = np.full(H * W, -1, dtype=np.int64)
+    bbuf = np.zeros((H * W, 3))
+    start = 0
+    while start < len(counts):
+        stop = start + max(1, int(np.searchsorted(np.cumsum(counts[start:]), _CHUNK_CANDIDATES)))
+        stop = min(stop, len(counts))
+        _rasterize_chunk(slice(start, stop), face_ids, uv, z, lo, bw, counts, W, zbuf, fbuf, bbuf)
+        start = stop
+    return Fragments(face=fbuf.reshape(H, W), bary=bbuf.reshape(H, W, 3), depth=zbuf.reshape(H, W))
+
+
+def _rasterize_chunk(sl, face_ids, uv, z, lo, bw, counts, W, zbuf, fbuf, bbuf) -> None:
+    cnt = counts[sl]
+    total = int(cnt.sum())
+    local_face = np.repeat(np.arange(len(cnt)), cnt)
+    offset = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    width = bw[sl][local_face]
+    px = lo[sl][local_face, 0] + offset % width
+    py = lo[sl][local_face, 1] + offset // width
+    cx, cy = px + 0.5, py + 0.5
+    t = uv[sl][local_face]  # [P, 3, 2]
+    # Edge functions: l_i is the signed area opposite vertex i; their signs agree inside.
+    e0 = (t[:, 2, 0] - t[:, 1, 0]) * (cy - t[:, 1, 1]) - (t[:, 2, 1] - t[:, 1, 1]) * (cx - t[:, 1, 0])
+    e1 = (t[:, 0, 0] - t[:, 2, 0]) * (cy - t[:, 2, 1]) - (t[:, 0, 1] - t[:, 2, 1]) * (cx - t[:, 2, 0])
+    e2 = (t[:, 1, 0] - t[:, 0, 0]) * (cy - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (cx - t[:, 0, 0])
+    area = e0 + e1 + e2
+    inside = (((e0 >= 0) & (e1 >= 0) & (e2 >= 0)) | ((e0 <= 0) & (e1 <= 0) & (e2 <= 0))) & (np.abs(area) > 1e-20)
+    if not inside.any():
+        return
+    local_face, px, py = local_face[inside], px[inside], py[inside]
+    lam = np.stack([e0[inside], e1[inside], e2[inside]], axis=1) / area[inside, None]
+    zf = z[sl][local_face]
+    # Perspective correction: screen barycentrics weight 1/z, which is affine on screen.
+    w = lam / zf
+    inv_depth = w.sum(axis=1)
+    depth = 1.0 / inv_depth
+    bary = w / inv_depth[:, None]
+    pix = py * W + px
+    order = np.lexsort((depth, pix))
+    pix_s = pix[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pix_s[1:] != pix_s[:-1]
+    win = order[first]
+    pix_w = pix[win]
+    closer = depth[win] < zbuf[pix_w]
+    win, pix_w = win[closer], pix_w[closer]
+    zbuf[pix_w] = depth[win]
+    fbuf[pix_w] = face_ids[sl][local_face[win]]
+    bbuf[pix_w] = bary[win]
+
+
+def interpolate(fragments: Fragments, faces: np.ndarray, attributes: np.ndarray) -> np.ndarray:
+    """Per-pixel attributes of the visible surface.
+
+    fragments : from :func:`rasterize_mesh`; faces : (F, 3); attributes : (V, D)
+    -> (H, W, D), zero where nothing is visible.
+    """
+    attributes = np.asarray(attributes, dtype=np.float64)
+    H, W = fragments.face.shape
+    out = np.zeros((H, W, attributes.shape[1]))
+    hit = fragments.face >= 0
+    tri = attributes[faces[fragments.face[hit]]]  # [P, 3, D]
+    out[hit] = np.einsum("pk,pkd->pd", fragments.bary[hit], tri)
+    return out
+
+
+def box_downsample(image: np.ndarray, scale: int) -> np.ndarray:
+    """(s H, s W, ...) -> (H, W, ...) mean over s x s blocks."""
+    if scale == 1:
+        return image
+    H, W = image.shape[0] // scale, image.shape[1] // scale
+    return image.reshape(H, scale, W, scale, *image.shape[2:]).mean(axis=(1, 3))
+
+
+@dataclass(frozen=True)
+class SceneMesh:
+    """One mesh of a scene with its shading inputs.
+
+    Attributes
+    ----------
+    vertices : (V, 3) world
+    faces : (F, 3)
+    attributes : (V, D) interpolated per pixel and handed to `albedo` (e.g. canonical position)
+    albedo : callable (P, D) attributes -> (P, 3) RGB in [0, 1]
+    vertex_normals : (V, 3) world normals to interpolate, or None to use `normal`
+    normal : callable (P, D) attributes -> (P, 3) world normals, used when vertex_normals is None
+    label : mask label of this mesh (> 0)
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    attributes: np.ndarray
+    albedo: Callable[[np.ndarray], np.ndarray]
+    vertex_normals: np.ndarray | None = None
+    normal: Callable[[np.ndarray], np.ndarray] | None = None
+    label: int = 1
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """One directional light (towards the light, world) plus ambient."""
+
+    direction: tuple[float, float, float] = (0.35, -0.25, 1.0)
+    ambient: float = 0.35
+    diffuse: float = 0.75
+
+
+def render_scene(
+    meshes: list[SceneMesh],
+    camera: Camera,
+    lighting: Lighting = Lighting(),
+    supersample: int = 2,
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> tuple[np.ndarray, np.ndarray]:
+    """Render meshes into one image.
+
+    Returns
+    -------
+    image : (H, W, 3) uint8 RGB
+    labels : (H, W) uint8, the label of the mesh covering most of each pixel's
+        sub-samples (0 = background); a pixel is foreground when more than
+        half of its sub-samples hit a mesh
+    """
+    if not meshes:
+        raise RenderError("render_scene: field 'meshes' is empty")
+    offsets = np.cumsum([0] + [len(m.vertices) for m in meshes])
+    face_offsets = np.cumsum([0] + [len(m.faces) for m in meshes])
+    verts = np.concatenate([m.vertices for m in meshes])
+    faces = np.concatenate([np.asarray(m.faces, dtype=np.int64) + o for m, o in zip(meshes, offsets[:-1])])
+    frag = rasterize_mesh(verts, faces, camera, scale=supersample)
+    Hs, Ws = frag.face.shape
+    color = np.zeros((Hs, Ws, 3)) + np.asarray(background, dtype=np.float64)
+    label = np.zeros((Hs, Ws), dtype=np.int64)
+    light = np.asarray(lighting.direction, dtype=np.float64)
+    light = light / np.linalg.norm(light)
+    for k, mesh in enumerate(meshes):
+        sel = (frag.face >= face_offsets[k]) & (frag.face < face_offsets[k + 1])
+        if not sel.any():
+            continue
+        local = frag.face[sel] - face_offsets[k]
+        bary = frag.bary[sel]
+        tri = np.asarray(mesh.faces, dtype=np.int64)[local]
+        attr = np.einsum("pk,pkd->pd", bary, np.asarray(mesh.attributes, dtype=np.float64)[tri])
+        if mesh.vertex_normals is not None:
+            n = np.einsum("pk,pkd->pd", bary, np.asarray(mesh.vertex_normals, dtype=np.float64)[tri])
+        elif mesh.normal is not None:
+            n = mesh.normal(attr)
+        else:
+            raise RenderError(f"render_scene: mesh {k} has neither 'vertex_normals' nor 'normal'")
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        shade = lighting.ambient + lighting.diffuse * np.clip(n @ light, 0.0, None)
+        color[sel] = mesh.albedo(attr) * shade[:, None]
+        label[sel] = mesh.label
+    s = supersample
+    H, W = Hs // s, Ws // s
+    image = box_downsample(color, s)
+    image = np.clip(np.floor(image * 255.0 + 0.5), 0, 255).astype(np.uint8)
+    # Majority label per pixel over its sub-samples (background counts as label 0).
+    max_label = int(label.max())
+    votes = np.stack([(label == k).reshape(H, s, W, s).sum(axis=(1, 3)) for k in range(max_label + 1)], axis=-1)
+    fg = votes[..., 0] * 2 < s * s
+    if max_label == 0:
+        return image, np.zeros((H, W), dtype=np.uint8)
+    fg_label = np.argmax(votes[..., 1:], axis=-1) + 1
+    labels = np.where(fg, fg_label, 0).astype(np.uint8)
+    return image, labels

@@ -1,0 +1,400 @@
+"""Capture format: exact save/load round trip, deterministic bytes, validation errors."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dytact_core.cameras import dome_rig, save_cameras
+from dytact_core.capture import (
+    Capture,
+    Frame,
+    GroundTruth,
+    ManoSequence,
+    load_capture,
+    read_npz,
+    read_ply,
+    save_capture,
+    write_npz,
+    write_ply,
+    write_png,
+)
+from dytact_core.errors import CaptureError
+
+T, C, W, H, V = 3, 2, 12, 10, 7
+
+
+def _mano(side, rng, T=T):
+    return ManoSequence(side, rng.normal(size=(T, 3)), rng.normal(size=(T, 45)), rng.normal(size=(T, 10)),
+                        rng.normal(size=(T, 3)))
+
+
+def make_capture(seed=0, with_gt=True) -> Capture:
+    rng = np.random.default_rng(seed)
+    cams = dome_rig(C, 0.5, width=W, height=H)
+    frames = [Frame(stamp_ns=1_000_000_000 + 33_333_333 * t,
+                    images=[rng.integers(0, 256, (H, W, 3), dtype=np.uint8) for _ in range(C)],
+                    masks=[(rng.random((H, W)) > 0.5).astype(np.uint8) * 255 for _ in range(C)])
+              for t in range(T)]
+    gt = None
+    if with_gt:
+        held = dome_rig(1, 0.5, width=W, height=H, prefix="held", phase_deg=30)
+        gt = GroundTruth(
+            hand_vertices={"right": rng.normal(size=(T, V, 3))},
+            hand_faces={"right": rng.integers(0, V, (5, 3))},
+            object_vertices=rng.normal(size=(4, 3)),
+            object_faces=np.array([[0, 1, 2], [0, 2, 3]]),
+            object_poses=np.tile(np.eye(4), (T, 1, 1)),
+            distance={"right": rng.random((T, V)) * 0.01},
+            mano={"right": _mano("right", rng)},
+            heldout_cameras=held,
+            heldout_images=[[rng.integers(0, 256, (H, W, 3), dtype=np.uint8)] for _ in range(T)],
+            heldout_masks=[[rng.integers(0, 2, (H, W), dtype=np.uint8) * 255] for _ in range(T)],
+        )
+    return Capture(
+        cameras=cams, frames=frames, hands={"right": _mano("right", rng), "left": _mano("left", rng)},
+        object_points=rng.normal(size=(20, 3)), object_colors=rng.integers(0, 256, (20, 3), dtype=np.uint8),
+        gt=gt, meta={"scenario": "unit", "tau": 0.004},
+    )
+
+
+def _assert_same(a: Capture, b: Capture) -> None:
+    assert a.camera_names == b.camera_names
+    for ca, cb in zip(a.cameras, b.cameras):
+        np.testing.assert_array_equal(ca.K, cb.K)
+        np.testing.assert_array_equal(ca.R, cb.R)
+        np.testing.assert_array_equal(ca.t, cb.t)
+    np.testing.assert_array_equal(a.stamps_ns, b.stamps_ns)
+    for fa, fb in zip(a.frames, b.frames):
+        for x, y in zip(fa.images + fa.masks, fb.images + fb.masks):
+            np.testing.assert_array_equal(x, y)
+            assert x.dtype == y.dtype
+    assert sorted(a.hands) == sorted(b.hands)
+    for s in a.hands:
+        for k in ("global_orient", "hand_pose", "betas", "transl"):
+            np.testing.assert_array_equal(getattr(a.hands[s], k), getattr(b.hands[s], k))
+    np.testing.assert_array_equal(a.object_points, b.object_points)
+    np.testing.assert_array_equal(a.object_colors, b.object_colors)
+    assert a.meta == b.meta
+    ga, gb = a.gt, b.gt
+    for k in ("object_vertices", "object_faces", "object_poses"):
+        np.testing.assert_array_equal(getattr(ga, k), getattr(gb, k))
+    for s in ga.hand_vertices:
+        np.testing.assert_array_equal(ga.hand_vertices[s], gb.hand_vertices[s])
+        np.testing.assert_array_equal(ga.hand_faces[s], gb.hand_faces[s])
+        np.testing.assert_array_equal(ga.distance[s], gb.distance[s])
+        np.testing.assert_array_equal(ga.mano[s].hand_pose, gb.mano[s].hand_pose)
+    assert [c.name for c in ga.heldout_cameras] == [c.name for c in gb.heldout_cameras]
+    for ia, ib in zip(ga.heldout_images, gb.heldout_images):
+        np.testing.assert_array_equal(ia[0], ib[0])
+    for ia, ib in zip(ga.heldout_masks, gb.heldout_masks):
+        np.testing.assert_array_equal(ia[0], ib[0])
+    assert ga.tau == gb.tau
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def test_round_trip_is_exact(tmp_path):
+    cap = make_capture()
+    save_capture(cap, tmp_path / "c")
+    back = load_capture(tmp_path / "c")
+    _assert_same(cap, back)
+
+
+def test_same_capture_gives_identical_bytes(tmp_path):
+    save_capture(make_capture(), tmp_path / "a")
+    save_capture(make_capture(), tmp_path / "b")
+    assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
+    save_capture(make_capture(seed=1), tmp_path / "c")
+    assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
+
+
+def test_gt_contact_is_derived_from_distance():
+    gt = make_capture().gt
+    d = gt.distance["right"]
+    np.testing.assert_array_equal(gt.contact["right"], d < 0.004)
+    # Slow reference for the accumulated contact value, one frame and vertex at a time.
+    ref = np.zeros(V)
+    for t in range(T):
+        for v in range(V):
+            ref[v] += 1 - min(d[t, v], 0.004) / 0.004
+    np.testing.assert_allclose(gt.accumulated["right"], ref)
+    np.testing.assert_array_equal(gt.contact_frames["right"], (d < 0.004).sum(0))
+
+
+def test_helpers_for_fitters():
+    cap = make_capture()
+    assert cap.num_frames == T and cap.stamps_ns.dtype == np.int64
+    arr = cap.images_array(1)
+    assert arr.shape == (C, H, W, 3)
+    np.testing.assert_array_equal(arr[1], cap.frames[1].images[1])
+    assert cap.masks_array(0).shape == (C, H, W)
+    sub = cap.subset(frames=[0, 2], cameras=["cam1"])
+    assert sub.num_frames == 2 and sub.camera_names == ["cam1"]
+    np.testing.assert_array_equal(sub.frames[1].images[0], cap.frames[2].images[1])
+    np.testing.assert_array_equal(sub.hands["left"].transl, cap.hands["left"].transl[[0, 2]])
+    np.testing.assert_array_equal(sub.gt.distance["right"], cap.gt.distance["right"][[0, 2]])
+    sub.validate()
+    with pytest.raises(CaptureError, match="field 'cameras' names unknown camera 'nope'"):
+        cap.subset(cameras=["nope"])
+    with pytest.raises(CaptureError, match="field 'frames' has index 9"):
+        cap.subset(frames=[9])
+
+
+def test_ply_reads_ascii_and_binary(tmp_path):
+    pts = np.array([[0.1, -2.0, 3.5], [1e-3, 0.0, -7.25]])
+    cols = np.array([[1, 2, 3], [250, 251, 252]], dtype=np.uint8)
+    write_ply(tmp_path / "b.ply", pts, cols)
+    p, c = read_ply(tmp_path / "b.ply")
+    np.testing.assert_array_equal(p, pts)
+    np.testing.assert_array_equal(c, cols)
+    (tmp_path / "a.ply").write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+        "end_header\n0.1 -2 3.5\n0.001 0 -7.25\n")
+    p, c = read_ply(tmp_path / "a.ply")
+    np.testing.assert_allclose(p, pts, rtol=1e-6)
+    assert c is None
+
+
+def test_npz_is_readable_by_numpy(tmp_path):
+    arrays = {"b": np.arange(5, dtype=np.int64), "a": np.eye(3, dtype=np.float32)}
+    write_npz(tmp_path / "x.npz", arrays)
+    with np.load(tmp_path / "x.npz") as data:
+        assert sorted(data.files) == ["a", "b"]
+        np.testing.assert_array_equal(data["a"], arrays["a"])
+    assert read_npz(tmp_path / "x.npz")["b"].dtype == np.int64
+
+
+# ---------------------------------------------------------------------------
+# Validation: one test per error
+# ---------------------------------------------------------------------------
+def _saved(tmp_path) -> Path:
+    return save_capture(make_capture(), tmp_path / "cap")
+
+
+@pytest.mark.parametrize("rel", ["capture.json", "cameras.json", "mano.npz", "object_init.ply", "gt.npz",
+                                 "images/cam1/000002.png", "masks/cam0/000000.png",
+                                 "gt/heldout/held0/000001.png", "gt/heldout_cameras.json"])
+def test_missing_file_is_named(tmp_path, rel):
+    root = _saved(tmp_path)
+    (root / rel).unlink()
+    with pytest.raises(CaptureError, match=rel.replace(".", r"\.") + ".*(missing|does not exist)"):
+        load_capture(root)
+
+
+def test_missing_camera_folder_is_named(tmp_path):
+    root = _saved(tmp_path)
+    for p in (root / "images" / "cam0").iterdir():
+        p.unlink()
+    (root / "images" / "cam0").rmdir()
+    with pytest.raises(CaptureError, match=r"images/cam0: folder is missing \(camera 'cam0'\)"):
+        load_capture(root)
+
+
+def test_image_size_disagreeing_with_calibration(tmp_path):
+    root = _saved(tmp_path)
+    write_png(root / "images" / "cam1" / "000001.png", np.zeros((H + 1, W, 3), dtype=np.uint8))
+    with pytest.raises(CaptureError, match=rf"images/cam1/000001\.png: field 'image' has shape \({H + 1}, {W}, 3\)"
+                                           rf".*camera 'cam1' in cameras.json is {W}x{H}"):
+        load_capture(root)
+
+
+def test_calibration_size_change_is_caught(tmp_path):
+    root = _saved(tmp_path)
+    cams = make_capture().cameras
+    import dataclasses
+
+    cams[0] = dataclasses.replace(cams[0], width=W * 2)
+    save_cameras(cams, root / "cameras.json")
+    with pytest.raises(CaptureError, match=rf"images/cam0/000000\.png: field 'image' has shape .*is {2 * W}x{H}"):
+        load_capture(root)
+
+
+def test_camera_count_differs_between_frames():
+    cap = make_capture()
+    cap.frames[2].images.pop()
+    with pytest.raises(CaptureError, match=r"frame 2 has 1 camera images, expected 2"):
+        cap.validate()
+
+
+def test_mask_count_differs():
+    cap = make_capture()
+    cap.frames[1].masks = cap.frames[1].masks[:1]
+    with pytest.raises(CaptureError, match=r"masks: frame 1 has 1 masks, expected 2"):
+        cap.validate()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_mano_in_file(tmp_path, bad):
+    root = _saved(tmp_path)
+    arrays = read_npz(root / "mano.npz")
+    arrays["left_hand_pose"][1, 7] = bad
+    write_npz(root / "mano.npz", arrays)
+    with pytest.raises(CaptureError, match=rf"mano\.npz: field 'left_hand_pose' has a non-finite value {bad} "
+                                           r"at frame 1, index 7"):
+        load_capture(root)
+
+
+def test_non_finite_object_points():
+    cap = make_capture()
+    cap.object_points[3, 1] = np.nan
+    with pytest.raises(CaptureError, match=r"object_init\.ply: field 'points' has a non-finite value nan at point 3"):
+        cap.validate()
+
+
+def test_non_finite_ground_truth():
+    cap = make_capture()
+    cap.gt.distance["right"][0, 0] = np.inf
+    with pytest.raises(CaptureError, match=r"gt\.npz: field 'right_distance' has non-finite values"):
+        cap.validate()
+
+
+def test_mano_shape_mismatch():
+    cap = make_capture()
+    cap.hands["right"].betas = cap.hands["right"].betas[:, :5]
+    with pytest.raises(CaptureError, match=r"field 'right_betas' has shape \(3, 5\), expected \(3, 10\)"):
+        cap.validate()
+
+
+@pytest.mark.parametrize("stamps", [[5, 5, 9], [5, 9, 7]])
+def test_stamps_must_increase(tmp_path, stamps):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header["stamps_ns"] = stamps
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"capture\.json: field 'stamps_ns' does not increase at frame"):
+        load_capture(root)
+
+
+def test_non_integer_stamp():
+    cap = make_capture()
+    cap.frames[0].stamp_ns = 1.5
+    with pytest.raises(CaptureError, match=r"field 'stamps_ns' has non-integer value 1\.5 at frame 0"):
+        cap.validate()
+
+
+def test_unknown_version(tmp_path):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header["version"] = 99
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"capture\.json: field 'version' is 99; this reader knows version 1"):
+        load_capture(root)
+
+
+def test_unknown_format_and_bad_json(tmp_path):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header["format"] = "other"
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"field 'format' is 'other', expected 'dytact-capture'"):
+        load_capture(root)
+    (root / "capture.json").write_text("{oops")
+    with pytest.raises(CaptureError, match=r"capture\.json: not valid JSON"):
+        load_capture(root)
+
+
+def test_stamp_count_disagrees_with_frames(tmp_path):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header["stamps_ns"] = header["stamps_ns"][:2]
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"field 'stamps_ns' has 2 entries, field 'num_frames' is 3"):
+        load_capture(root)
+
+
+def test_camera_names_disagree(tmp_path):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header["camera_names"] = ["x", "y"]
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"field 'camera_names' is \['x', 'y'\], but cameras.json has"):
+        load_capture(root)
+
+
+def test_bad_calibration_becomes_capture_error(tmp_path):
+    root = _saved(tmp_path)
+    data = json.loads((root / "cameras.json").read_text())
+    data["cameras"][0]["K"][0][0] = -5.0
+    (root / "cameras.json").write_text(json.dumps(data))
+    with pytest.raises(CaptureError, match=r"cameras\.json: cameras\[0\].*non-positive focal length"):
+        load_capture(root)
+
+
+def test_unreadable_files(tmp_path):
+    root = _saved(tmp_path)
+    (root / "images" / "cam0" / "000000.png").write_bytes(b"not a png")
+    with pytest.raises(CaptureError, match=r"images/cam0/000000\.png: not a readable PNG image"):
+        load_capture(root)
+    root = save_capture(make_capture(), tmp_path / "c2")
+    (root / "mano.npz").write_bytes(b"junk")
+    with pytest.raises(CaptureError, match=r"mano\.npz: not a readable npz file"):
+        load_capture(root)
+    (tmp_path / "x.ply").write_bytes(b"junk")
+    with pytest.raises(CaptureError, match=r"x\.ply: not a PLY file"):
+        read_ply(tmp_path / "x.ply")
+
+
+def test_missing_mano_field(tmp_path):
+    root = _saved(tmp_path)
+    arrays = read_npz(root / "mano.npz")
+    del arrays["right_transl"]
+    write_npz(root / "mano.npz", arrays)
+    with pytest.raises(CaptureError, match=r"mano\.npz: field 'right_transl' is missing"):
+        load_capture(root)
+
+
+def test_truncated_ply(tmp_path):
+    root = _saved(tmp_path)
+    raw = (root / "object_init.ply").read_bytes()
+    (root / "object_init.ply").write_bytes(raw[:-10])
+    with pytest.raises(CaptureError, match=r"object_init\.ply: field 'vertex' is truncated: 20 vertices declared"):
+        load_capture(root)
+
+
+def test_missing_folder_and_empty_parts(tmp_path):
+    with pytest.raises(CaptureError, match=r"nowhere: capture folder does not exist"):
+        load_capture(tmp_path / "nowhere")
+    cap = make_capture()
+    cap.hands = {}
+    with pytest.raises(CaptureError, match=r"mano\.npz: field 'hands' is empty"):
+        cap.validate()
+    cap = make_capture()
+    cap.frames = []
+    with pytest.raises(CaptureError, match=r"field 'num_frames' is 0"):
+        cap.validate()
+
+
+def test_wrong_image_dtype_and_unserializable_meta():
+    cap = make_capture()
+    cap.frames[0].images[0] = cap.frames[0].images[0].astype(np.float32)
+    with pytest.raises(CaptureError, match=r"images/cam0/000000\.png: field 'image' must be uint8, got float32"):
+        cap.validate()
+    cap = make_capture()
+    cap.meta["x"] = object()
+    with pytest.raises(CaptureError, match=r"field 'meta' is not JSON-serializable"):
+        cap.validate()
+
+
+def test_images_array_needs_equal_sizes():
+    import dataclasses
+
+    cap = make_capture(with_gt=False)
+    cap.cameras[1] = dataclasses.replace(cap.cameras[1], width=W + 2)
+    with pytest.raises(CaptureError, match=r"frame 0 cannot be stacked, camera sizes differ"):
+        cap.images_array(0)
+    cap = make_capture(with_gt=False)
+    for f in cap.frames:
+        f.masks = None
+    with pytest.raises(CaptureError, match=r"field 'masks' of frame 0 is None"):
+        cap.masks_array(0)
