@@ -1,0 +1,417 @@
+"""Capture folder <-> bag, losslessly, under the DyTact topic contract (DESIGN.md section 7).
+
+A capture becomes, at each frame stamp (log time = header stamp = capture time):
+
+- ``/capture/<cam>/camera_info`` (CameraInfo) and ``/capture/<cam>/image_raw`` (rgb8)
+  for every camera, ``/capture/<cam>/mask`` (mono8) when the capture has masks;
+- ``/hand/<side>/mano`` (JointState) for every tracked hand;
+
+and once, at the first stamp, the latched ``/capture/<cam>/extrinsics``
+(TransformStamped world -> ``<cam>_optical_frame``), ``/object/init_cloud``
+(PointCloud2 x y z float64 + rgb) and ``/tf_static`` (all camera frames).
+
+What the topics cannot carry goes into the MCAP file itself:
+
+- metadata record ``dytact/capture``: the capture's ``meta``, camera order, the
+  exact calibration (a quaternion loses the last bit of R), and the dtypes of
+  the MANO arrays, so that reading back gives the same arrays bit for bit;
+- attachments ``gt.npz``, ``gt/heldout_cameras.json``, ``gt/heldout/...png``
+  and ``gt/heldout_masks/...png``: the ground-truth files of the capture
+  folder, byte for byte (held-out views are not part of the topic contract,
+  so a player does not publish them).
+
+Reading groups messages into frames with the exact-stamp
+:class:`~dytact_nodes.sync.Synchronizer` (``epsilon_ns > 0`` switches to
+approximate matching for bags from other recorders); incomplete frames are
+counted, logged skips.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import re
+import shutil
+import tempfile
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dytact_core.cameras import Camera
+from dytact_core.errors import BagError, DytactError
+
+from .bag import BagReader, BagWriter
+from .convert import (
+    camera_from_msgs,
+    camera_info_msg,
+    extrinsics_msg,
+    image_from_cdr,
+    image_to_msg,
+    joint_state_to_mano,
+    mano_to_joint_state,
+    optical_frame,
+    pointcloud_from_msg,
+    pointcloud_to_msg,
+    rgb_from_float,
+    rgb_to_float,
+    tf_message_cdr,
+)
+from .msgdefs import TF_MESSAGE, message_definition
+from .sync import Synchronizer
+
+log = logging.getLogger(__name__)
+
+CAPTURE_RECORD = "dytact/capture"
+BAG_FORMAT_VERSION = "1"
+INIT_CLOUD = "/object/init_cloud"
+TF_STATIC = "/tf_static"
+_NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
+_IMAGE = re.compile(r"^/capture/([^/]+)/image_raw$")
+_MANO = re.compile(r"^/hand/(left|right)/mano$")
+MANO_KEYS = ("global_orient", "hand_pose", "betas", "transl")
+
+
+def camera_topics(name: str) -> dict[str, str]:
+    """Topic names of one camera."""
+    base = f"/capture/{name}"
+    return {k: f"{base}/{k}" for k in ("image_raw", "camera_info", "mask", "extrinsics")}
+
+
+def mano_topic(side: str) -> str:
+    return f"/hand/{side}/mano"
+
+
+# ---------------------------------------------------------------------------
+# capture -> bag
+# ---------------------------------------------------------------------------
+def write_capture(writer: BagWriter, capture: Any, *, tf_static: bool = True) -> None:
+    """Write an in-memory :class:`dytact_core.capture.Capture` as contract topics.
+
+    Ground truth is not written here (see :func:`capture_dir_to_bag`).
+    """
+    capture.validate()
+    for cam in capture.cameras:
+        if not _NAME.match(cam.name):
+            raise BagError(f"{writer.path}: camera name {cam.name!r} is not a valid ROS topic token "
+                           "(letters, digits, underscores, starting with a letter)")
+    first = int(capture.frames[0].stamp_ns)
+    has_masks = capture.frames[0].masks is not None
+    writer.add_metadata(CAPTURE_RECORD, {
+        "version": BAG_FORMAT_VERSION,
+        "camera_names": json.dumps(capture.camera_names),
+        "cameras": json.dumps([c.to_dict() for c in capture.cameras]),
+        "hands": json.dumps(sorted(capture.hands)),
+        "mano_dtypes": json.dumps({s: {k: str(getattr(m, k).dtype) for k in MANO_KEYS}
+                                   for s, m in capture.hands.items()}),
+        "has_masks": json.dumps(has_masks),
+        "num_frames": str(capture.num_frames),
+        "meta": json.dumps(capture.meta, sort_keys=True),
+    })
+    # Register every topic up front, so channel order (and `bag info`) follows the contract.
+    for cam in capture.cameras:
+        topics = camera_topics(cam.name)
+        writer.add_topic(topics["extrinsics"], "geometry_msgs/msg/TransformStamped")
+        writer.add_topic(topics["camera_info"], "sensor_msgs/msg/CameraInfo")
+        writer.add_topic(topics["image_raw"], "sensor_msgs/msg/Image")
+        if has_masks:
+            writer.add_topic(topics["mask"], "sensor_msgs/msg/Image")
+    for side in sorted(capture.hands):
+        writer.add_topic(mano_topic(side), "sensor_msgs/msg/JointState")
+    writer.add_topic(INIT_CLOUD, "sensor_msgs/msg/PointCloud2")
+
+    extrinsics = [extrinsics_msg(cam, first) for cam in capture.cameras]
+    for cam, tf in zip(capture.cameras, extrinsics):
+        writer.write(camera_topics(cam.name)["extrinsics"], tf, first)
+    if tf_static:
+        tf_def = message_definition(TF_MESSAGE)
+        writer.add_topic(TF_STATIC, TF_MESSAGE, definition=(tf_def.text, tf_def.type_hash))
+        writer.write_raw(TF_STATIC, tf_message_cdr(extrinsics), first)
+    writer.write(INIT_CLOUD, pointcloud_to_msg(init_cloud_array(capture.object_points, capture.object_colors),
+                                               first, "world"), first)
+    infos = [camera_info_msg(cam, 0) for cam in capture.cameras]
+    for t, frame in enumerate(capture.frames):
+        stamp = int(frame.stamp_ns)
+        for c, cam in enumerate(capture.cameras):
+            topics = camera_topics(cam.name)
+            info = infos[c]
+            info.header.stamp.sec, info.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            writer.write(topics["camera_info"], info, stamp)
+            writer.write(topics["image_raw"], image_to_msg(frame.images[c], stamp, optical_frame(cam.name)), stamp)
+            if has_masks:
+                writer.write(topics["mask"], image_to_msg(frame.masks[c], stamp, optical_frame(cam.name),
+                                                          encoding="mono8"), stamp)
+        for side in sorted(capture.hands):
+            seq = capture.hands[side]
+            writer.write(mano_topic(side), mano_to_joint_state(
+                seq.global_orient[t], seq.hand_pose[t], seq.betas[t], seq.transl[t], stamp), stamp)
+
+
+def init_cloud_array(points: np.ndarray, colors: np.ndarray | None) -> np.ndarray:
+    """(M,) structured x, y, z float64 (+ rgb float32-packed) for ``/object/init_cloud``."""
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if colors is not None:
+        fields.append(("rgb", "<f4"))
+    cloud = np.zeros(len(points), dtype=fields)
+    for i, k in enumerate("xyz"):
+        cloud[k] = points[:, i]
+    if colors is not None:
+        cloud["rgb"] = rgb_to_float(colors)
+    return cloud
+
+
+def ground_truth_files(capture_dir: Path) -> dict[str, Path]:
+    """Relative name -> path of the ground-truth files of a capture folder (sorted)."""
+    files = {}
+    if (capture_dir / "gt.npz").is_file():
+        files["gt.npz"] = capture_dir / "gt.npz"
+    gt = capture_dir / "gt"
+    if gt.is_dir():
+        for p in sorted(gt.rglob("*")):
+            if p.is_file():
+                files[p.relative_to(capture_dir).as_posix()] = p
+    return files
+
+
+def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: bool = True,
+                       compression: str = "zstd", chunk_size: int = 4 << 20) -> Path:
+    """Convert a capture folder (``dytact_core.capture`` format) into a bag; returns the bag path.
+
+    The ground-truth files travel as attachments, unchanged.
+    """
+    from dytact_core.capture import load_capture
+
+    capture_dir = Path(capture_dir)
+    capture = load_capture(capture_dir, load_gt=False)
+    header = json.loads((capture_dir / "capture.json").read_text())
+    gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
+    first = int(capture.frames[0].stamp_ns)
+    writer = BagWriter(out, compression=compression, chunk_size=chunk_size)
+    try:
+        write_capture(writer, capture, tf_static=tf_static)
+        for name, path in gt_files.items():
+            media = {".npz": "application/x-npz", ".json": "application/json", ".png": "image/png"}
+            writer.attach(name, path.read_bytes(), media.get(path.suffix, "application/octet-stream"), first)
+    finally:
+        writer.close()
+    return writer.dir_path or writer.path
+
+
+# ---------------------------------------------------------------------------
+# bag -> capture
+# ---------------------------------------------------------------------------
+@dataclass
+class BagCapture:
+    """What :func:`read_capture` found: the capture, ground-truth files and counted skips."""
+
+    capture: Any
+    gt_files: dict[str, bytes]
+    skipped: Counter = field(default_factory=Counter)
+
+
+def _natural(name: str) -> list:
+    return [int(p) if p.isdigit() else p for p in re.split(r"(\d+)", name)]
+
+
+def _record(reader: BagReader) -> dict[str, Any]:
+    raw = reader.metadata().get(CAPTURE_RECORD)
+    if raw is None:
+        return {}
+    try:
+        return {k: json.loads(v) if k not in ("version", "num_frames") else v for k, v in raw.items()}
+    except json.JSONDecodeError as exc:
+        raise BagError(f"{reader.path}: metadata {CAPTURE_RECORD!r} is not JSON ({exc})") from None
+
+
+def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = False) -> BagCapture:
+    """Rebuild a :class:`dytact_core.capture.Capture` from contract topics.
+
+    Parameters
+    ----------
+    reader : BagReader
+    epsilon_ns : int
+        0 matches frames by exact stamp; > 0 matches within epsilon (ns).
+    skip_bad : bool
+        Skip (and count) messages that break the contract instead of
+        raising :class:`BagError`.
+
+    Raises
+    ------
+    BagError
+        No camera topics, a camera without camera_info or extrinsics, a bad
+        image encoding or size, bad MANO names or values, no complete frame.
+    """
+    from dytact_core.capture import Capture, Frame, ManoSequence
+
+    where = str(reader.path)
+    topics = reader.topics
+    record = _record(reader)
+    names = sorted((m.group(1) for t in topics if (m := _IMAGE.match(t))), key=_natural)
+    if not names:
+        raise BagError(f"{where}: no /capture/<cam>/image_raw topics (have {sorted(topics)})")
+    if sorted(record.get("camera_names", [])) == sorted(names):
+        names = list(record["camera_names"])
+    for name in names:
+        for kind in ("camera_info", "extrinsics"):
+            if camera_topics(name)[kind] not in topics:
+                raise BagError(f"{where}: camera {name!r} has {camera_topics(name)['image_raw']!r} but no "
+                               f"{camera_topics(name)[kind]!r} topic")
+    sides = sorted(m.group(1) for t in topics if (m := _MANO.match(t)))
+    if not sides:
+        raise BagError(f"{where}: no /hand/<side>/mano topics (have {sorted(topics)})")
+    has_masks = all(camera_topics(n)["mask"] in topics for n in names)
+
+    frame_topics = [camera_topics(n)[k] for n in names for k in
+                    (("camera_info", "image_raw", "mask") if has_masks else ("camera_info", "image_raw"))]
+    frame_topics += [mano_topic(s) for s in sides]
+    sync = Synchronizer(frame_topics, policy="approximate" if epsilon_ns else "exact",
+                        epsilon_ns=epsilon_ns, queue_size=64)
+    extrinsics: dict[str, Any] = {}
+    cloud = None
+    sets = []
+    skipped: Counter[str] = Counter()
+    camera_of = {camera_topics(n)[k]: n for n in names for k in ("camera_info", "extrinsics", "image_raw", "mask")}
+
+    wanted = set(frame_topics) | {camera_topics(n)["extrinsics"] for n in names} | {INIT_CLOUD}
+    for m in reader.messages(wanted):
+        try:
+            if m.topic.endswith("/image_raw") or m.topic.endswith("/mask"):
+                want = ("rgb8", "bgr8") if m.topic.endswith("/image_raw") else ("mono8",)
+                view = image_from_cdr(m.data, where=f"{where}: topic {m.topic!r}")
+                _check_encoding(view.image, want, f"{where}: topic {m.topic!r}")
+                sets += sync.add(m.topic, view.stamp_ns, np.array(view.image))
+                continue
+            msg = reader.decode(m)
+            if m.topic.endswith("/camera_info"):
+                sets += sync.add(m.topic, _stamp(msg), msg)
+            elif m.topic.endswith("/extrinsics"):
+                extrinsics[camera_of[m.topic]] = msg
+            elif m.topic == INIT_CLOUD:
+                cloud = pointcloud_from_msg(msg, where=f"{where}: topic {m.topic!r}")
+            else:
+                mano = joint_state_to_mano(msg, where=f"{where}: topic {m.topic!r} at {m.log_time_ns} ns")
+                sets += sync.add(m.topic, _stamp(msg), mano)
+        except BagError as exc:
+            if not skip_bad:
+                raise
+            skipped["bad_message"] += 1
+            log.warning("%s (skipped)", exc)
+    sync.flush()
+    for reason, n in sync.drops.items():
+        skipped[f"unsynchronized_{reason}"] += n
+        log.warning("%s: %d messages not in any complete frame (%s), skipped", where, n, reason)
+    if not sets:
+        raise BagError(f"{where}: no complete frame: every frame misses one of {frame_topics}")
+    for name in names:
+        if name not in extrinsics:
+            raise BagError(f"{where}: topic {camera_topics(name)['extrinsics']!r} has no message")
+
+    cameras = []
+    for name in names:
+        info = sets[0].messages[camera_topics(name)["camera_info"]].payload
+        cam = camera_from_msgs(info, extrinsics[name], name=name,
+                               where=f"{where}: topic {camera_topics(name)['camera_info']!r}")
+        cameras.append(_exact_calibration(cam, record, where))
+    frames = []
+    for s in sets:
+        images, masks = [], []
+        for cam in cameras:
+            topics_c = camera_topics(cam.name)
+            info = s.messages[topics_c["camera_info"]].payload
+            if (int(info.width), int(info.height)) != (cam.width, cam.height):
+                raise BagError(f"{where}: topic {topics_c['camera_info']!r} at {s.stamp_ns} ns changes size to "
+                               f"{info.width}x{info.height} from {cam.width}x{cam.height}")
+            for kind, out in (("image_raw", images), ("mask", masks)):
+                if kind == "mask" and not has_masks:
+                    continue
+                img = s.messages[topics_c[kind]].payload
+                if img.shape[:2] != (cam.height, cam.width):
+                    raise BagError(f"{where}: topic {topics_c[kind]!r} at {s.stamp_ns} ns has size "
+                                   f"{img.shape[1]}x{img.shape[0]}, camera_info says {cam.width}x{cam.height}")
+                out.append(img)
+        frames.append(Frame(stamp_ns=int(s.stamp_ns), images=images, masks=masks if has_masks else None))
+    dtypes = record.get("mano_dtypes", {})
+    hands = {}
+    for side in sides:
+        per = [s.messages[mano_topic(side)].payload for s in sets]
+        hands[side] = ManoSequence(side, *(
+            np.stack([p[k] for p in per]).astype(dtypes.get(side, {}).get(k, "float64")) for k in MANO_KEYS))
+    if cloud is None:
+        raise BagError(f"{where}: topic {INIT_CLOUD!r} has no message (the object initialization is required)")
+    points = np.stack([cloud[k].astype(np.float64) for k in "xyz"], axis=1)
+    colors = rgb_from_float(cloud["rgb"]) if "rgb" in (cloud.dtype.names or ()) else None
+    capture = Capture(cameras=cameras, frames=frames, hands=hands, object_points=points, object_colors=colors,
+                      meta=record.get("meta", {}), source=where)
+    try:
+        capture.validate()
+    except DytactError as exc:
+        raise BagError(f"{where}: topics do not form a valid capture: {exc}") from None
+    gt_files = {k: v for k, v in reader.attachments().items() if k == "gt.npz" or k.startswith("gt/")}
+    skipped.update(reader.skipped)
+    return BagCapture(capture, gt_files, skipped)
+
+
+def _stamp(msg: Any) -> int:
+    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _check_encoding(image: np.ndarray, allowed: tuple[str, ...], where: str) -> None:
+    """Colour topics must carry 3 channels and masks 1 (image_from_cdr already rejected unknown encodings)."""
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    if (channels == 3) != (allowed != ("mono8",)):
+        raise BagError(f"{where}: field 'encoding' gives {channels} channel(s), expected one of {list(allowed)}")
+
+
+def _exact_calibration(cam: Camera, record: dict[str, Any], where: str) -> Camera:
+    """The bit-exact calibration from the capture record when it agrees with the topics."""
+    for d in record.get("cameras", []):
+        if d.get("name") == cam.name:
+            exact = Camera.from_dict(d, where=f"{where}: metadata {CAPTURE_RECORD!r}")
+            same = (exact.width, exact.height) == (cam.width, cam.height) and all(
+                np.allclose(getattr(exact, k), getattr(cam, k), rtol=0, atol=1e-9) for k in ("K", "R", "t"))
+            if same:
+                return exact
+            log.warning("%s: camera %r topics disagree with the exact calibration record; using the topics",
+                        where, cam.name)
+    return cam
+
+
+def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int = 0,
+                       skip_bad: bool = False) -> BagCapture:
+    """Write the capture in ``bag`` as a capture folder (ground truth included when attached).
+
+    Raises
+    ------
+    BagError
+        See :func:`read_capture`; also when the attached ground truth does
+        not fit the frames read.
+    """
+    from dytact_core.capture import load_capture, save_capture
+
+    out_dir = Path(out_dir)
+    with BagReader(bag) as reader:
+        result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
+    if not result.gt_files:
+        save_capture(result.capture, out_dir)
+        return result
+    # Ground truth is checked in a scratch folder first, so a bad bag leaves out_dir untouched.
+    with tempfile.TemporaryDirectory(dir=out_dir.parent if out_dir.parent.exists() else None) as tmp:
+        scratch = Path(tmp) / "capture"
+        save_capture(result.capture, scratch)
+        for name, data in result.gt_files.items():
+            target = scratch / name
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data)
+        header_path = scratch / "capture.json"
+        header = json.loads(header_path.read_text())
+        header["has_gt"] = True
+        # Same layout as dytact_core.capture.save_capture, so the folder round-trips byte for byte.
+        header_path.write_text(json.dumps(header, indent=1, sort_keys=True))
+        try:
+            result.capture = load_capture(scratch)
+        except DytactError as exc:
+            raise BagError(f"{bag}: attached ground truth does not fit the capture ({exc})") from None
+        shutil.copytree(scratch, out_dir, dirs_exist_ok=True)
+    result.capture.source = str(out_dir)
+    return result
