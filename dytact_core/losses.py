@@ -1,0 +1,313 @@
+"""Loss terms of the DyTact fit (DESIGN section 4) and their paper weights.
+
+L = L_c + 100 L_d + 0.005 L_n + 0.01 L_p + 1 L_s + 0.1 L_i with
+L_c = 0.8 L1 + 0.2 (1 - SSIM). Images are channel-last [B, H, W, D] like
+the rasterizer's outputs (a single [H, W, D] image is accepted too). Every
+function returns a 0-d tensor connected to its inputs' graph, also when its
+selection is empty (then it is 0), so a fitter can always add it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Mapping
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from dytact_core.errors import ConfigError
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+def gaussian_window(size: int = 11, sigma: float = 1.5, dtype: torch.dtype = torch.float32) -> Tensor:  # [size, size]
+    """Normalised separable Gaussian window (3DGS: 11 x 11, sigma 1.5)."""
+    if size < 1 or size % 2 == 0:
+        raise ConfigError(f"gaussian_window: size must be odd and positive, got {size}")
+    x = torch.arange(size, dtype=torch.float64) - size // 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :]).to(dtype)
+
+
+def _as_batch(img: Tensor, name: str) -> Tensor:
+    if img.ndim == 3:
+        img = img[None]
+    if img.ndim != 4:
+        raise ConfigError(f"{name}: expected [B, H, W, D] or [H, W, D], got {tuple(img.shape)}")
+    return img
+
+
+def ssim_map(
+    img1: Tensor,  # [B, H, W, D]
+    img2: Tensor,  # [B, H, W, D]
+    window_size: int = 11,
+    sigma: float = 1.5,
+    padding: str = "same",
+) -> Tensor:
+    """Per-pixel, per-channel SSIM with a Gaussian window.
+
+    padding="same" zero-pads like 3DGS's training loss and returns
+    [B, H, W, D]; padding="valid" keeps only windows inside the image
+    (scikit-image's mean) and returns [B, H - w + 1, W - w + 1, D].
+    """
+    img1, img2 = _as_batch(img1, "ssim"), _as_batch(img2, "ssim")
+    if img1.shape != img2.shape:
+        raise ConfigError(f"ssim: image shapes differ: {tuple(img1.shape)} vs {tuple(img2.shape)}")
+    if padding not in ("same", "valid"):
+        raise ConfigError(f"ssim: padding must be 'same' or 'valid', got {padding!r}")
+    d = img1.shape[-1]
+    x, y = img1.permute(0, 3, 1, 2), img2.permute(0, 3, 1, 2)
+    window = gaussian_window(window_size, sigma, x.dtype).to(x.device).expand(d, 1, window_size, window_size)
+    pad = window_size // 2 if padding == "same" else 0
+
+    def blur(t: Tensor) -> Tensor:
+        return F.conv2d(t, window, padding=pad, groups=d)
+
+    mu1, mu2 = blur(x), blur(y)
+    s11 = blur(x * x) - mu1 * mu1
+    s22 = blur(y * y) - mu2 * mu2
+    s12 = blur(x * y) - mu1 * mu2
+    num = (2 * mu1 * mu2 + SSIM_C1) * (2 * s12 + SSIM_C2)
+    den = (mu1 * mu1 + mu2 * mu2 + SSIM_C1) * (s11 + s22 + SSIM_C2)
+    return (num / den).permute(0, 2, 3, 1)
+
+
+def _mask_weights(mask: Tensor | None, like: Tensor) -> Tensor | None:
+    if mask is None:
+        return None
+    if mask.ndim == like.ndim - 1:
+        mask = mask[..., None]
+    if mask.ndim == 3 and like.ndim == 4:
+        mask = mask[None]
+    if mask.shape[:-1] != like.shape[:-1] or mask.shape[-1] not in (1, like.shape[-1]):
+        raise ConfigError(f"mask shape {tuple(mask.shape)} does not match image shape {tuple(like.shape)}")
+    return mask.to(like.dtype).expand_as(like)
+
+
+def _weighted_mean(values: Tensor, weights: Tensor | None) -> Tensor:
+    if weights is None:
+        return values.mean()
+    return (values * weights).sum() / weights.sum().clamp_min(1.0)
+
+
+def l1_loss(render: Tensor, target: Tensor, mask: Tensor | None = None) -> Tensor:
+    """Mean |render - target| over pixels and channels, over the mask's pixels if given."""
+    render, target = _as_batch(render, "l1_loss"), _as_batch(target, "l1_loss")
+    if render.shape != target.shape:
+        raise ConfigError(f"l1_loss: image shapes differ: {tuple(render.shape)} vs {tuple(target.shape)}")
+    return _weighted_mean((render - target).abs(), _mask_weights(mask, render))
+
+
+def photometric_loss(
+    render: Tensor,  # [B, H, W, D]
+    target: Tensor,  # [B, H, W, D]
+    mask: Tensor | None = None,  # [B, H, W] or [B, H, W, 1], 1 = foreground
+    lambda_dssim: float = 0.2,
+) -> Tensor:
+    """L_c = (1 - lambda) L1 + lambda (1 - SSIM) (3DGS), both averaged over `mask`'s pixels.
+
+    The SSIM map is computed on the full images (so windows see their
+    context) and only its averaging is masked.
+    """
+    render, target = _as_batch(render, "photometric_loss"), _as_batch(target, "photometric_loss")
+    weights = _mask_weights(mask, render)
+    l1 = l1_loss(render, target, mask)
+    dssim = 1.0 - _weighted_mean(ssim_map(render, target), weights)
+    return (1.0 - lambda_dssim) * l1 + lambda_dssim * dssim
+
+
+def distortion_loss(distortion: Tensor, mask: Tensor | None = None) -> Tensor:  # [C, H, W, 1]
+    """L_d: mean of the rasterizer's per-pixel distortion sum_ij w_i w_j |z_i - z_j|."""
+    distortion = _as_batch(distortion, "distortion_loss")
+    return _weighted_mean(distortion, _mask_weights(mask, distortion))
+
+
+def depth_to_normals(depth: Tensor, K: Tensor) -> Tensor:  # [H, W, 1] or [C, H, W, 1]; [3, 3] or [C, 3, 3]
+    """Camera-frame normals from a depth map by central differences of back-projected points.
+
+    Pixel (x, y) back-projects to depth * K^-1 (x + 0.5, y + 0.5, 1).
+    The normal is normalize(dP/dy x dP/dx), which faces the camera
+    (negative z for a fronto-parallel plane) as the rasterizer's normals
+    do. The one-pixel border, where a central difference is undefined, is
+    zero (2DGS).
+
+    Returns (..., H, W, 3), batched like `depth`.
+    """
+    single = depth.ndim == 3
+    if single:
+        depth = depth[None]
+    if depth.ndim != 4 or depth.shape[-1] != 1:
+        raise ConfigError(f"depth_to_normals: depth must be [H, W, 1] or [C, H, W, 1], got {tuple(depth.shape)}")
+    c, h, w, _ = depth.shape
+    K = K.to(depth)
+    if K.shape == (3, 3):
+        K = K.expand(c, 3, 3)
+    if K.shape != (c, 3, 3):
+        raise ConfigError(f"depth_to_normals: K must be [3, 3] or [{c}, 3, 3], got {tuple(K.shape)}")
+    ys, xs = torch.meshgrid(
+        torch.arange(h, dtype=depth.dtype, device=depth.device) + 0.5,
+        torch.arange(w, dtype=depth.dtype, device=depth.device) + 0.5,
+        indexing="ij",
+    )
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1)  # [H, W, 3]
+    rays = torch.einsum("cij,hwj->chwi", torch.linalg.inv(K), pix)
+    points = rays * depth  # [C, H, W, 3]
+    normals = torch.zeros_like(points)
+    if h >= 3 and w >= 3:
+        d_dy = points[:, 2:, 1:-1] - points[:, :-2, 1:-1]
+        d_dx = points[:, 1:-1, 2:] - points[:, 1:-1, :-2]
+        n = torch.linalg.cross(d_dy, d_dx, dim=-1)
+        normals[:, 1:-1, 1:-1] = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    return normals[0] if single else normals
+
+
+def normal_consistency_loss(
+    normals: Tensor,  # [C, H, W, 3] rendered (alpha-weighted) normals
+    depth: Tensor,  # [C, H, W, 1] rendered depth
+    alphas: Tensor,  # [C, H, W, 1]
+    Ks: Tensor,  # [C, 3, 3]
+    viewmats: Tensor | None = None,  # [C, 4, 4], given when `normals` are in the world frame
+) -> Tensor:
+    """L_n (2DGS): mean over pixels of 1 - <n_rendered, alpha * n_from_depth>.
+
+    As in 2DGS, the depth normal is weighted by the (detached) alpha, so
+    transparent pixels pull nothing, and the depth normals carry gradient to
+    the depth. `normals` are camera-frame unless `viewmats` is given, in
+    which case they are rotated from world to camera first.
+    """
+    normals, depth, alphas = (_as_batch(t, "normal_consistency_loss") for t in (normals, depth, alphas))
+    c, h, w, _ = normals.shape
+    if normals.shape[-1] != 3 or depth.shape != (c, h, w, 1) or alphas.shape != (c, h, w, 1):
+        raise ConfigError(
+            "normal_consistency_loss: expected normals [C, H, W, 3], depth and alphas [C, H, W, 1], got "
+            f"{tuple(normals.shape)}, {tuple(depth.shape)}, {tuple(alphas.shape)}"
+        )
+    if viewmats is not None:
+        if viewmats.shape != (c, 4, 4):
+            raise ConfigError(f"normal_consistency_loss: viewmats must be [{c}, 4, 4], got {tuple(viewmats.shape)}")
+        normals = torch.einsum("cij,chwj->chwi", viewmats[:, :3, :3].to(normals), normals)
+    from_depth = depth_to_normals(depth, Ks) * alphas.detach()
+    return (1.0 - (normals * from_depth).sum(dim=-1)).mean()
+
+
+def _select(values: Tensor, mask: Tensor | None, name: str) -> Tensor:
+    if mask is None:
+        return values
+    if mask.shape != values.shape[:1] or mask.dtype != torch.bool:
+        raise ConfigError(f"{name}: mask must be bool [{values.shape[0]}], got {mask.dtype} {tuple(mask.shape)}")
+    return values[mask]
+
+
+def _mean_or_zero(values: Tensor, source: Tensor) -> Tensor:
+    return values.mean() if values.numel() else source.sum() * 0.0
+
+
+def visible_from_radii(radii: Tensor) -> Tensor:  # [C, N] -> [N]
+    """Surfels visible in at least one camera (radius > 0)."""
+    if radii.ndim != 2:
+        raise ConfigError(f"visible_from_radii: radii must be [C, N], got {tuple(radii.shape)}")
+    return (radii > 0).any(dim=0)
+
+
+def position_regularizer(
+    local_means: Tensor,  # [N, 3]
+    visible: Tensor | None = None,  # [N] bool
+    threshold: float = 1.0,
+) -> Tensor:
+    """L_p = mean(relu(|x_local| - threshold)) over visible hand surfels (GaussianAvatars)."""
+    if local_means.ndim != 2 or local_means.shape[1] != 3:
+        raise ConfigError(f"position_regularizer: local_means must be [N, 3], got {tuple(local_means.shape)}")
+    sel = _select(local_means, visible, "position_regularizer")
+    return _mean_or_zero(F.relu(sel.norm(dim=-1) - threshold), local_means)
+
+
+def scale_regularizer(
+    local_log_scales: Tensor,  # [N, 2]
+    visible: Tensor | None = None,  # [N] bool
+    threshold: float = 0.6,
+) -> Tensor:
+    """L_s = mean(relu(exp(s_local) - threshold)) over visible hand surfels and both axes."""
+    if local_log_scales.ndim != 2 or local_log_scales.shape[1] != 2:
+        raise ConfigError(f"scale_regularizer: local_log_scales must be [N, 2], got {tuple(local_log_scales.shape)}")
+    sel = _select(local_log_scales, visible, "scale_regularizer")
+    return _mean_or_zero(F.relu(torch.exp(sel) - threshold), local_log_scales)
+
+
+def isotropy_loss(
+    scales: Tensor,  # [N, 2] world scales
+    mask: Tensor | None = None,  # [N] bool, surfels in contact voxels
+    ratio: float = 0.4,
+) -> Tensor:
+    """L_i = mean((min(s') / max(s') - ratio)^2) over the masked surfels (DyTact, tau_s = 0.4)."""
+    if scales.ndim != 2 or scales.shape[1] != 2:
+        raise ConfigError(f"isotropy_loss: scales must be [N, 2], got {tuple(scales.shape)}")
+    sel = _select(scales, mask, "isotropy_loss")
+    r = sel.min(dim=-1).values / sel.max(dim=-1).values.clamp_min(1e-12)
+    return _mean_or_zero((r - ratio) ** 2, scales)
+
+
+TERMS = ("rgb", "distortion", "normal", "position", "scale", "isotropy")
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Weights of the loss terms (paper) and the warm-up of the 2DGS geometry terms.
+
+    2DGS switches the normal term on after step 7000 and the distortion
+    term after step 3000 of 30000. Fits here are shorter, so the starts are
+    fractions of the fit's iteration count: a term is active when
+    step > round(start * total_steps).
+    """
+
+    rgb: float = 1.0
+    distortion: float = 100.0
+    normal: float = 0.005
+    position: float = 0.01
+    scale: float = 1.0
+    isotropy: float = 0.1
+    lambda_dssim: float = 0.2
+    position_threshold: float = 1.0
+    scale_threshold: float = 0.6
+    isotropy_ratio: float = 0.4
+    normal_start: float = 7000 / 30000
+    distortion_start: float = 3000 / 30000
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            if getattr(self, f.name) < 0:
+                raise ConfigError(f"LossWeights: field {f.name!r} must be >= 0, got {getattr(self, f.name)}")
+        for name in ("lambda_dssim", "normal_start", "distortion_start"):
+            if getattr(self, name) > 1:
+                raise ConfigError(f"LossWeights: field {name!r} must be <= 1, got {getattr(self, name)}")
+
+    def start_step(self, term: str, total_steps: int) -> int:
+        """Last step at which `term` is still off (0 for terms without warm-up)."""
+        if term not in TERMS:
+            raise ConfigError(f"LossWeights: unknown loss term {term!r}, expected one of {TERMS}")
+        frac = {"normal": self.normal_start, "distortion": self.distortion_start}.get(term, 0.0)
+        return int(round(frac * total_steps))
+
+    def weight(self, term: str, step: int, total_steps: int) -> float:
+        """Weight of `term` at `step`: 0 during its warm-up."""
+        start = self.start_step(term, total_steps)
+        if start > 0 and step <= start:
+            return 0.0
+        return float(getattr(self, term))
+
+
+def combine_losses(
+    terms: Mapping[str, Tensor], weights: LossWeights, step: int, total_steps: int
+) -> tuple[Tensor, dict[str, float]]:
+    """Weighted sum of the given terms at `step`; also each weighted term as a float, for logging."""
+    if not terms:
+        raise ConfigError("combine_losses: no loss terms given")
+    total = None
+    logged: dict[str, float] = {}
+    for name, value in terms.items():
+        w = weights.weight(name, step, total_steps)
+        part = w * value
+        logged[name] = float(part.detach())
+        total = part if total is None else total + part
+    return total, logged

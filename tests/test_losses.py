@@ -1,0 +1,193 @@
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy import ndimage
+
+from dytact_core.errors import ConfigError
+from dytact_core.losses import (
+    SSIM_C1,
+    SSIM_C2,
+    LossWeights,
+    combine_losses,
+    depth_to_normals,
+    distortion_loss,
+    gaussian_window,
+    isotropy_loss,
+    l1_loss,
+    normal_consistency_loss,
+    photometric_loss,
+    position_regularizer,
+    scale_regularizer,
+    ssim_map,
+    visible_from_radii,
+)
+
+
+def _ssim_reference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """SSIM map with scipy's correlate and zero padding, one channel at a time."""
+    win = gaussian_window(11, 1.5, torch.float64).numpy()
+    out = np.zeros_like(a)
+    for ch in range(a.shape[-1]):
+        x, y = a[..., ch], b[..., ch]
+
+        def blur(t):
+            return ndimage.correlate(t, win, mode="constant", cval=0.0)
+
+        mx, my = blur(x), blur(y)
+        sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+        out[..., ch] = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / (
+            (mx**2 + my**2 + SSIM_C1) * (sxx + syy + SSIM_C2)
+        )
+    return out
+
+
+def test_gaussian_window_by_hand():
+    w = gaussian_window(3, 1.0, torch.float64)
+    g = np.exp(-np.array([1.0, 0.0, 1.0]) / 2)
+    g /= g.sum()
+    np.testing.assert_allclose(w.numpy(), np.outer(g, g))
+
+
+def test_ssim_same_padding_matches_scipy_reference():
+    rng = np.random.default_rng(0)
+    a, b = rng.random((17, 13, 3)), rng.random((17, 13, 3))
+    ours = ssim_map(torch.from_numpy(a), torch.from_numpy(b))[0].numpy()
+    np.testing.assert_allclose(ours, _ssim_reference(a, b), atol=1e-10)
+
+
+def test_ssim_of_constant_images_by_hand():
+    a, b = 0.3, 0.7
+    ours = ssim_map(torch.full((1, 11, 11, 1), a, dtype=torch.float64), torch.full((1, 11, 11, 1), b, dtype=torch.float64),
+                    padding="valid")
+    assert ours.shape == (1, 1, 1, 1)
+    # Zero variances: SSIM = (2ab + C1) / (a^2 + b^2 + C1).
+    np.testing.assert_allclose(float(ours), (2 * a * b + SSIM_C1) / (a * a + b * b + SSIM_C1), rtol=1e-9)
+
+
+def test_l1_and_photometric_by_hand():
+    render = torch.zeros(1, 2, 2, 1, dtype=torch.float64)
+    target = torch.tensor([[[[1.0], [0.0]], [[0.5], [0.0]]]], dtype=torch.float64)
+    assert float(l1_loss(render, target)) == pytest.approx(1.5 / 4)
+    mask = torch.tensor([[[1.0, 0.0], [1.0, 0.0]]], dtype=torch.float64)
+    assert float(l1_loss(render, target, mask)) == pytest.approx(1.5 / 2)
+    ssim = _ssim_reference(render[0].numpy(), target[0].numpy())
+    expected = 0.8 * 1.5 / 2 + 0.2 * (1 - (ssim[0, 0, 0] + ssim[1, 0, 0]) / 2)
+    assert float(photometric_loss(render, target, mask)) == pytest.approx(expected, rel=1e-9)
+    same = torch.rand(1, 12, 12, 3)
+    assert float(photometric_loss(same, same)) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_distortion_loss_is_the_mean():
+    d = torch.arange(6.0).reshape(1, 2, 3, 1)
+    assert float(distortion_loss(d)) == pytest.approx(2.5)
+    assert float(distortion_loss(d, torch.tensor([[[1.0, 0, 0], [0, 0, 1.0]]]))) == pytest.approx(2.5)
+
+
+def test_depth_to_normals_fronto_parallel_and_tilted_plane():
+    K = torch.tensor([[50.0, 0, 8.0], [0, 40.0, 6.0], [0, 0, 1]], dtype=torch.float64)
+    n = depth_to_normals(torch.full((12, 16, 1), 2.0, dtype=torch.float64), K)
+    torch.testing.assert_close(n[1:-1, 1:-1], torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).expand(10, 14, 3))
+    assert torch.count_nonzero(n[0]) == 0 and torch.count_nonzero(n[:, -1]) == 0
+    # Plane m . X = c with m = normalize(0.3, -0.2, -1), c = -2: depth along each ray is c / (m . ray).
+    m = torch.tensor([0.3, -0.2, -1.0], dtype=torch.float64)
+    m = m / m.norm()
+    ys, xs = torch.meshgrid(torch.arange(12.0, dtype=torch.float64) + 0.5,
+                            torch.arange(16.0, dtype=torch.float64) + 0.5, indexing="ij")
+    rays = torch.stack([(xs - 8.0) / 50.0, (ys - 6.0) / 40.0, torch.ones_like(xs)], dim=-1)
+    depth = (-2.0 / (rays @ m))[..., None]
+    n = depth_to_normals(torch.stack([depth, depth]), K.expand(2, 3, 3))
+    # m points towards the camera (m . X = -2 < 0 at the plane), the convention of depth_to_normals.
+    torch.testing.assert_close(n[:, 1:-1, 1:-1], m.expand(2, 10, 14, 3))
+
+
+def test_normal_consistency_by_hand():
+    K = torch.tensor([[10.0, 0, 1.5], [0, 10.0, 1.5], [0, 0, 1]])
+    depth = torch.full((1, 3, 3, 1), 1.0)
+    alphas = torch.full((1, 3, 3, 1), 0.5)
+    normals = torch.zeros(1, 3, 3, 3)
+    normals[0, 1, 1] = torch.tensor([0.0, 0.6, -0.8])
+    # Only the centre has a depth normal (0, 0, -1): 1 - 0.5 * 0.8 there, 1 at the 8 border pixels.
+    expected = (8 * 1.0 + (1 - 0.4)) / 9
+    assert float(normal_consistency_loss(normals, depth, alphas, K[None])) == pytest.approx(expected)
+    # The same normal given in the world frame of a camera rotated 90 degrees about x.
+    rot = torch.tensor([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    view = torch.eye(4)
+    view[:3, :3] = rot
+    world = normals.clone()
+    world[0, 1, 1] = rot.T @ normals[0, 1, 1]
+    assert float(normal_consistency_loss(world, depth, alphas, K[None], view[None])) == pytest.approx(expected)
+
+
+def test_normal_consistency_gradient_reaches_depth_not_alpha():
+    K = torch.tensor([[10.0, 0, 2.0], [0, 10.0, 2.0], [0, 0, 1]])
+    depth = (1.0 + 0.1 * torch.rand(1, 4, 4, 1)).requires_grad_(True)
+    alphas = torch.rand(1, 4, 4, 1, requires_grad=True)
+    normals = torch.randn(1, 4, 4, 3, requires_grad=True)
+    normal_consistency_loss(normals, depth, alphas, K[None]).backward()
+    assert depth.grad.abs().sum() > 0 and normals.grad.abs().sum() > 0
+    assert alphas.grad is None
+
+
+def test_rigging_regularizers_by_hand():
+    x = torch.tensor([[3.0, 4.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.0, 2.0]])
+    visible = torch.tensor([True, True, False])
+    assert float(position_regularizer(x, visible)) == pytest.approx((4.0 + 0.0) / 2)
+    assert float(position_regularizer(x)) == pytest.approx((4.0 + 0.0 + 1.0) / 3)
+    s = torch.log(torch.tensor([[1.0, 0.5], [0.7, 0.1]]))
+    assert float(scale_regularizer(s)) == pytest.approx((0.4 + 0.0 + 0.1 + 0.0) / 4)
+    assert float(scale_regularizer(s, torch.tensor([False, True]))) == pytest.approx(0.1 / 2)
+    zero = position_regularizer(x.requires_grad_(True), torch.zeros(3, dtype=torch.bool))
+    assert float(zero.detach()) == 0.0 and zero.requires_grad
+    radii = torch.tensor([[0, 3, 0], [0, 0, 1]])
+    assert visible_from_radii(radii).tolist() == [False, True, True]
+
+
+def test_isotropy_by_hand():
+    s = torch.tensor([[1.0, 2.0], [3.0, 3.0], [0.4, 1.0]])
+    assert float(isotropy_loss(s)) == pytest.approx(((0.5 - 0.4) ** 2 + 0.6**2 + 0.0) / 3)
+    assert float(isotropy_loss(s, torch.tensor([False, True, False]))) == pytest.approx(0.36)
+    assert float(isotropy_loss(s, torch.zeros(3, dtype=torch.bool))) == 0.0
+
+
+def test_loss_weights_defaults_and_warmup():
+    w = LossWeights()
+    assert (w.rgb, w.distortion, w.normal, w.position, w.scale, w.isotropy) == (1, 100, 0.005, 0.01, 1, 0.1)
+    assert w.start_step("normal", 30000) == 7000 and w.start_step("distortion", 30000) == 3000
+    assert w.weight("normal", 7000, 30000) == 0.0 and w.weight("normal", 7001, 30000) == 0.005
+    assert w.start_step("normal", 300) == 70 and w.weight("rgb", 0, 300) == 1.0
+    total, logged = combine_losses(
+        {"rgb": torch.tensor(0.5), "distortion": torch.tensor(0.01), "isotropy": torch.tensor(2.0)}, w, 10, 300
+    )
+    # Distortion starts after step 30 of 300: off at step 10.
+    assert float(total) == pytest.approx(0.5 + 0.2) and logged["distortion"] == 0.0
+    total, _ = combine_losses({"distortion": torch.tensor(0.01)}, w, 31, 300)
+    assert float(total) == pytest.approx(1.0)
+
+
+def test_loss_errors():
+    with pytest.raises(ConfigError, match="unknown loss term 'colour'"):
+        combine_losses({"colour": torch.tensor(1.0)}, LossWeights(), 0, 10)
+    with pytest.raises(ConfigError, match="no loss terms"):
+        combine_losses({}, LossWeights(), 0, 10)
+    with pytest.raises(ConfigError, match="'normal' must be >= 0"):
+        LossWeights(normal=-1.0)
+    with pytest.raises(ConfigError, match="'normal_start' must be <= 1"):
+        LossWeights(normal_start=2.0)
+    with pytest.raises(ConfigError, match="image shapes differ"):
+        l1_loss(torch.zeros(2, 2, 3), torch.zeros(2, 3, 3))
+    with pytest.raises(ConfigError, match="does not match image shape"):
+        l1_loss(torch.zeros(2, 2, 3), torch.zeros(2, 2, 3), torch.zeros(3, 3))
+    with pytest.raises(ConfigError, match=r"mask must be bool \[2\]"):
+        isotropy_loss(torch.ones(2, 2), torch.ones(2))
+    with pytest.raises(ConfigError, match=r"depth must be \[H, W, 1\]"):
+        depth_to_normals(torch.zeros(3, 3), torch.eye(3))
+    with pytest.raises(ConfigError, match="padding must be"):
+        ssim_map(torch.zeros(3, 3, 1), torch.zeros(3, 3, 1), padding="full")
+    with pytest.raises(ConfigError, match=r"viewmats must be \[1, 4, 4\]"):
+        normal_consistency_loss(torch.zeros(1, 3, 3, 3), torch.ones(1, 3, 3, 1), torch.ones(1, 3, 3, 1),
+                                torch.eye(3)[None], torch.eye(3)[None])
+    assert math.isfinite(float(scale_regularizer(torch.zeros(0, 2))))
