@@ -1,0 +1,328 @@
+"""Hand-object contacts from surfels (DyTact section 3.4, MANUS).
+
+Per frame, every hand surfel's nearest object surfel centre gives a
+distance d and a contact value c = 1 - min(d, tau) / tau (tau = 4 mm); a
+surfel is in contact when d < tau. The nearest-neighbour search is a
+KD-tree (:func:`nearest_kdtree`) with an exact chunked brute-force twin
+(:func:`nearest_bruteforce`) that the tests compare it to.
+
+Accumulated contact attaches the per-frame values to the canonical hand
+through the binding: a surfel belongs to one face, and a face to its three
+template vertices. Per frame, with `reduce="mean"` (default), a face's
+value is the mean c of its surfels and a vertex's value the mean c of the
+surfels of all faces around it (each surfel counts once for each of its
+face's three vertices, normalised by how many surfels touch the vertex);
+`reduce="max"` takes the maximum instead. The mean keeps a vertex's value
+close to the contact of the skin right at it; the max dilates contact by
+one ring of faces. Accumulated maps are the sums of these over frames.
+
+Arrays are numpy float64 (torch tensors are accepted and converted);
+time stamps are integer nanoseconds.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+
+from dytact_core.errors import ConfigError
+
+DEFAULT_TAU = 0.004
+
+
+def _np(value: Any) -> np.ndarray:
+    if isinstance(value, torch.Tensor):
+        return value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def _points(value: Any, name: str) -> np.ndarray:
+    arr = _np(value).astype(np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise ConfigError(f"contact: {name} must be [P, 3], got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"contact: {name} has non-finite values")
+    return arr
+
+
+def _vector(value: Any, name: str, length: int, dtype: type) -> np.ndarray:
+    arr = _np(value).astype(dtype)
+    if arr.shape != (length,):
+        raise ConfigError(f"contact: {name} must be [{length}], got {arr.shape}")
+    return arr
+
+
+def _check_tau(tau: float) -> float:
+    if not tau > 0:
+        raise ConfigError(f"contact: tau must be positive, got {tau}")
+    return float(tau)
+
+
+def nearest_kdtree(query: Any, reference: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest `reference` point of every `query` point by a KD-tree.
+
+    Parameters
+    ----------
+    query : (P, 3) float
+    reference : (M, 3) float
+
+    Returns
+    -------
+    distance : (P,) float64, inf when M = 0
+    index : (P,) int64 into `reference`, -1 when M = 0
+    """
+    q, r = _points(query, "query"), _points(reference, "reference")
+    if r.shape[0] == 0 or q.shape[0] == 0:
+        return np.full(q.shape[0], np.inf), np.full(q.shape[0], -1, dtype=np.int64)
+    dist, idx = cKDTree(r).query(q, k=1)
+    return np.asarray(dist, dtype=np.float64), np.asarray(idx, dtype=np.int64)
+
+
+def nearest_bruteforce(query: Any, reference: Any, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """Exact twin of :func:`nearest_kdtree`: float64 pairwise distances, `chunk` queries at a time.
+
+    Uses torch.cdist without the matrix-product shortcut, which would lose
+    precision for nearby points. Ties go to the lowest reference index.
+    """
+    q, r = _points(query, "query"), _points(reference, "reference")
+    if chunk < 1:
+        raise ConfigError(f"nearest_bruteforce: chunk must be >= 1, got {chunk}")
+    if r.shape[0] == 0 or q.shape[0] == 0:
+        return np.full(q.shape[0], np.inf), np.full(q.shape[0], -1, dtype=np.int64)
+    qt, rt = torch.from_numpy(q), torch.from_numpy(r)
+    dists, idxs = [], []
+    for start in range(0, q.shape[0], chunk):
+        d = torch.cdist(qt[start:start + chunk], rt, compute_mode="donot_use_mm_for_euclid_dist")
+        best = d.min(dim=1)
+        dists.append(best.values)
+        idxs.append(best.indices)
+    return torch.cat(dists).numpy(), torch.cat(idxs).numpy().astype(np.int64)
+
+
+def contact_values(distance: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray:  # [P] -> [P]
+    """c = 1 - min(d, tau) / tau: 1 at touching, 0 at tau and beyond (and for d = inf)."""
+    tau = _check_tau(tau)
+    return 1.0 - np.minimum(np.asarray(distance, dtype=np.float64), tau) / tau
+
+
+@dataclass(frozen=True)
+class InstantContact:
+    """The hand surfels in contact (d < tau) at one frame.
+
+    Attributes
+    ----------
+    positions : (P, 3) float64 world positions of the contact surfels
+    normals : (P, 3) float64 their unit normals
+    distance : (P,) float64 distance to the nearest object surfel centre, metres
+    value : (P,) float64 contact value c in (0, 1]
+    side : "left" or "right"
+    face_id : (P,) int64 parent face of each surfel
+    stamp_ns : int time stamp, nanoseconds
+    surfel_index : (P,) int64 index of each surfel in its hand group
+    """
+
+    positions: np.ndarray
+    normals: np.ndarray
+    distance: np.ndarray
+    value: np.ndarray
+    side: str
+    face_id: np.ndarray
+    stamp_ns: int
+    surfel_index: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    def __len__(self) -> int:
+        return int(self.distance.shape[0])
+
+    def to_dict(self) -> dict:
+        return {
+            "side": self.side,
+            "stamp_ns": int(self.stamp_ns),
+            "positions": self.positions.tolist(),
+            "normals": self.normals.tolist(),
+            "distance": self.distance.tolist(),
+            "value": self.value.tolist(),
+            "face_id": self.face_id.tolist(),
+            "surfel_index": self.surfel_index.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "InstantContact":
+        missing = [k for k in ("side", "stamp_ns", "positions", "normals", "distance", "value", "face_id") if k not in d]
+        if missing:
+            raise ConfigError(f"InstantContact.from_dict: missing field(s) {missing}")
+        return cls(
+            positions=np.asarray(d["positions"], dtype=np.float64).reshape(-1, 3),
+            normals=np.asarray(d["normals"], dtype=np.float64).reshape(-1, 3),
+            distance=np.asarray(d["distance"], dtype=np.float64),
+            value=np.asarray(d["value"], dtype=np.float64),
+            side=str(d["side"]),
+            face_id=np.asarray(d["face_id"], dtype=np.int64),
+            stamp_ns=int(d["stamp_ns"]),
+            surfel_index=np.asarray(d.get("surfel_index", []), dtype=np.int64),
+        )
+
+
+def instant_contacts(
+    hand_means: Any,  # [N, 3]
+    hand_normals: Any,  # [N, 3]
+    face_ids: Any,  # [N]
+    object_means: Any,  # [M, 3], all objects together
+    side: str,
+    stamp_ns: int,
+    tau: float = DEFAULT_TAU,
+    method: str = "kdtree",
+) -> tuple[InstantContact, np.ndarray]:
+    """This frame's contacts of one hand, and every surfel's contact value.
+
+    Returns
+    -------
+    contact : InstantContact with the surfels whose d < tau
+    values : (N,) float64 c of every hand surfel (0 where not in contact),
+        what :meth:`ContactAccumulator.add` takes
+    """
+    tau = _check_tau(tau)
+    if side not in ("left", "right"):
+        raise ConfigError(f"instant_contacts: side must be 'left' or 'right', got {side!r}")
+    means = _points(hand_means, "hand_means")
+    n = means.shape[0]
+    normals = _points(hand_normals, "hand_normals")
+    if normals.shape[0] != n:
+        raise ConfigError(f"instant_contacts: hand_normals has {normals.shape[0]} rows, hand_means has {n}")
+    faces = _vector(face_ids, "face_ids", n, np.int64)
+    search = {"kdtree": nearest_kdtree, "bruteforce": nearest_bruteforce}
+    if method not in search:
+        raise ConfigError(f"instant_contacts: method must be one of {sorted(search)}, got {method!r}")
+    distance, _ = search[method](means, object_means)
+    values = contact_values(distance, tau)
+    sel = np.nonzero(distance < tau)[0]
+    contact = InstantContact(
+        positions=means[sel], normals=normals[sel], distance=distance[sel], value=values[sel],
+        side=side, face_id=faces[sel], stamp_ns=int(stamp_ns), surfel_index=sel.astype(np.int64),
+    )
+    return contact, values
+
+
+def frame_maps(
+    face_ids: Any,  # [N]
+    values: Any,  # [N]
+    faces: Any,  # [F, 3]
+    num_vertices: int,
+    reduce: str = "mean",
+) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's contact per face (F,) and per template vertex (V,) from surfel values (N,).
+
+    Faces and vertices without surfels get 0.
+    """
+    faces = _np(faces).astype(np.int64)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ConfigError(f"frame_maps: faces must be [F, 3], got {faces.shape}")
+    num_faces = faces.shape[0]
+    fid = _np(face_ids).astype(np.int64).reshape(-1)
+    n = fid.shape[0]
+    val = _vector(values, "values", n, np.float64)
+    if n and (fid.min() < 0 or fid.max() >= num_faces):
+        raise ConfigError(f"frame_maps: face_ids range [{fid.min()}, {fid.max()}] outside {num_faces} faces")
+    vid = faces[fid].reshape(-1)  # [3N], each surfel once per vertex of its face
+    vval = np.repeat(val, 3)
+    if reduce == "mean":
+        count_f = np.bincount(fid, minlength=num_faces)
+        per_face = np.bincount(fid, weights=val, minlength=num_faces) / np.maximum(count_f, 1)
+        count_v = np.bincount(vid, minlength=num_vertices)
+        per_vertex = np.bincount(vid, weights=vval, minlength=num_vertices) / np.maximum(count_v, 1)
+    elif reduce == "max":
+        per_face = np.zeros(num_faces)
+        np.maximum.at(per_face, fid, val)
+        per_vertex = np.zeros(num_vertices)
+        np.maximum.at(per_vertex, vid, vval)
+    else:
+        raise ConfigError(f"frame_maps: reduce must be 'mean' or 'max', got {reduce!r}")
+    if per_vertex.shape[0] != num_vertices:
+        raise ConfigError(f"frame_maps: faces reference vertex {per_vertex.shape[0] - 1}, num_vertices is {num_vertices}")
+    return per_face, per_vertex
+
+
+@dataclass(frozen=True)
+class AccumulatedContact:
+    """One hand's contact summed over frames, on the canonical hand.
+
+    Attributes
+    ----------
+    side : "left" or "right"
+    per_face : (F,) float64 sum over frames of the face's contact value
+    per_vertex : (V,) float64 sum over frames of the vertex's contact value
+    frames_in_contact : (V,) int64 frames in which the vertex's value was > 0
+    num_frames : int frames accumulated
+    """
+
+    side: str
+    per_face: np.ndarray
+    per_vertex: np.ndarray
+    frames_in_contact: np.ndarray
+    num_frames: int
+
+    def to_dict(self) -> dict:
+        return {
+            "side": self.side,
+            "num_frames": int(self.num_frames),
+            "per_face": self.per_face.tolist(),
+            "per_vertex": self.per_vertex.tolist(),
+            "frames_in_contact": self.frames_in_contact.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "AccumulatedContact":
+        missing = [k for k in ("side", "num_frames", "per_face", "per_vertex", "frames_in_contact") if k not in d]
+        if missing:
+            raise ConfigError(f"AccumulatedContact.from_dict: missing field(s) {missing}")
+        return cls(
+            side=str(d["side"]),
+            per_face=np.asarray(d["per_face"], dtype=np.float64),
+            per_vertex=np.asarray(d["per_vertex"], dtype=np.float64),
+            frames_in_contact=np.asarray(d["frames_in_contact"], dtype=np.int64),
+            num_frames=int(d["num_frames"]),
+        )
+
+
+class ContactAccumulator:
+    """Adds one hand's per-frame surfel contact values into an :class:`AccumulatedContact`.
+
+    Parameters
+    ----------
+    faces : (F, 3) the hand template's faces (the binding's faces)
+    num_vertices : V of the template
+    side : "left" or "right"
+    reduce : "mean" or "max", see :func:`frame_maps`
+    """
+
+    def __init__(self, faces: Any, num_vertices: int, side: str, reduce: str = "mean") -> None:
+        if side not in ("left", "right"):
+            raise ConfigError(f"ContactAccumulator: side must be 'left' or 'right', got {side!r}")
+        if reduce not in ("mean", "max"):
+            raise ConfigError(f"ContactAccumulator: reduce must be 'mean' or 'max', got {reduce!r}")
+        self.faces = _np(faces).astype(np.int64)
+        if self.faces.ndim != 2 or self.faces.shape[1] != 3:
+            raise ConfigError(f"ContactAccumulator: faces must be [F, 3], got {self.faces.shape}")
+        self.num_vertices = int(num_vertices)
+        self.side = side
+        self.reduce = reduce
+        self.per_face = np.zeros(self.faces.shape[0])
+        self.per_vertex = np.zeros(self.num_vertices)
+        self.frames_in_contact = np.zeros(self.num_vertices, dtype=np.int64)
+        self.num_frames = 0
+
+    def add(self, face_ids: Any, values: Any) -> None:
+        """Add one frame: every surfel's face (N,) and contact value (N,), zeros included."""
+        per_face, per_vertex = frame_maps(face_ids, values, self.faces, self.num_vertices, self.reduce)
+        self.per_face += per_face
+        self.per_vertex += per_vertex
+        self.frames_in_contact += per_vertex > 0
+        self.num_frames += 1
+
+    def result(self) -> AccumulatedContact:
+        return AccumulatedContact(
+            side=self.side, per_face=self.per_face.copy(), per_vertex=self.per_vertex.copy(),
+            frames_in_contact=self.frames_in_contact.copy(), num_frames=self.num_frames,
+        )
