@@ -1,0 +1,130 @@
+"""Plausible joint limits for MANO-layout poses, and a clamp.
+
+Limits are boxes on each joint's axis-angle vector expressed in an anatomical
+frame built from the rest joints: flexion about t x n (positive curls the
+finger towards the palm), abduction about the palm normal n, twist about the
+bone direction t. Because the frames come from the rest skeleton, the same
+limits serve the right hand, its mirror and the official MANO models.
+"""
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from dytact_core.errors import HandModelError
+from dytact_core.hands.skeleton import CHAINS, NUM_JOINTS, PARENTS
+
+# (flex lo, flex hi), (abduction lo, hi), (twist lo, hi) in radians, per
+# position in a chain: proximal, middle, distal.
+_FINGER_LIMITS = (
+    ((-0.35, 1.60), (-0.35, 0.35), (-0.15, 0.15)),  # MCP
+    ((-0.10, 1.90), (-0.08, 0.08), (-0.08, 0.08)),  # PIP
+    ((-0.20, 1.40), (-0.08, 0.08), (-0.08, 0.08)),  # DIP
+)
+_THUMB_LIMITS = (
+    ((-0.60, 0.90), (-0.60, 0.80), (-0.50, 0.50)),  # CMC
+    ((-0.25, 1.00), (-0.25, 0.25), (-0.25, 0.25)),  # MCP
+    ((-0.35, 1.40), (-0.10, 0.10), (-0.10, 0.10)),  # IP
+)
+
+
+def limit_boxes() -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper limits, each (15, 3): joints 1..15 x (flex, abduction, twist)."""
+    lo = np.zeros((NUM_JOINTS - 1, 3))
+    hi = np.zeros((NUM_JOINTS - 1, 3))
+    for name, chain in CHAINS:
+        table = _THUMB_LIMITS if name == "thumb" else _FINGER_LIMITS
+        for pos, joint in enumerate(chain):
+            lo[joint - 1] = [b[0] for b in table[pos]]
+            hi[joint - 1] = [b[1] for b in table[pos]]
+    return lo, hi
+
+
+def joint_frames(
+    joints: np.ndarray,  # [16, 3] rest joints
+    side: str,
+) -> np.ndarray:  # [16, 3, 3]
+    """Anatomical frames; columns are (flexion axis, palm normal, bone direction).
+
+    Parameters
+    ----------
+    joints : (16, 3) rest-pose joints in MANO order.
+    side : "left" | "right"; the palm normal of a mirrored hand flips with
+        the handedness of the cross product.
+
+    Returns
+    -------
+    frames : (16, 3, 3) orthonormal; frame 0 (wrist) is the identity.
+    """
+    joints = np.asarray(joints, dtype=np.float64)
+    if joints.shape != (NUM_JOINTS, 3):
+        raise HandModelError(f"joint_frames: joints has shape {joints.shape}, expected (16, 3)")
+    if side not in ("left", "right"):
+        raise HandModelError(f"joint_frames: side {side!r} is not 'left' or 'right'")
+    sign = 1.0 if side == "right" else -1.0
+    palm = sign * np.cross(joints[1] - joints[0], joints[7] - joints[0])
+    palm /= np.linalg.norm(palm)
+    children = {p: k for k, p in enumerate(PARENTS) if p > 0}
+    frames = np.tile(np.eye(3), (NUM_JOINTS, 1, 1))
+    for k in range(1, NUM_JOINTS):
+        if k in children:
+            t = joints[children[k]] - joints[k]
+        else:
+            t = joints[k] - joints[PARENTS[k]]
+        t /= np.linalg.norm(t)
+        n = palm - (palm @ t) * t
+        n /= np.linalg.norm(n)
+        flex = np.cross(t, n)
+        frames[k] = np.stack([flex, n, t], axis=1)
+    return frames
+
+
+@lru_cache(maxsize=2)
+def _procedural_frames(side: str) -> np.ndarray:
+    from dytact_core.hands.procedural import build_procedural_hand
+
+    data = build_procedural_hand(side)
+    return joint_frames(np.asarray(data.J_regressor @ data.v_template), side)
+
+
+def clamp_pose(
+    hand_pose: Tensor,  # [B, 45]
+    side: str = "right",
+    rest_joints: np.ndarray | Tensor | None = None,  # [16, 3]
+) -> Tensor:  # [B, 45]
+    """Clamp hand poses to plausible joint limits (differentiable almost everywhere).
+
+    Each joint's axis-angle vector is rotated into its anatomical frame,
+    clamped per component (see `limit_boxes`) and rotated back.
+
+    Parameters
+    ----------
+    hand_pose : (B, 45) axis-angle of joints 1..15 (MANO order).
+    side : "left" | "right".
+    rest_joints : (16, 3), optional
+        Rest skeleton that defines the frames; defaults to the procedural
+        hand of that side. Pass `model.rest_joints()` for an official MANO model.
+
+    Returns
+    -------
+    (B, 45) tensor, same dtype and device as `hand_pose`.
+    """
+    if not isinstance(hand_pose, Tensor) or hand_pose.dim() != 2 or hand_pose.shape[1] != 45:
+        shape = tuple(hand_pose.shape) if hasattr(hand_pose, "shape") else type(hand_pose).__name__
+        raise HandModelError(f"clamp_pose: hand_pose has shape {shape}, expected [B, 45] tensor")
+    if rest_joints is None:
+        frames_np = _procedural_frames(side)
+    else:
+        joints = rest_joints.detach().cpu().numpy() if isinstance(rest_joints, Tensor) else rest_joints
+        frames_np = joint_frames(joints, side)
+    frames = torch.as_tensor(frames_np[1:], dtype=hand_pose.dtype, device=hand_pose.device)  # [15, 3, 3]
+    lo_np, hi_np = limit_boxes()
+    lo = torch.as_tensor(lo_np, dtype=hand_pose.dtype, device=hand_pose.device)
+    hi = torch.as_tensor(hi_np, dtype=hand_pose.dtype, device=hand_pose.device)
+    aa = hand_pose.view(-1, 15, 3)
+    local = torch.einsum("jab,nja->njb", frames, aa)
+    local = torch.maximum(torch.minimum(local, hi), lo)
+    return torch.einsum("jab,njb->nja", frames, local).reshape(-1, 45)
