@@ -1,0 +1,454 @@
+"""Surfel rasterizer: the PyTorch reference against geometry and gradcheck, the
+numba kernel against the reference (forward and every gradient), entry checks.
+
+How the parity tests avoid flaky branches. The compositing rules have
+discontinuities (alpha >= 1/255, T < 1e-4 termination, the min(rho3d, rho2d)
+switch, the median's T > 0.5, depth > near). Two implementations only agree
+if they take the same branch at every (pixel, surfel) pair, so both are fed
+bit-identical per-camera inputs: the float64 tests share the float64
+projection; the float32 tests project once in float32 and give the kernel
+those tensors and the reference their exact float64 copies (the kernel
+computes in float64 internally). The remaining differences are summation
+order in float64 (~1e-16 relative), far too small to flip a branch except on
+a measure-zero set, which fixed seeds stay clear of.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from dytact_core.cameras import intrinsics, look_at
+from dytact_core.errors import KernelUnavailable, RenderError
+from dytact_core.render import RenderOutput, normals_to_world, rasterize
+from dytact_core.render._cpu import rasterize_cpu
+from dytact_core.render._project import Projection, project_surfels
+from dytact_core.render._torch import _rasterize_torch
+
+MAPS = ("colors", "alphas", "depth_expected", "depth_median", "normals", "distortion")
+PARAMS = ("means", "quats", "scales", "opacities", "colors")
+
+
+def _cameras(n: int, width: int, height: int, dist: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    K = intrinsics(50.0, width, height)
+    eyes = [(0.0, -dist, 0.1), (dist, 0.2, 0.4), (-0.5 * dist, 0.6 * dist, -0.5 * dist)]
+    cams = [look_at(f"c{i}", eyes[i], (0.0, 0.0, 0.0), K, width, height) for i in range(n)]
+    viewmats = torch.tensor(np.stack([c.viewmat for c in cams]))
+    Ks = torch.tensor(np.stack([c.K for c in cams]))
+    return viewmats, Ks
+
+
+def _quats_with_normals(normals: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """wxyz quaternions whose rotated z axis is the given unit normal."""
+    out = []
+    for n in normals:
+        a = np.cross(n, rng.normal(size=3))
+        a /= np.linalg.norm(a)
+        b = np.cross(n, a)
+        R = np.stack([a, b, n], axis=1)
+        w = math.sqrt(max(1e-12, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+        if w > 1e-3:
+            q = [w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w)]
+        else:  # 180-degree rotations: use the largest diagonal branch
+            x = math.sqrt(max(1e-12, 1 + R[0, 0] - R[1, 1] - R[2, 2])) / 2
+            q = [(R[2, 1] - R[1, 2]) / (4 * x), x, (R[0, 1] + R[1, 0]) / (4 * x), (R[0, 2] + R[2, 0]) / (4 * x)]
+        out.append(q)
+    return np.asarray(out)
+
+
+def make_scene(kind: str, seed: int = 0) -> dict:
+    """Random float64 scenes for the parity tests (camera 0 looks along +y from y = -1)."""
+    rng = np.random.default_rng(seed)
+    width, height, n_cams, far = 24, 20, 1, 100.0
+    if kind == "overlap":
+        N = 40
+        means = rng.normal(scale=0.08, size=(N, 3))
+        quats = rng.normal(size=(N, 4))
+        scales = rng.uniform(0.02, 0.08, size=(N, 2))
+        opac = rng.uniform(0.2, 0.9, size=N)
+    elif kind == "grazing":
+        N = 30
+        means = rng.normal(scale=0.06, size=(N, 3))
+        view = means - np.array([0.0, -1.0, 0.1])
+        view /= np.linalg.norm(view, axis=1, keepdims=True)
+        side = np.cross(view, rng.normal(size=(N, 3)))
+        side /= np.linalg.norm(side, axis=1, keepdims=True)
+        # Normals perpendicular to the viewing ray (edge-on) or within a few degrees.
+        tilt = np.where(np.arange(N) % 3 == 0, 0.0, rng.uniform(-0.1, 0.1, size=N))
+        normals = side + tilt[:, None] * view
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        quats = _quats_with_normals(normals, rng)
+        scales = rng.uniform(0.03, 0.1, size=(N, 2))
+        opac = rng.uniform(0.3, 0.95, size=N)
+    elif kind == "behind_offscreen":
+        far = 1.6
+        parts = [
+            rng.normal(scale=0.08, size=(8, 3)),  # in view
+            rng.normal(scale=0.1, size=(5, 3)) + [0.0, -1.5, 0.0],  # behind the camera
+            rng.normal(scale=0.05, size=(5, 3)) + [0.45, 0.0, 0.0],  # off-screen, reaching in
+            rng.normal(scale=0.02, size=(4, 3)) + [0.0, -0.95, 0.1],  # at the camera, crossing its plane
+            rng.normal(scale=0.05, size=(3, 3)) + [0.0, 1.0, 0.0],  # beyond far
+        ]
+        means = np.concatenate(parts)
+        N = len(means)
+        quats = rng.normal(size=(N, 4))
+        scales = rng.uniform(0.03, 0.12, size=(N, 2))
+        scales[18:22] = rng.uniform(0.1, 0.3, size=(4, 2))
+        opac = rng.uniform(0.3, 0.9, size=N)
+    elif kind == "tiny_huge":
+        N = 24
+        means = rng.normal(scale=0.08, size=(N, 3))
+        quats = rng.normal(size=(N, 4))
+        scales = rng.uniform(0.02, 0.06, size=(N, 2))
+        scales[:10] = rng.uniform(1e-6, 1e-4, size=(10, 2))  # sub-pixel: the 2D filter wins
+        scales[10:13] = rng.uniform(2.0, 6.0, size=(3, 2))  # cover the whole image
+        opac = rng.uniform(0.2, 0.9, size=N)
+        opac[10:13] = rng.uniform(0.05, 0.2, size=3)
+    elif kind == "deep":
+        width, height = 16, 16
+        N = 300
+        means = np.stack([rng.normal(scale=0.02, size=N), rng.uniform(-0.3, 0.5, size=N),
+                          rng.normal(scale=0.02, size=N)], axis=1)
+        tilted = np.tile([0.0, 1.0, 0.0], (N, 1)) + rng.normal(scale=0.2, size=(N, 3))
+        quats = _quats_with_normals(tilted / np.linalg.norm(tilted, axis=1, keepdims=True), rng)
+        scales = rng.uniform(0.2, 0.4, size=(N, 2))
+        opac = rng.uniform(0.02, 0.3, size=N)  # hundreds per pixel before T < 1e-4
+    elif kind == "multicam":
+        n_cams = 3
+        N = 30
+        means = rng.normal(scale=0.08, size=(N, 3))
+        quats = rng.normal(size=(N, 4))
+        scales = rng.uniform(0.02, 0.07, size=(N, 2))
+        opac = rng.uniform(0.2, 0.95, size=N)
+    else:
+        raise ValueError(kind)
+    quats = quats / np.linalg.norm(quats, axis=1, keepdims=True)
+    viewmats, Ks = _cameras(n_cams, width, height)
+    D = 3
+    return dict(
+        means=torch.tensor(means), quats=torch.tensor(quats), scales=torch.tensor(scales),
+        opacities=torch.tensor(opac), colors=torch.tensor(rng.uniform(0, 1, size=(N, D))),
+        viewmats=viewmats, Ks=Ks, width=width, height=height, far=far,
+        background=torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64),
+    )
+
+
+SCENES = ("overlap", "grazing", "behind_offscreen", "tiny_huge", "deep", "multicam")
+
+
+def _render(scene: dict, backend: str, dtype=torch.float64):
+    params = {k: scene[k].to(dtype).clone().requires_grad_(True) for k in PARAMS}
+    out = rasterize(
+        **params, viewmats=scene["viewmats"].to(dtype), Ks=scene["Ks"].to(dtype),
+        width=scene["width"], height=scene["height"], background=scene["background"].to(dtype),
+        far=scene["far"], backend=backend,
+    )
+    return params, out
+
+
+def _contract(maps, seed: int = 7) -> torch.Tensor:
+    """Sum of every map times a fixed random tensor (drawn in float64 for any dtype)."""
+    gen = torch.Generator().manual_seed(seed)
+    total = 0.0
+    for m in maps:
+        g = torch.randn(m.shape, generator=gen, dtype=torch.float64).to(m.dtype)
+        total = total + (m * g).sum()
+    return total
+
+
+def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
+    """max |a - b| relative to max |a| (per tensor)."""
+    scale = max(float(a.abs().max()), 1e-12)
+    return float((a - b).abs().max()) / scale
+
+
+# ---------------------------------------------------------------- reference vs geometry
+
+
+def test_reference_single_fronto_surfel_matches_closed_form():
+    """A fronto-parallel surfel: alpha and depth at each pixel from first principles."""
+    f, z, s, o = 20.0, 2.0, 0.1, 0.8
+    K = torch.tensor([[[f, 0, 8.0], [0, f, 8.0], [0, 0, 1]]], dtype=torch.float64)
+    out = rasterize(
+        torch.tensor([[0.0, 0.0, z]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
+        torch.tensor([[s, s]], dtype=torch.float64), torch.tensor([o], dtype=torch.float64),
+        torch.ones(1, 1, dtype=torch.float64), torch.eye(4, dtype=torch.float64)[None], K, 16, 16,
+        backend="torch",
+    )
+    xs = torch.arange(16, dtype=torch.float64) + 0.5
+    # World offset of a pixel's ray on the plane z: (px - cx) z / f; in sigmas: / s.
+    dx = (xs - 8.0) * z / f / s
+    rho3d = dx[None, :] ** 2 + dx[:, None] ** 2
+    rho2d = 2 * ((xs - 8.0)[None, :] ** 2 + (xs - 8.0)[:, None] ** 2)
+    alpha = torch.clamp(o * torch.exp(-0.5 * torch.minimum(rho3d, rho2d)), max=0.99)
+    alpha = torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))
+    torch.testing.assert_close(out.alphas[0, ..., 0], alpha)
+    hit = alpha > 0
+    torch.testing.assert_close(out.depth_median[0, ..., 0][hit], torch.full_like(alpha, z)[hit])
+    # Facing the camera at the origin: the camera-frame normal is -z.
+    n = out.normals[0][hit] / out.alphas[0][hit]
+    torch.testing.assert_close(n, torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).expand_as(n))
+
+
+def test_reference_tilted_surfel_depth_is_ray_plane_intersection():
+    """Each pixel's depth equals the ray-plane hit computed by unprojection."""
+    angle = 0.6
+    q = torch.tensor([[math.cos(angle / 2), math.sin(angle / 2), 0.0, 0.0]], dtype=torch.float64)
+    mean = torch.tensor([[0.05, -0.02, 1.5]], dtype=torch.float64)
+    K = torch.tensor([[[30.0, 0, 8.0], [0, 30.0, 8.0], [0, 0, 1]]], dtype=torch.float64)
+    out = rasterize(mean, q, torch.tensor([[0.3, 0.3]], dtype=torch.float64),
+                    torch.tensor([0.9], dtype=torch.float64), torch.ones(1, 1, dtype=torch.float64),
+                    torch.eye(4, dtype=torch.float64)[None], K, 16, 16, backend="torch")
+    normal = torch.tensor([0.0, -math.sin(angle), math.cos(angle)], dtype=torch.float64)
+    ys, xs = torch.meshgrid(torch.arange(16.0), torch.arange(16.0), indexing="ij")
+    rays = torch.stack([(xs + 0.5 - 8.0) / 30.0, (ys + 0.5 - 8.0) / 30.0, torch.ones_like(xs)], -1).double()
+    depth = (mean[0] @ normal) / (rays @ normal)  # ray z = 1, so t is the depth
+    torch.testing.assert_close(out.depth_median[0, ..., 0], depth.to(torch.float64))
+
+
+@pytest.mark.parametrize("kind", ["plain", "opaque_stack"])
+def test_reference_gradcheck(kind):
+    rng = np.random.default_rng(3)
+    N = 4
+    means = rng.normal(scale=0.05, size=(N, 3)) + [0.0, 0.0, 1.0]
+    if kind == "opaque_stack":
+        means[:, :2] *= 0.2
+        means[:, 2] = [0.9, 1.0, 1.1, 1.2]
+    args = [
+        torch.tensor(means), torch.tensor(rng.normal(size=(N, 4))),
+        torch.tensor(rng.uniform(0.05, 0.1, size=(N, 2))),
+        torch.tensor(rng.uniform(0.3, 0.6, size=N) if kind == "plain" else [0.99, 0.98, 0.97, 0.9],
+                     dtype=torch.float64),
+        torch.tensor(rng.uniform(0, 1, size=(N, 2))),
+    ]
+    args = [a.requires_grad_(True) for a in args]
+    K = torch.tensor([[[8.0, 0, 4.0], [0, 8.0, 4.0], [0, 0, 1]]], dtype=torch.float64)
+    vm = torch.eye(4, dtype=torch.float64)[None]
+
+    def fn(*params):
+        out = rasterize(*params, vm, K, 8, 8, near=0.2, far=5.0, backend="torch")
+        return tuple(getattr(out, m) for m in MAPS)
+
+    assert torch.autograd.gradcheck(fn, args, eps=1e-6, atol=1e-5)
+
+
+# ---------------------------------------------------------------- kernel vs reference
+
+
+@pytest.mark.parametrize("kind", SCENES)
+def test_kernel_matches_reference_float64(kind):
+    scene = make_scene(kind)
+    ref_params, ref = _render(scene, "torch")
+    cpu_params, cpu = _render(scene, "cpu")
+    # Same float64 arithmetic up to summation order: 1e-10 is ~1e5 ulps of O(1) maps.
+    for m in MAPS:
+        torch.testing.assert_close(getattr(cpu, m), getattr(ref, m), rtol=1e-10, atol=1e-10, msg=m)
+    assert torch.equal(cpu.radii, ref.radii)
+    ref.means2d.retain_grad()
+    _contract([getattr(ref, m) for m in MAPS]).backward()
+    _contract([getattr(cpu, m) for m in MAPS]).backward()
+    # Gradients sum many terms (ill-conditioned at grazing angles): 1e-8 relative.
+    for name in PARAMS:
+        assert _rel_err(ref_params[name].grad, cpu_params[name].grad) < 1e-8, name
+    assert _rel_err(ref.means2d.grad, cpu.means2d.grad) < 1e-8
+
+
+def _projection_leaves(scene: dict, dtype) -> tuple[Projection, torch.Tensor, torch.Tensor]:
+    with torch.no_grad():
+        proj = project_surfels(
+            scene["means"].to(dtype), scene["quats"].to(dtype), scene["scales"].to(dtype),
+            scene["opacities"].to(dtype), scene["viewmats"].to(dtype), scene["Ks"].to(dtype),
+            scene["width"], scene["height"], 0.01, scene["far"],
+        )
+    leaves = [t.clone().requires_grad_(True) for t in proj[:5]]
+    opac = scene["opacities"].to(dtype).clone().requires_grad_(True)
+    colors = scene["colors"].to(dtype).clone().requires_grad_(True)
+    return Projection(*leaves, proj.bbox, proj.radii), opac, colors
+
+
+@pytest.mark.parametrize("kind", SCENES)
+def test_kernel_matches_reference_float32(kind):
+    scene = make_scene(kind)
+    proj, opac, colors = _projection_leaves(scene, torch.float32)
+    W, H, far = scene["width"], scene["height"], scene["far"]
+    cpu = rasterize_cpu(proj, opac, colors, W, H, 0.01, far)
+    proj64 = Projection(*(t.double() for t in proj[:5]), proj.bbox, proj.radii)
+    ref = _rasterize_torch(proj64, opac.double(), colors.double(), W, H, 0.01, far)
+    assert all(m.dtype == torch.float32 for m in cpu)
+    # The kernel computes in float64 and rounds its outputs to float32 (6e-8
+    # relative on O(1) maps); 1e-5 leaves room for that and nothing else.
+    for name, a, b in zip(ref._fields, cpu, ref):
+        torch.testing.assert_close(a.double(), b, rtol=1e-5, atol=1e-5, msg=name)
+    _contract(cpu).backward()
+    grads_cpu = [t.grad.clone() for t in (*proj[:5], opac, colors)]
+    for t in (*proj[:5], opac, colors):
+        t.grad = None
+    _contract(ref).backward()
+    # Gradients are also float64 internally, rounded to float32 once: 1e-4 relative.
+    for name, g_cpu, t in zip(Projection._fields[:5] + ("opacities", "colors"), grads_cpu,
+                              (*proj[:5], opac, colors)):
+        assert g_cpu.dtype == torch.float32
+        assert _rel_err(t.grad, g_cpu) < 1e-4, name
+
+
+def test_deep_scene_terminates_early(monkeypatch):
+    """The 'deep' scene really stops early: without the rule T would fall far lower."""
+    from dytact_core.render import _torch
+
+    scene = make_scene("deep")
+    proj, opac, colors = _projection_leaves(scene, torch.float64)
+    assert int((proj.radii > 0).sum()) > 250
+    W, H = scene["width"], scene["height"]
+    with torch.no_grad():
+        T = _rasterize_torch(proj, opac, colors, W, H, 0.01, scene["far"]).transmittance
+        monkeypatch.setattr(_torch, "T_MIN", 0.0)
+        T_all = _rasterize_torch(proj, opac, colors, W, H, 0.01, scene["far"]).transmittance
+    assert float(T.min()) >= 1e-4
+    stopped = T_all < 1e-6
+    assert int(stopped.sum()) > T.numel() // 2
+
+
+def test_bbox_culling_never_changes_the_image():
+    """Giving every surfel a full-image box (no culling) renders the same maps."""
+    for kind in ("overlap", "grazing", "tiny_huge", "behind_offscreen"):
+        scene = make_scene(kind, seed=5)
+        proj, opac, colors = _projection_leaves(scene, torch.float64)
+        W, H = scene["width"], scene["height"]
+        visible = proj.radii > 0
+        full = torch.tensor([0, W, 0, H], dtype=torch.int32).expand_as(proj.bbox)
+        unculled = proj._replace(bbox=torch.where(visible[..., None], full, proj.bbox))
+        with torch.no_grad():
+            a = _rasterize_torch(proj, opac, colors, W, H, 0.01, scene["far"])
+            b = _rasterize_torch(unculled, opac, colors, W, H, 0.01, scene["far"])
+        for name, x, y in zip(a._fields, a, b):
+            torch.testing.assert_close(x, y, rtol=0, atol=1e-12, msg=f"{kind}: {name}")
+
+
+def test_means2d_gradient_is_projected_centre_gradient():
+    """means2d.grad equals a finite difference that shifts one splat in the image."""
+    scene = make_scene("overlap")
+    params, out = _render(scene, "cpu")
+    loss = _contract([out.colors])
+    loss.backward()
+    g = out.means2d.grad[0]
+    n = int(torch.argmax(g.norm(dim=-1)))
+    proj, opac, colors = _projection_leaves(scene, torch.float64)
+    eps = 1e-6
+
+    def shifted(delta):
+        m2 = proj.means2d.detach().clone()
+        m2[0, n, 0] += delta
+        maps = rasterize_cpu(proj._replace(means2d=m2), opac, colors, scene["width"], scene["height"],
+                             0.01, scene["far"])
+        T = maps.transmittance[..., None]
+        return _contract([maps.features[..., :3] + T * scene["background"]])
+
+    fd = (shifted(eps) - shifted(-eps)) / (2 * eps)
+    assert abs(float(fd) - float(g[n, 0])) < 1e-5 * max(1.0, abs(float(fd)))
+
+
+def test_empty_scene_renders_background():
+    z = torch.zeros((0, 3), dtype=torch.float64)
+    bg = torch.tensor([0.5, 0.25], dtype=torch.float64)
+    viewmats, Ks = _cameras(2, 8, 6)
+    for backend in ("torch", "cpu"):
+        out = rasterize(z, torch.zeros((0, 4), dtype=torch.float64), torch.zeros((0, 2), dtype=torch.float64),
+                        torch.zeros(0, dtype=torch.float64), torch.zeros((0, 2), dtype=torch.float64),
+                        viewmats, Ks, 8, 6, background=bg, backend=backend)
+        assert isinstance(out, RenderOutput)
+        assert out.colors.shape == (2, 6, 8, 2) and out.radii.shape == (2, 0)
+        torch.testing.assert_close(out.colors, bg.expand(2, 6, 8, 2))
+        assert float(out.alphas.abs().max()) == 0.0
+
+
+def test_output_shapes_and_dtypes_float32():
+    scene = make_scene("multicam")
+    _, out = _render(scene, "cpu", torch.float32)
+    C, H, W = 3, scene["height"], scene["width"]
+    shapes = {"colors": (C, H, W, 3), "alphas": (C, H, W, 1), "depth_expected": (C, H, W, 1),
+              "depth_median": (C, H, W, 1), "normals": (C, H, W, 3), "distortion": (C, H, W, 1),
+              "radii": (C, 30), "means2d": (C, 30, 2)}
+    for name, shape in shapes.items():
+        assert tuple(getattr(out, name).shape) == shape, name
+    assert out.colors.dtype == torch.float32 and out.radii.dtype == torch.int32
+
+
+def test_normals_to_world_rotates_by_camera():
+    scene = make_scene("multicam")
+    _, out = _render(scene, "cpu")
+    world = normals_to_world(out.normals, scene["viewmats"])
+    R = scene["viewmats"][1, :3, :3]
+    torch.testing.assert_close(world[1], out.normals[1] @ R)
+    with pytest.raises(RenderError, match=r"viewmats: shape \(2, 4, 4\), expected \[3, 4, 4\]"):
+        normals_to_world(out.normals, scene["viewmats"][:2])
+
+
+# ---------------------------------------------------------------- entry checks
+
+
+def _good_args():
+    scene = make_scene("overlap")
+    args = {k: scene[k] for k in PARAMS}
+    args.update(viewmats=scene["viewmats"], Ks=scene["Ks"], width=scene["width"], height=scene["height"])
+    return args
+
+
+@pytest.mark.parametrize(
+    "change, pattern",
+    [
+        (dict(means=torch.zeros(40, 2, dtype=torch.float64)), r"means: shape \(40, 2\), expected \[N, 3\]"),
+        (dict(quats=torch.zeros(39, 4, dtype=torch.float64)), r"quats: shape \(39, 4\), expected \[40, 4\]"),
+        (dict(scales=torch.ones(40, 3, dtype=torch.float64)), r"scales: shape \(40, 3\)"),
+        (dict(opacities=torch.ones(40, 1, dtype=torch.float64)), r"opacities: shape \(40, 1\)"),
+        (dict(colors=torch.ones(41, 3, dtype=torch.float64)), r"colors: shape \(41, 3\)"),
+        (dict(viewmats=torch.eye(4, dtype=torch.float64)), r"viewmats: shape \(4, 4\)"),
+        (dict(Ks=torch.eye(3, dtype=torch.float64)[None].expand(2, 3, 3)), r"Ks: shape \(2, 3, 3\), expected \[1, 3, 3\]"),
+        (dict(colors=torch.ones(40, 3, dtype=torch.float32)), r"colors: dtype torch.float32, expected torch.float64"),
+        (dict(means=torch.zeros(40, 3, dtype=torch.int64)), r"means: dtype torch.int64"),
+        (dict(opacities=torch.full((40,), float("nan"), dtype=torch.float64)), r"opacities: has non-finite"),
+        (dict(opacities=torch.full((40,), 1.5, dtype=torch.float64)), r"opacities: value 1.5 at 0 is outside"),
+        (dict(quats=torch.zeros(40, 4, dtype=torch.float64)), r"quats: row 0 has zero norm"),
+        (dict(width=0), r"width: expected a positive int, got 0"),
+        (dict(height=2.5), r"height: expected a positive int, got 2.5"),
+        (dict(near=1.0, far=0.5), r"near/far: expected 0 < near < far"),
+        (dict(background=torch.ones(4, dtype=torch.float64)), r"background: shape \(4,\), expected \[3\] or \[1, 3\]"),
+        (dict(backend="vulkan"), r"backend 'vulkan' is not one of"),
+        (dict(means=np.zeros((40, 3))), r"means: expected a torch.Tensor, got ndarray"),
+    ],
+)
+def test_rasterize_rejects_bad_inputs(change, pattern):
+    args = _good_args()
+    args.update(change)
+    with pytest.raises(RenderError, match=pattern):
+        rasterize(**args)
+
+
+def test_device_mismatch_is_rejected():
+    args = _good_args()
+    args["colors"] = args["colors"].to("meta")
+    with pytest.raises(RenderError, match=r"colors: device meta, expected cpu like means"):
+        rasterize(**args)
+
+
+def test_gsplat_backend_without_cuda_is_unavailable():
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present: the gsplat backend may run here")
+    with pytest.raises(KernelUnavailable, match="gsplat"):
+        rasterize(**_good_args(), backend="gsplat")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="the gsplat backend needs CUDA")
+def test_gsplat_backend_matches_cpu_kernel_on_colour_and_alpha():
+    pytest.importorskip("gsplat")
+    scene = make_scene("overlap")
+    _, cpu = _render(scene, "cpu", torch.float32)
+    params = {k: scene[k].float().cuda() for k in PARAMS}
+    out = rasterize(**params, viewmats=scene["viewmats"].float().cuda(), Ks=scene["Ks"].float().cuda(),
+                    width=scene["width"], height=scene["height"], background=scene["background"].float().cuda(),
+                    backend="gsplat")
+    # gsplat clamps alpha at 0.999 (not 0.99) and filters differently at grazing
+    # angles: colour and alpha agree to a few 1e-2 on this smooth scene.
+    torch.testing.assert_close(out.alphas.cpu(), cpu.alphas.detach(), atol=3e-2, rtol=0)
+    torch.testing.assert_close(out.colors.cpu(), cpu.colors.detach(), atol=3e-2, rtol=0)
