@@ -23,6 +23,7 @@ from __future__ import annotations
 import heapq
 import io
 import logging
+import os
 import struct
 import zlib
 from collections import Counter
@@ -33,7 +34,7 @@ import yaml
 
 from dytact_core.errors import BagError
 
-from .msgdefs import message_class, message_definition, normalize_type_name
+from .msgdefs import cdr_size, message_class, message_definition, normalize_type_name
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,10 @@ class BagWriter:
             self._serialize = serialize_message
         if topic not in self._topics:
             self.add_topic(topic, type_name_of(msg))
-        self.write_raw(topic, self._serialize(msg), stamp_ns)
+        data = self._serialize(msg)
+        # rclpy may append uninitialized bytes (see msgdefs.cdr_size); strict readers reject them.
+        size = cdr_size(msg)
+        self.write_raw(topic, data[:size] if size < len(data) else data, stamp_ns)
 
     def write_raw(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """Write an already CDR-serialized payload on a registered topic."""
@@ -338,6 +342,11 @@ class _Index(NamedTuple):
     end_ns: int
     offset: int
     length: int
+
+
+def _remaining(f: io.BufferedReader) -> int:
+    """Bytes left after the current position (a record claiming more is cut short)."""
+    return os.fstat(f.fileno()).st_size - f.tell()
 
 
 def _read_str(buf: memoryview, pos: int) -> tuple[str, int]:
@@ -456,7 +465,10 @@ class BagReader:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise BagError(f"{file}: not an MCAP file (bad magic)")
         body = self._top_record(f, _OP_HEADER)
-        profile, _ = _read_str(memoryview(body), 0) if body is not None else ("", 0)
+        try:
+            profile, _ = _read_str(memoryview(body), 0) if body is not None else ("", 0)
+        except (ValueError, struct.error):
+            profile = ""
         if profile != PROFILE:
             raise BagError(f"{file}: MCAP profile {profile!r}, expected {PROFILE!r}")
         try:
@@ -476,7 +488,7 @@ class BagReader:
         if len(head) < _RECORD_HEAD.size:
             return None
         op, n = _RECORD_HEAD.unpack(head)
-        if op != opcode:
+        if op != opcode or n > _remaining(f):
             return None
         body = f.read(n)
         return body if len(body) == n else None
@@ -484,8 +496,9 @@ class BagReader:
     def _read_summary(self, i: int) -> None:
         from mcap.reader import SeekingReader
 
-        self._handles[i].seek(0)
-        summary = SeekingReader(self._handles[i], record_size_limit=1 << 32).get_summary()
+        f = self._handles[i]
+        f.seek(0)
+        summary = SeekingReader(f, record_size_limit=os.fstat(f.fileno()).st_size).get_summary()
         if summary is None or (not summary.chunk_indexes and summary.channels):
             raise ValueError("no summary section or no chunk index")
         for sid, s in summary.schemas.items():
@@ -643,7 +656,7 @@ class BagReader:
             if definitions_only and op == _OP_MESSAGE:
                 f.seek(n, io.SEEK_CUR)
                 continue
-            body = f.read(n) if n < (1 << 34) else b""
+            body = f.read(n) if n <= _remaining(f) else b""
             if len(body) != n:
                 self._skip("truncated", f"{self.files[i]}: record {op:#x} at offset {offset} is cut "
                            f"short ({len(body)} of {n} bytes)")
@@ -752,12 +765,12 @@ class BagReader:
             try:
                 if self._indexes[i] is None:
                     f.seek(0)
-                    reader = NonSeekingReader(f, record_size_limit=1 << 32)
+                    reader = NonSeekingReader(f, record_size_limit=os.fstat(f.fileno()).st_size)
                 else:
                     if not offsets:
                         continue
                     f.seek(0)
-                    reader = SeekingReader(f, record_size_limit=1 << 32)
+                    reader = SeekingReader(f, record_size_limit=os.fstat(f.fileno()).st_size)
                 yield from (reader.iter_attachments() if kind == "attachments" else reader.iter_metadata())
             except Exception as exc:
                 self._skip("truncated", f"{self.files[i]}: {kind} unreadable ({exc!s:.200})")

@@ -243,3 +243,120 @@ def message_class(type_name: str) -> type:
         raise BagError(
             f"message type {type_name!r} is unknown here (no Python module {pkg}.msg.{name})"
         ) from None
+
+
+# ---------------------------------------------------------------------------
+# Exact CDR size of an rclpy message
+# ---------------------------------------------------------------------------
+# rclpy's serialize_message (Fast-CDR) reports a buffer a few bytes too long
+# when a message holds an empty sequence of 8-byte values (JointState's
+# velocity and effort, Marker's points...): the tail is uninitialized memory.
+# rosbags rejects such payloads, so the writer trims them to the exact size.
+_PRIMITIVE_SIZES = {
+    "boolean": 1, "octet": 1, "char": 1, "byte": 1, "uint8": 1, "int8": 1,
+    "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float": 4,
+    "int64": 8, "uint64": 8, "double": 8,
+}
+
+
+@dataclass(frozen=True)
+class _FieldType:
+    kind: str  # "primitive", "string", "nested"
+    name: str  # primitive name or nested pkg/Type
+    container: str  # "", "array", "sequence"
+    length: int  # array length
+
+
+def _parse_field_type(text: str) -> _FieldType:
+    container, length = "", 0
+    if text.startswith("sequence<"):
+        container, text = "sequence", text[len("sequence<"):-1].split(",")[0].strip()
+    elif text.endswith("]"):
+        text, n = text[:-1].split("[")
+        container, length = "array", int(n)
+    base = text.split("<")[0]
+    if base in _PRIMITIVE_SIZES:
+        return _FieldType("primitive", base, container, length)
+    if base == "string":
+        return _FieldType("string", base, container, length)
+    if base == "wstring":
+        raise BagError(f"field type {text!r} (wstring) is not supported")
+    return _FieldType("nested", base, container, length)
+
+
+@lru_cache(maxsize=None)
+def _layout(cls: type) -> tuple[tuple[str, _FieldType], ...]:
+    return tuple((name, _parse_field_type(t)) for name, t in cls.get_fields_and_field_types().items())
+
+
+@lru_cache(maxsize=None)
+def _fixed_layout(cls: type) -> tuple[int, int, int] | None:
+    """(size, max alignment, first field alignment) of a struct with no strings or sequences, else None."""
+    pos, top, first = 0, 1, None
+    for _, ft in _layout(cls):
+        if ft.container == "sequence" or ft.kind == "string":
+            return None
+        if ft.kind == "primitive":
+            size = _PRIMITIVE_SIZES[ft.name]
+            pos += -pos % size
+            pos += size * (ft.length if ft.container == "array" else 1)
+            align = size
+        else:
+            inner = _fixed_layout(message_class(ft.name))
+            if inner is None or inner[0] % inner[1]:
+                return None
+            pos += -pos % inner[2]
+            pos += inner[0] * (ft.length if ft.container == "array" else 1)
+            align = inner[2]
+        top = max(top, align)
+        first = align if first is None else first
+    if first is None:
+        return (1, 1, 1)  # an empty struct is one padding byte in CDR
+    return pos, top, first
+
+
+def _end(value: Any, ft: _FieldType, pos: int) -> int:
+    """CDR position after ``value`` of type ``ft`` serialized at ``pos`` (from the CDR origin)."""
+    n = ft.length if ft.container == "array" else None
+    if ft.container == "sequence":
+        pos += -pos % 4
+        pos += 4
+        n = len(value)
+    if ft.kind == "primitive":
+        size = _PRIMITIVE_SIZES[ft.name]
+        count = 1 if n is None else n
+        if count:
+            pos += -pos % size
+            pos += size * count
+        return pos
+    items = [value] if n is None else value
+    if ft.kind == "string":
+        for s in items:
+            pos += -pos % 4
+            pos += 4 + len(s.encode("utf-8")) + 1
+        return pos
+    cls = message_class(ft.name)
+    fixed = _fixed_layout(cls)
+    if fixed is not None and fixed[0] % fixed[1] == 0 and fixed[1] == fixed[2]:
+        # Every element starts aligned to the struct's largest member: a constant stride.
+        if len(items):
+            pos += -pos % fixed[2]
+            pos += fixed[0] * len(items)
+        return pos
+    for item in items:
+        pos = _message_end(item, pos)
+    return pos
+
+
+def _message_end(msg: Any, pos: int) -> int:
+    layout = _layout(type(msg))
+    if not layout:
+        return pos + 1
+    for name, ft in layout:
+        pos = _end(getattr(msg, name), ft, pos)
+    return pos
+
+
+def cdr_size(msg: Any) -> int:
+    """Exact size in bytes of ``msg`` as little-endian CDR, the 4-byte encapsulation header included."""
+    return 4 + _message_end(msg, 0)
