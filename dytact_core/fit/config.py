@@ -1,0 +1,209 @@
+"""Fitting configuration: one dataclass of plain values, with named presets.
+
+Every number the paper gives is a default here (k = 5 surfels per face,
+v = 0.5, refinement MLP 8 x 256 with L = 8/4/4/4, the loss weights, tau =
+4 mm, tau_s = 0.4); everything the paper leaves open has a field too.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+from dytact_core.errors import ConfigError
+from dytact_core.losses import LossWeights
+from dytact_core.surfels.refine import RefineConfig
+
+
+@dataclass(frozen=True)
+class LearningRates:
+    """Adam learning rates per parameter kind.
+
+    Hand surfels live in triangle-normalised units (GaussianAvatars' rates);
+    object surfels in metres, so their position rate is in metres per step.
+    """
+
+    hand_means: float = 5e-3
+    hand_quats: float = 1e-3
+    hand_scales: float = 1.7e-2
+    object_means: float = 1.6e-5
+    object_quats: float = 1e-3
+    object_scales: float = 5e-3
+    opacities: float = 5e-2
+    colors: float = 2.5e-3
+    pose_quats: float = 1e-3
+    pose_trans: float = 2e-4
+    refine: float = 1e-4
+
+
+@dataclass(frozen=True)
+class DensityConfig:
+    """Density control shared by hands and objects (2DGS / gsplat defaults)."""
+
+    enabled: bool = True
+    grow_grad2d: float = 2e-4
+    grow_scale3d: float = 0.01
+    prune_opa: float = 0.005
+    reset_opacity: float = 0.01
+    refine_start_iter: int = 500
+    refine_stop_iter: int = 15_000
+    refine_every: int = 100
+    reset_every: int = 3000
+    # Contact-guided control (DyTact): isotropy loss and a lower growth
+    # threshold inside contact voxels. grad_factor is ours: the paper gives none.
+    contact_guided: bool = True
+    contact_grad_factor: float = 0.5
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Everything a fit needs besides the capture.
+
+    Attributes
+    ----------
+    preset : name of the preset this config started from (for the record)
+    iterations : optimisation steps per window
+    hand_model : "procedural" or "mano"; mano_dir: where MANO_*.pkl lie
+        (None: $DYTACT_MANO_DIR)
+    surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
+    refine : the time-dependent refinement MLP; use_refine=False is the ablation
+    object_surfels : how many object init points to keep (random subset), 0 = all
+    cameras_per_step : cameras rendered per step (0 = all); a random subset each step
+    image_scale : resize factor applied to the capture's images before fitting
+    tau : contact threshold (metres, MANUS: 4 mm)
+    backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
+    device : torch device string
+    seed : seeds the initialisation, the frame/camera sampling and the splits
+    threads : torch intra-op threads (0 = leave torch's default)
+    background : colour behind the surfels, the same as the masked targets'
+    log_every : progress-bar refresh period in steps
+    """
+
+    preset: str = "paper"
+    iterations: int = 3000
+    hand_model: str = "procedural"
+    mano_dir: str | None = None
+    surfels_per_face: int = 5
+    position_var: float = 0.5
+    use_refine: bool = True
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    object_surfels: int = 0
+    cameras_per_step: int = 0
+    image_scale: float = 1.0
+    tau: float = 0.004
+    lr: LearningRates = field(default_factory=LearningRates)
+    losses: LossWeights = field(default_factory=LossWeights)
+    density: DensityConfig = field(default_factory=DensityConfig)
+    backend: str = "auto"
+    device: str = "cpu"
+    seed: int = 0
+    threads: int = 0
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    log_every: int = 10
+
+    def __post_init__(self) -> None:
+        positive = {"iterations": self.iterations, "surfels_per_face": self.surfels_per_face,
+                    "image_scale": self.image_scale, "tau": self.tau, "log_every": self.log_every}
+        for name, value in positive.items():
+            if not value > 0:
+                raise ConfigError(f"FitConfig: field {name!r} must be positive, got {value!r}")
+        for name in ("object_surfels", "cameras_per_step", "threads"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
+        if self.hand_model not in ("procedural", "mano"):
+            raise ConfigError(f"FitConfig: field 'hand_model' must be 'procedural' or 'mano', got {self.hand_model!r}")
+        if self.backend not in ("auto", "cpu", "torch", "gsplat"):
+            raise ConfigError(f"FitConfig: field 'backend' must be auto|cpu|torch|gsplat, got {self.backend!r}")
+        if len(self.background) != 3:
+            raise ConfigError(f"FitConfig: field 'background' must have 3 values, got {self.background!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FitConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error naming them."""
+        return _from_dict(cls, d, "FitConfig")
+
+    def override(self, **changes) -> "FitConfig":
+        """A copy with fields changed; nested fields as "density.enabled" style keys."""
+        return apply_overrides(self, changes)
+
+
+_NESTED = {"refine": RefineConfig, "lr": LearningRates, "losses": LossWeights, "density": DensityConfig}
+
+
+def _from_dict(cls, d: dict, where: str):
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown field(s) {unknown}")
+    kwargs = {}
+    for key, value in d.items():
+        if cls is FitConfig and key in _NESTED and isinstance(value, dict):
+            value = _from_dict(_NESTED[key], value, f"{where}.{key}")
+        elif key == "background":
+            value = tuple(value)
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+def apply_overrides(config: FitConfig, changes: dict) -> FitConfig:
+    """Apply {"iterations": 100, "density.enabled": False, ...} to a config."""
+    flat: dict = {}
+    nested: dict[str, dict] = {}
+    for key, value in changes.items():
+        head, _, tail = key.partition(".")
+        if tail:
+            if head not in _NESTED:
+                raise ConfigError(f"FitConfig: {head!r} has no nested fields (in override {key!r})")
+            if tail not in {f.name for f in fields(_NESTED[head])}:
+                raise ConfigError(f"FitConfig: unknown field {key!r}")
+            nested.setdefault(head, {})[tail] = value
+        else:
+            if head not in {f.name for f in fields(FitConfig)}:
+                raise ConfigError(f"FitConfig: unknown field {key!r}")
+            flat[head] = value
+    for head, sub in nested.items():
+        flat[head] = replace(getattr(config, head), **sub)
+    return replace(config, **flat)
+
+
+def preset(name: str = "cpu", **overrides) -> FitConfig:
+    """A named configuration.
+
+    - "paper": the paper's architecture and schedules (3000 steps per window,
+      8 x 256 refinement MLP); meant for a GPU.
+    - "cpu": sized for a 2-core CPU: a 4 x 64 refinement MLP with the paper's
+      encodings, fewer steps, densification compressed into them.
+    - "tiny": seconds-long fits for tests and smoke runs.
+    """
+    if name == "paper":
+        cfg = FitConfig(preset="paper")
+    elif name == "cpu":
+        cfg = FitConfig(
+            preset="cpu",
+            iterations=400,
+            refine=RefineConfig.preset("cpu"),
+            cameras_per_step=4,
+            density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
+                                  reset_every=10**9),
+        )
+    elif name == "tiny":
+        cfg = FitConfig(
+            preset="tiny",
+            iterations=30,
+            surfels_per_face=1,
+            refine=RefineConfig.preset("cpu"),
+            object_surfels=300,
+            cameras_per_step=2,
+            density=DensityConfig(refine_start_iter=10, refine_stop_iter=10**9, refine_every=10,
+                                  reset_every=10**9),
+            log_every=5,
+        )
+    else:
+        raise ConfigError(f"preset: unknown preset {name!r}, expected one of {PRESETS}")
+    return apply_overrides(cfg, overrides) if overrides else cfg
+
+
+PRESETS = ("paper", "cpu", "tiny")
+
+__all__ = ["DensityConfig", "FitConfig", "LearningRates", "PRESETS", "apply_overrides", "preset"]

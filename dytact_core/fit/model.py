@@ -1,0 +1,194 @@
+"""The DyTact scene model: hand surfel groups, the refinement MLP, object surfels.
+
+One hand group per tracked side, bound to that side's hand mesh posed by the
+tracked MANO parameters (fixed inputs, as in the paper); one refinement MLP
+shared by both hands (its input includes the surfel position, so it tells
+them apart); one object group per object with a learnable pose per frame.
+`scene(frame)` assembles every surfel of a frame in world space, in a fixed
+group order, ready for one joint rasterization.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from dytact_core.capture import Capture
+from dytact_core.errors import CaptureError, ConfigError
+from dytact_core.fit.config import FitConfig
+from dytact_core.hands import HandModel, load_hand_model
+from dytact_core.surfels import HandSurfels, ObjectSurfels, RefinementMLP, face_frames, surfel_normals
+
+SIDES = ("left", "right")
+
+
+class Group(NamedTuple):
+    """A slice [start, stop) of a frame's surfels that belongs to one group."""
+
+    name: str  # "hand_left", "hand_right", "object0", ...
+    kind: str  # "hand" or "object"
+    start: int
+    stop: int
+
+
+class Scene(NamedTuple):
+    """All surfels of one frame, in world space, groups concatenated in order.
+
+    means [N, 3], quats [N, 4], scales [N, 2] (metres), opacities [N],
+    colors [N, 3]; `groups` names the slices; `face_scales` maps each hand
+    group to its faces' scale k [F] at this frame.
+    """
+
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    colors: Tensor
+    groups: list[Group]
+    face_scales: dict[str, Tensor]
+
+    def slice(self, name: str) -> slice:
+        for g in self.groups:
+            if g.name == name:
+                return slice(g.start, g.stop)
+        raise ConfigError(f"Scene: no group {name!r}; groups are {[g.name for g in self.groups]}")
+
+    def normals(self) -> Tensor:  # [N, 3]
+        return surfel_normals(self.quats)
+
+
+def posed_vertices(model: HandModel, mano, where: str) -> Tensor:  # [T, V, 3]
+    """The hand mesh at every frame's tracked MANO parameters (no gradient)."""
+    with torch.no_grad():
+        out = model(
+            torch.as_tensor(mano.global_orient, dtype=torch.float32),
+            torch.as_tensor(mano.hand_pose, dtype=torch.float32),
+            torch.as_tensor(mano.betas, dtype=torch.float32),
+            torch.as_tensor(mano.transl, dtype=torch.float32),
+        )
+    verts = out.vertices
+    if not torch.isfinite(verts).all():
+        raise CaptureError(f"{where}: MANO parameters of hand {mano.side!r} give non-finite vertices")
+    return verts
+
+
+class DyTactModel(nn.Module):
+    """Hands bound to their tracked meshes, a refinement MLP and rigid objects.
+
+    Build with :meth:`from_capture`.
+    """
+
+    def __init__(
+        self,
+        hands: dict[str, HandSurfels],
+        hand_models: dict[str, HandModel],
+        vertices: dict[str, Tensor],  # side -> [T, V, 3]
+        objects: list[ObjectSurfels],
+        refine: RefinementMLP | None,
+    ) -> None:
+        super().__init__()
+        self.hands = nn.ModuleDict(hands)
+        self.hand_models = dict(hand_models)  # not trained, not saved: rebuilt from the config
+        for side, v in vertices.items():
+            self.register_buffer(f"vertices_{side}", v)
+        self.objects = nn.ModuleList(objects)
+        self.refine = refine
+
+    @classmethod
+    def from_capture(cls, capture: Capture, config: FitConfig) -> "DyTactModel":
+        """Initialise every group from a capture (tracked MANO, object init cloud)."""
+        if not capture.hands:
+            raise CaptureError(f"{capture.source}: field 'hands' is empty; DyTact needs at least one tracked hand")
+        gen = torch.Generator().manual_seed(config.seed)
+        T = capture.num_frames
+        hands, models, verts = {}, {}, {}
+        for side in SIDES:
+            if side not in capture.hands:
+                continue
+            model = load_hand_model(side=side, kind=config.hand_model, mano_dir=config.mano_dir)
+            v = posed_vertices(model, capture.hands[side], capture.source)
+            if v.shape[0] != T:
+                raise CaptureError(
+                    f"{capture.source}: hand {side!r} has {v.shape[0]} frames of MANO parameters, capture has {T}"
+                )
+            hands[side] = HandSurfels(
+                model.faces, v.shape[1], per_face=config.surfels_per_face,
+                position_var=config.position_var, side=side, generator=gen,
+            )
+            models[side], verts[side] = model, v
+        points = np.asarray(capture.object_points, dtype=np.float64)
+        colors = capture.object_colors
+        if config.object_surfels and points.shape[0] > config.object_surfels:
+            keep = np.sort(np.random.default_rng(config.seed).choice(points.shape[0], config.object_surfels, replace=False))
+            points = points[keep]
+            colors = None if colors is None else np.asarray(colors)[keep]
+        # The init cloud is in world coordinates at the first frame, so the
+        # canonical frame is the world and every pose starts at the identity.
+        objects = [ObjectSurfels.from_points(points, colors, num_frames=T, name="object0")]
+        refine = None
+        if config.use_refine:
+            all_v = torch.cat([v.reshape(-1, 3) for v in verts.values()])
+            lo, hi = all_v.min(0).values, all_v.max(0).values
+            refine = RefinementMLP(
+                num_frames=T, center=(lo + hi) / 2, extent=float((hi - lo).max() / 2) + 1e-3, config=config.refine,
+            )
+        return cls(hands, models, verts, objects, refine)
+
+    # -- per-frame assembly ----------------------------------------------------
+    @property
+    def sides(self) -> list[str]:
+        return list(self.hands.keys())
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.objects[0].num_frames)
+
+    def hand_vertices(self, side: str, frame: int) -> Tensor:  # [V, 3]
+        return getattr(self, f"vertices_{side}")[frame]
+
+    def hand_world(self, side: str, frame: int, refine: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+        """World means [N, 3], quats [N, 4], scales [N, 2] of one hand at `frame`."""
+        means, quats, scales = self.hands[side].world(self.hand_vertices(side, frame))
+        if refine and self.refine is not None:
+            means, quats, scales = self.refine.refine(means, quats, scales, frame)
+        return means, quats, scales
+
+    def scene(self, frame: int) -> Scene:
+        """Every surfel of `frame` in world space; hands first (left, right), then objects."""
+        if not 0 <= frame < self.num_frames:
+            raise ConfigError(f"DyTactModel: frame {frame} outside [0, {self.num_frames})")
+        parts: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
+        groups: list[Group] = []
+        face_scales: dict[str, Tensor] = {}
+        start = 0
+        for side, hand in self.hands.items():
+            m, q, s = self.hand_world(side, frame)
+            parts.append((m, q, s, hand.opacities(), hand.colors()))
+            name = f"hand_{side}"
+            groups.append(Group(name, "hand", start, start + m.shape[0]))
+            face_scales[name] = face_frames(self.hand_vertices(side, frame), hand.faces)[2].detach()
+            start += m.shape[0]
+        for i, obj in enumerate(self.objects):
+            m, q, s = obj.world(frame)
+            parts.append((m, q, s, obj.opacities(), obj.colors()))
+            groups.append(Group(f"object{i}", "object", start, start + m.shape[0]))
+            start += m.shape[0]
+        cat = [torch.cat([p[k] for p in parts]) for k in range(5)]
+        return Scene(*cat, groups=groups, face_scales=face_scales)
+
+    def group_params(self) -> dict[str, nn.ParameterDict]:
+        """Resizable parameters of every group, by group name (what the strategies edit)."""
+        out: dict[str, nn.ParameterDict] = {f"hand_{s}": h.params for s, h in self.hands.items()}
+        out.update({f"object{i}": o.params for i, o in enumerate(self.objects)})
+        return out
+
+    def num_surfels(self) -> int:
+        return sum(int(p["means"].shape[0]) for p in self.group_params().values())
+
+    def size_bytes(self) -> int:
+        """Bytes of the fitted model: every surfel attribute, pose and MLP weight.
+
+        The posed template vertices are inputs (tracked MANO), not counted."""
+        return sum(p.numel() * p.element_size() for p in self.parameters())

@@ -1,0 +1,516 @@
+"""Window fitter: optimise the DyTact model on a window of frames.
+
+A long sequence is fitted window by window, each warm-started from the
+state the previous window left (`FitState`): parameters, Adam moments,
+density-control state, the step counter and the sampling RNG. A state can
+be checkpointed at any step and resumed to continue exactly where it stopped.
+"""
+from __future__ import annotations
+
+import math
+import random
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from dytact_core.capture import Capture
+from dytact_core.errors import ConfigError, FitError
+from dytact_core.fit.config import FitConfig
+from dytact_core.fit.model import DyTactModel, Scene
+from dytact_core.losses import (
+    combine_losses,
+    distortion_loss,
+    isotropy_loss,
+    normal_consistency_loss,
+    photometric_loss,
+    position_regularizer,
+    scale_regularizer,
+    visible_from_radii,
+)
+from dytact_core.render import rasterize
+from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultStrategy, slice_info
+
+CHECKPOINT_VERSION = 1
+
+
+# -- the fitting data: images as tensors, cameras as matrices -------------------------
+@dataclass
+class FitData:
+    """A capture's training views prepared for fitting (resized, float, masked).
+
+    images : [T, C, H, W, 3] float32 in [0, 1], background set to the config's
+        colour where a mask says background; masks : [T, C, H, W, 1] or None;
+    viewmats : [C, 4, 4]; Ks : [C, 3, 3] (scaled with the images).
+    """
+
+    images: Tensor
+    masks: Tensor | None
+    viewmats: Tensor
+    Ks: Tensor
+    width: int
+    height: int
+    stamps_ns: np.ndarray
+
+    @classmethod
+    def from_capture(cls, capture: Capture, config: FitConfig) -> "FitData":
+        cams = capture.cameras
+        w0, h0 = cams[0].width, cams[0].height
+        if any((c.width, c.height) != (w0, h0) for c in cams):
+            raise ConfigError(f"{capture.source}: fitting needs every camera at one image size, got "
+                              f"{sorted({(c.width, c.height) for c in cams})}")
+        width, height = max(1, round(w0 * config.image_scale)), max(1, round(h0 * config.image_scale))
+        sx, sy = width / w0, height / h0
+        Ks = np.stack([c.K for c in cams]).copy()
+        Ks[:, 0] *= sx
+        Ks[:, 1] *= sy
+        bg = np.asarray(config.background, dtype=np.float32)
+        images, masks = [], []
+        for t in range(capture.num_frames):
+            frame = capture.frames[t]
+            imgs, ms = [], []
+            for c, img in enumerate(frame.images):
+                img = _resize(img, width, height).astype(np.float32) / 255.0
+                if frame.masks is not None:
+                    m = _resize(frame.masks[c], width, height).astype(np.float32)[..., None] / 255.0
+                    img = img * m + bg * (1.0 - m)
+                    ms.append(m)
+                imgs.append(img)
+            images.append(np.stack(imgs))
+            if frame.masks is not None:
+                masks.append(np.stack(ms))
+        has_masks = len(masks) == capture.num_frames
+        return cls(
+            images=torch.from_numpy(np.stack(images)),
+            masks=torch.from_numpy(np.stack(masks)) if has_masks else None,
+            viewmats=torch.from_numpy(np.stack([c.viewmat for c in cams])).float(),
+            Ks=torch.from_numpy(Ks).float(),
+            width=width,
+            height=height,
+            stamps_ns=capture.stamps_ns,
+        )
+
+
+def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
+    if img.shape[1] == width and img.shape[0] == height:
+        return img
+    return cv2.resize(img, (width, height), interpolation=cv2.INTER_AREA)
+
+
+# -- state -----------------------------------------------------------------------------
+@dataclass
+class FitState:
+    """Everything needed to continue a fit: model, optimisers, strategies, counters.
+
+    `step` counts every optimisation step since the start; `window` is the
+    frame range being fitted and `window_step` the steps done in it;
+    `fitted_until` is one past the last frame whose window has started
+    (frames after it get their object pose from the previous frame).
+    """
+
+    config: FitConfig
+    model: DyTactModel
+    optimizers: dict[str, dict[str, torch.optim.Optimizer]]
+    strategies: dict[str, Any]
+    strategy_states: dict[str, dict]
+    generator: torch.Generator
+    step: int = 0
+    window: tuple[int, int] | None = None
+    window_step: int = 0
+    fitted_until: int = 0
+    history: list[dict] = field(default_factory=list)
+    fit_seconds: float = 0.0
+
+
+def _adam(params: Sequence[Tensor], lr: float) -> torch.optim.Adam:
+    return torch.optim.Adam([{"params": list(params), "lr": lr}], eps=1e-15)
+
+
+def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[str, torch.optim.Optimizer]]:
+    """One Adam per resizable tensor (what the strategies need), plus poses and the MLP."""
+    lr = config.lr
+    opts: dict[str, dict[str, torch.optim.Optimizer]] = {}
+    for name, params in model.group_params().items():
+        kind = "hand" if name.startswith("hand") else "object"
+        rates = {
+            "means": getattr(lr, f"{kind}_means"), "quats": getattr(lr, f"{kind}_quats"),
+            "scales": getattr(lr, f"{kind}_scales"), "opacities": lr.opacities, "colors": lr.colors,
+        }
+        opts[name] = {k: _adam([p], rates[k]) for k, p in params.items() if p.requires_grad}
+    for i, obj in enumerate(model.objects):
+        opts[f"object{i}_pose"] = {
+            "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
+            "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
+        }
+    if model.refine is not None:
+        opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
+    return opts
+
+
+def build_strategies(model: DyTactModel, config: FitConfig) -> dict[str, Any]:
+    """Binding-inheritance control for hands, regular control for objects, each
+    wrapped in the contact-guided strategy (inactive when the ablation turns it off)."""
+    d = config.density
+    common = dict(
+        enabled=d.enabled, grow_grad2d=d.grow_grad2d, grow_scale3d=d.grow_scale3d, prune_opa=d.prune_opa,
+        reset_opacity=d.reset_opacity, refine_start_iter=d.refine_start_iter, refine_stop_iter=d.refine_stop_iter,
+        refine_every=d.refine_every, reset_every=d.reset_every,
+    )
+    out = {}
+    for name in model.group_params():
+        base = BindingStrategy(**common) if name.startswith("hand") else DefaultStrategy(**common)
+        out[name] = ContactGuidedStrategy(
+            base=base, tau=config.tau, grad_factor=d.contact_grad_factor, enabled=d.contact_guided,
+        )
+    return out
+
+
+def scene_extent(model: DyTactModel) -> float:
+    """Radius of the hands' bounding sphere over all frames: the 3DGS 'scene scale'."""
+    pts = torch.cat([getattr(model, f"vertices_{s}").reshape(-1, 3) for s in model.sides])
+    center = pts.mean(0)
+    return float((pts - center).norm(dim=-1).max())
+
+
+def init_state(capture: Capture, config: FitConfig) -> FitState:
+    """A fresh state: the model initialised from the capture and new optimisers."""
+    torch.manual_seed(config.seed)
+    model = DyTactModel.from_capture(capture, config).to(config.device)
+    strategies = build_strategies(model, config)
+    extent = scene_extent(model)
+    return FitState(
+        config=config,
+        model=model,
+        optimizers=build_optimizers(model, config),
+        strategies=strategies,
+        strategy_states={k: s.initialize_state(scene_scale=extent) for k, s in strategies.items()},
+        generator=torch.Generator().manual_seed(config.seed),
+    )
+
+
+# -- one window ------------------------------------------------------------------------
+def fit_window(
+    capture: Capture,
+    frame_range: tuple[int, int],
+    state: FitState | None = None,
+    config: FitConfig | None = None,
+    data: FitData | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+    checkpoint_path: str | Path | None = None,
+    checkpoint_every: int = 0,
+) -> FitState:
+    """Optimise frames [start, stop) of `capture`, warm-started from `state`.
+
+    Parameters
+    ----------
+    capture : the capture (training views)
+    frame_range : (start, stop) frame indices, 0 <= start < stop <= T
+    state : the previous window's state, a resumed checkpoint, or None to start fresh
+    config : used when `state` is None (default: the "cpu" preset)
+    data : prepared images (:class:`FitData`), to share between windows
+    progress : print a progress bar with loss and PSNR to stderr
+    stop_after : stop after this many steps of the window (for tests and
+        interruption); the returned state resumes where it stopped
+    checkpoint_path, checkpoint_every : save the state there every that many
+        steps and at the end of the window
+
+    Returns
+    -------
+    FitState, with `history` extended by one record per logged step.
+    """
+    if state is None:
+        from dytact_core.fit.config import preset
+
+        state = init_state(capture, config or preset("cpu"))
+    cfg = state.config
+    start, stop = (int(x) for x in frame_range)
+    if not 0 <= start < stop <= capture.num_frames:
+        raise ConfigError(f"fit_window: frame range [{start}, {stop}) outside the capture's {capture.num_frames} frames")
+    if state.model.num_frames != capture.num_frames:
+        raise FitError(f"fit_window: state was built for {state.model.num_frames} frames, capture has {capture.num_frames}")
+    data = data or FitData.from_capture(capture, cfg)
+    if state.window != (start, stop) or state.window_step >= cfg.iterations:
+        _begin_window(state, start, stop)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    model = state.model
+    frozen = _frozen_poses(model, start, stop)
+    total = cfg.iterations
+    bar = _Progress(total, f"frames {start}-{stop - 1}", enabled=progress, every=cfg.log_every)
+    bar.update(state.window_step, None)
+    t0 = time.perf_counter()
+    steps_run = 0
+    while state.window_step < total:
+        if stop_after is not None and steps_run >= stop_after:
+            break
+        record = _train_step(state, data, start, stop)
+        state.window_step += 1
+        state.step += 1
+        steps_run += 1
+        _restore_poses(model, frozen)
+        if state.window_step % cfg.log_every == 0 or state.window_step == total:
+            record.update(step=state.step, window_step=state.window_step, surfels=model.num_surfels())
+            state.history.append(record)
+            bar.update(state.window_step, record)
+        if checkpoint_path and checkpoint_every and state.window_step % checkpoint_every == 0:
+            save_checkpoint(state, checkpoint_path)
+    state.fit_seconds += time.perf_counter() - t0
+    bar.close()
+    if checkpoint_path:
+        save_checkpoint(state, checkpoint_path)
+    return state
+
+
+def _begin_window(state: FitState, start: int, stop: int) -> None:
+    """Start a new window: frames never fitted take the previous frame's object pose."""
+    for j in range(max(start, state.fitted_until, 1), stop):
+        for obj in state.model.objects:
+            obj.init_pose_from_previous(j)
+    state.fitted_until = max(state.fitted_until, stop)
+    state.window = (start, stop)
+    state.window_step = 0
+    # Pose moments from the last window would keep moving its frames' poses.
+    for name, opts in state.optimizers.items():
+        if name.endswith("_pose"):
+            for opt in opts.values():
+                opt.state.clear()
+
+
+def _frozen_poses(model: DyTactModel, start: int, stop: int) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """Copies of the poses outside the window, which Adam's momentum must not move."""
+    outside = torch.ones(model.num_frames, dtype=torch.bool)
+    outside[start:stop] = False
+    return [(outside, o.pose_quats.detach()[outside].clone(), o.pose_trans.detach()[outside].clone())
+            for o in model.objects]
+
+
+@torch.no_grad()
+def _restore_poses(model: DyTactModel, frozen) -> None:
+    for obj, (outside, q, t) in zip(model.objects, frozen):
+        obj.pose_quats[outside] = q
+        obj.pose_trans[outside] = t
+
+
+def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
+    cfg, model = state.config, state.model
+    gen = state.generator
+    # -- schedule: one frame of the window and a subset of its cameras ----------------
+    frame = start + int(torch.randint(stop - start, (1,), generator=gen))
+    C = data.viewmats.shape[0]
+    k = cfg.cameras_per_step or C
+    cams = torch.randperm(C, generator=gen)[: min(k, C)].sort().values
+
+    # -- forward ----------------------------------------------------------------------
+    scene = model.scene(frame)
+    viewmats, Ks = data.viewmats[cams].to(cfg.device), data.Ks[cams].to(cfg.device)
+    bg = torch.tensor(cfg.background, dtype=torch.float32, device=cfg.device)
+    out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
+                    viewmats, Ks, data.width, data.height, background=bg, backend=cfg.backend)
+    target = data.images[frame, cams].to(cfg.device)
+
+    # -- losses -----------------------------------------------------------------------
+    hand_masks, object_masks = _contact_masks(state, scene)
+    terms = {
+        "rgb": photometric_loss(out.colors, target, lambda_dssim=cfg.losses.lambda_dssim),
+        "distortion": distortion_loss(out.distortion),
+        "normal": normal_consistency_loss(out.normals, out.depth_expected, out.alphas, Ks),
+    }
+    visible = visible_from_radii(out.radii)
+    pos, scl = [], []
+    for g in scene.groups:
+        if g.kind == "hand":
+            p = model.hands[g.name.removeprefix("hand_")].params
+            vis = visible[g.start:g.stop]
+            pos.append(position_regularizer(p["means"], vis, cfg.losses.position_threshold))
+            scl.append(scale_regularizer(p["scales"], vis, cfg.losses.scale_threshold))
+    iso_mask = torch.cat([hand_masks.get(g.name, object_masks.get(g.name)) for g in scene.groups])
+    if pos:
+        terms["position"] = torch.stack(pos).mean()
+        terms["scale"] = torch.stack(scl).mean()
+    terms["isotropy"] = isotropy_loss(scene.scales, iso_mask, cfg.losses.isotropy_ratio)
+    # Warm-up runs on the global step: geometry terms stay on after the first window.
+    loss, logged = combine_losses(terms, cfg.losses, state.step + 1, cfg.iterations)
+    if not torch.isfinite(loss):
+        raise FitError(f"fit_window: loss is {float(loss)} at step {state.step} (frame {frame}); terms {logged}")
+
+    # -- backward ---------------------------------------------------------------------
+    info = {"means2d": out.means2d, "radii": out.radii, "width": data.width, "height": data.height,
+            "n_cameras": int(cams.numel())}
+    for name, strat in state.strategies.items():
+        strat.step_pre_backward(model.group_params()[name], state.optimizers[name],
+                                state.strategy_states[name], state.step, info)
+    loss.backward()
+
+    # -- densify ----------------------------------------------------------------------
+    counts = {"cloned": 0, "split": 0, "pruned": 0}
+    group_info = {g.name: slice_info(info, g.start, g.stop) for g in scene.groups}
+    # Each group's gradient slice was taken above, so resizing one group does not
+    # disturb another's. Optimiser steps come after, on the resized tensors.
+    params_by_group = model.group_params()
+    for g in scene.groups:
+        gi = group_info[g.name]
+        if g.kind == "hand":
+            gi["face_scales"] = scene.face_scales[g.name]
+        mask = hand_masks.get(g.name, object_masks.get(g.name))
+        c = state.strategies[g.name].step_post_backward(
+            params_by_group[g.name], state.optimizers[g.name], state.strategy_states[g.name],
+            state.step + 1, gi, contact_mask=mask,
+        )
+        for key in counts:
+            counts[key] += c[key]
+
+    # -- optimizer step, zero grads ---------------------------------------------------
+    for opts in state.optimizers.values():
+        for opt in opts.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+
+    # -- log --------------------------------------------------------------------------
+    with torch.no_grad():
+        mse = float(((out.colors.detach().clamp(0, 1) - target) ** 2).mean())
+    record = {"frame": frame, "loss": float(loss.detach()), "psnr": _psnr(mse), **logged, **counts,
+              "contact_surfels": int(iso_mask.sum())}
+    return record
+
+
+def _contact_masks(state: FitState, scene: Scene) -> tuple[dict[str, Tensor], dict[str, Tensor]]:
+    """Surfels inside contact voxels, per group (empty masks when contact guidance is off)."""
+    hands = [g for g in scene.groups if g.kind == "hand"]
+    objects = [g for g in scene.groups if g.kind == "object"]
+    strat = next(iter(state.strategies.values()))
+    m = scene.means.detach()
+    hm, om = strat.contact_masks([m[g.start:g.stop] for g in hands], [m[g.start:g.stop] for g in objects])
+    return {g.name: x for g, x in zip(hands, hm)}, {g.name: x for g, x in zip(objects, om)}
+
+
+def _psnr(mse: float) -> float:
+    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
+
+
+# -- rendering a fitted model ----------------------------------------------------------
+@torch.no_grad()
+def render_views(
+    model: DyTactModel,
+    frame: int,
+    viewmats: Tensor,  # [C, 4, 4]
+    Ks: Tensor,  # [C, 3, 3]
+    width: int,
+    height: int,
+    background: Sequence[float] = (0.0, 0.0, 0.0),
+    backend: str = "auto",
+) -> Tensor:  # [C, H, W, 3]
+    """Colour images of the fitted scene at `frame` from arbitrary cameras, clipped to [0, 1]."""
+    scene = model.scene(frame)
+    bg = torch.tensor(background, dtype=scene.means.dtype)
+    out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
+                    viewmats.to(scene.means), Ks.to(scene.means), width, height, background=bg, backend=backend)
+    return out.colors.clamp(0, 1)
+
+
+# -- checkpoints -----------------------------------------------------------------------
+def save_checkpoint(state: FitState, path: str | Path) -> Path:
+    """Write everything needed to resume: parameters, optimiser and strategy
+    state, RNG states, the configuration and the counters. Written to a
+    temporary file first, so an interrupted save never leaves a torn file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = {
+        "version": CHECKPOINT_VERSION,
+        "config": state.config.to_dict(),
+        "model": state.model.state_dict(),
+        "optimizers": {g: {k: o.state_dict() for k, o in opts.items()} for g, opts in state.optimizers.items()},
+        "strategy_states": state.strategy_states,
+        "generator": state.generator.get_state(),
+        "torch_rng": torch.get_rng_state(),
+        "numpy_rng": np.random.get_state(),
+        "python_rng": random.getstate(),
+        "counters": {"step": state.step, "window": state.window, "window_step": state.window_step,
+                     "fitted_until": state.fitted_until, "fit_seconds": state.fit_seconds},
+        "history": state.history,
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
+    """Rebuild a :class:`FitState` saved by :func:`save_checkpoint` for `capture`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FitError(f"{path}: checkpoint does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise FitError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION:
+        raise FitError(f"{path}: field 'version' is {payload.get('version') if isinstance(payload, dict) else None!r}, "
+                       f"expected {CHECKPOINT_VERSION}")
+    config = FitConfig.from_dict(payload["config"])
+    state = init_state(capture, config)
+    sd = payload["model"]
+    # Density control changed the surfel counts: resize before loading.
+    for name, params in state.model.group_params().items():
+        prefix = _param_prefix(state.model, name)
+        for key in list(params.keys()):
+            saved = sd[f"{prefix}.{key}"]
+            params[key] = torch.nn.Parameter(saved.clone(), requires_grad=params[key].requires_grad)
+    try:
+        state.model.load_state_dict(sd)
+    except RuntimeError as exc:
+        raise FitError(f"{path}: checkpoint does not match the capture ({exc})") from None
+    state.optimizers = build_optimizers(state.model, config)
+    for g, opts in payload["optimizers"].items():
+        for k, sd_opt in opts.items():
+            state.optimizers[g][k].load_state_dict(sd_opt)
+    state.strategy_states = payload["strategy_states"]
+    state.generator.set_state(payload["generator"])
+    torch.set_rng_state(payload["torch_rng"])
+    np.random.set_state(payload["numpy_rng"])
+    random.setstate(payload["python_rng"])
+    c = payload["counters"]
+    state.step, state.window_step, state.fitted_until = c["step"], c["window_step"], c["fitted_until"]
+    state.window = tuple(c["window"]) if c["window"] is not None else None
+    state.fit_seconds = c["fit_seconds"]
+    state.history = payload["history"]
+    return state
+
+
+def _param_prefix(model: DyTactModel, group: str) -> str:
+    if group.startswith("hand_"):
+        return f"hands.{group.removeprefix('hand_')}.params"
+    return f"objects.{int(group.removeprefix('object'))}.params"
+
+
+# -- progress --------------------------------------------------------------------------
+class _Progress:
+    """A one-line progress bar with loss and PSNR on stderr (no dependency)."""
+
+    def __init__(self, total: int, label: str, enabled: bool, every: int) -> None:
+        self.total, self.label, self.enabled = total, label, enabled
+        self.t0 = time.perf_counter()
+        self.tty = sys.stderr.isatty()
+
+    def update(self, done: int, record: dict | None) -> None:
+        if not self.enabled or record is None:
+            return
+        frac = done / self.total
+        bar = "#" * int(24 * frac) + "-" * (24 - int(24 * frac))
+        rate = (time.perf_counter() - self.t0) / max(done, 1)
+        line = (f"fit {self.label} [{bar}] {done}/{self.total} loss {record['loss']:.4f} "
+                f"psnr {record['psnr']:.2f} surfels {record['surfels']} {rate:.2f}s/it")
+        if self.tty:
+            print("\r" + line, end="", file=sys.stderr, flush=True)
+        elif done == self.total or done % max(self.total // 10, 1) == 0:
+            print(line, file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.enabled and self.tty:
+            print(file=sys.stderr, flush=True)

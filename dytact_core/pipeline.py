@@ -1,0 +1,154 @@
+"""Capture in, contacts out: the one call most users need.
+
+    from dytact_core.capture import load_capture
+    from dytact_core.pipeline import estimate_contacts
+    result = estimate_contacts(load_capture("my_capture"))
+    result.accumulated["right"].per_vertex   # (V,) summed contact per template vertex
+    result.instant[5]["right"].positions     # (P, 3) contact points of frame 5
+
+The sequence is fitted window by window (each warm-started from the last);
+a frame's contacts are read off the fitted surfels once no later window
+revisits it, exactly as the live fitting node publishes them.
+"""
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+import torch
+
+from dytact_core.capture import Capture
+from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact, instant_contacts
+from dytact_core.errors import ConfigError
+from dytact_core.fit import FitConfig, FitData, FitState, fit_window, init_state, preset
+from dytact_core.fit.model import DyTactModel
+
+
+@dataclass
+class ContactResult:
+    """Contacts of a whole capture and the model they came from.
+
+    instant : T dicts side -> InstantContact (the surfels with d < tau)
+    accumulated : side -> AccumulatedContact (sum of c over frames, per face and template vertex)
+    state : the final FitState (model, optimisers; checkpoint it to resume)
+    stamps_ns : (T,) int64 frame stamps, nanoseconds
+    """
+
+    instant: list[dict[str, InstantContact]]
+    accumulated: dict[str, AccumulatedContact]
+    state: FitState
+    stamps_ns: np.ndarray
+
+
+def windows(num_frames: int, window: int, stride: int | None = None) -> list[tuple[int, int]]:
+    """Frame ranges [start, stop) of size `window` every `stride` frames, covering all frames.
+
+    window = 0 means one window over the whole sequence. The last window is
+    shortened to end at the last frame.
+    """
+    if num_frames < 1:
+        raise ConfigError(f"windows: the capture has no frames ({num_frames})")
+    if window < 0:
+        raise ConfigError(f"windows: field 'window' must be >= 0, got {window}")
+    if window == 0 or window >= num_frames:
+        return [(0, num_frames)]
+    stride = window if stride is None else stride
+    if not 1 <= stride <= window:
+        raise ConfigError(f"windows: field 'stride' must be in [1, window={window}], got {stride}")
+    out = []
+    start = 0
+    while True:
+        stop = min(start + window, num_frames)
+        out.append((start, stop))
+        if stop == num_frames:
+            return out
+        start += stride
+
+
+def fit_windows(
+    capture: Capture,
+    config: FitConfig | None = None,
+    window: int = 0,
+    stride: int | None = None,
+    progress: bool = True,
+) -> Iterator[tuple[FitState, range]]:
+    """Fit the windows in order, each warm-started from the last.
+
+    After each window, yields the state and the frames that no later window
+    revisits: their contacts are final (what a live node publishes then).
+    """
+    config = config or preset("cpu")
+    state = init_state(capture, config)
+    data = FitData.from_capture(capture, config)
+    ranges = windows(capture.num_frames, window, stride)
+    for i, (a, b) in enumerate(ranges):
+        if progress and len(ranges) > 1:
+            print(f"window {i + 1}/{len(ranges)}: frames {a}-{b - 1}", file=sys.stderr, flush=True)
+        state = fit_window(capture, (a, b), state, data=data, progress=progress)
+        done_until = ranges[i + 1][0] if i + 1 < len(ranges) else capture.num_frames
+        # Frames before this window's start were final after the previous window.
+        yield state, range(a, done_until)
+
+
+@torch.no_grad()
+def model_contacts(
+    model: DyTactModel,
+    frames: range | list[int],
+    stamps_ns: np.ndarray,
+    tau: float = 0.004,
+    accumulators: dict[str, ContactAccumulator] | None = None,
+) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
+    """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None)."""
+    if accumulators is None:
+        accumulators = {
+            side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side)
+            for side in model.sides
+        }
+    instant = []
+    for j in frames:
+        scene = model.scene(j)
+        objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
+        normals = scene.normals()
+        per_side = {}
+        for side in model.sides:
+            sl = scene.slice(f"hand_{side}")
+            contact, values = instant_contacts(
+                scene.means[sl], normals[sl], model.hands[side].params["face_ids"], objects,
+                side=side, stamp_ns=int(stamps_ns[j]), tau=tau,
+            )
+            accumulators[side].add(model.hands[side].params["face_ids"], values)
+            per_side[side] = contact
+        instant.append(per_side)
+    return instant, accumulators
+
+
+def estimate_contacts(
+    capture: Capture,
+    config: FitConfig | None = None,
+    window: int = 0,
+    stride: int | None = None,
+    progress: bool = True,
+) -> ContactResult:
+    """Fit the DyTact model to `capture` and return its contacts frame by frame.
+
+    Parameters
+    ----------
+    capture : a validated capture (see ``dytact_core.capture``)
+    config : fitting configuration (default: the "cpu" preset)
+    window, stride : frames per window and step between windows (0: one window)
+    progress : print progress to stderr
+    """
+    config = config or preset("cpu")
+    instant: list[dict[str, InstantContact]] = []
+    acc = None
+    for state, final in fit_windows(capture, config, window, stride, progress):
+        frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc)
+        instant.extend(frames)
+    return ContactResult(
+        instant=instant,
+        accumulated={side: a.result() for side, a in acc.items()},
+        state=state,
+        stamps_ns=capture.stamps_ns,
+    )
