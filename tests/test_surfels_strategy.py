@@ -19,6 +19,7 @@ from dytact_core.surfels import (
     quat_to_matrix,
     remove,
     reset_opacity,
+    restore_params,
     slice_info,
     split,
 )
@@ -372,3 +373,62 @@ def test_strategy_errors():
     shared = torch.optim.Adam([params["means"], params["quats"]])
     with pytest.raises(ConfigError, match="one parameter per optimizer"):
         remove(params, {**optimizers, "means": shared}, {}, torch.zeros(3, dtype=torch.bool))
+
+
+def _train(params, optimizers, strategy, state, steps):
+    for step in steps:
+        gen = torch.Generator().manual_seed(step)
+        n = params["means"].shape[0]
+        loss = sum((params[k] * torch.randn(params[k].shape, generator=gen)).sum() for k in TRAINABLE)
+        loss.backward()
+        info = _info(torch.rand(n, generator=gen) * 4e-4)
+        info["face_scales"] = torch.full((4,), 0.05)
+        strategy.step_post_backward(params, optimizers, state, step, info)
+        for opt in optimizers.values():
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+
+
+def test_checkpoint_resume_continues_exactly():
+    import copy
+
+    strategy = BindingStrategy(refine_start_iter=0, refine_every=3, reset_every=7)
+    torch.manual_seed(5)
+    params, optimizers = _group(12)
+    # Scene scale 0.1: world scales around 2.5 mm exceed 0.01 x 0.1, so growth splits (and uses the RNG).
+    state = strategy.initialize_state(scene_scale=0.1)
+    _train(params, optimizers, strategy, state, range(1, 11))
+    checkpoint = copy.deepcopy(
+        {
+            "params": {k: p.detach() for k, p in params.items()},
+            "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+            "strategy": state,
+            "rng": torch.get_rng_state(),
+        }
+    )
+    _train(params, optimizers, strategy, state, range(11, 21))
+
+    fresh, _ = _group(5, seed=9)
+    restore_params(fresh, checkpoint["params"])
+    fresh_opts = {k: torch.optim.Adam([fresh[k]], lr=1e-3) for k in TRAINABLE}
+    for k, opt in fresh_opts.items():
+        opt.load_state_dict(checkpoint["optimizers"][k])
+    fresh_state = checkpoint["strategy"]
+    torch.set_rng_state(checkpoint["rng"])
+    _train(fresh, fresh_opts, strategy, fresh_state, range(11, 21))
+    assert params["means"].shape[0] != 12  # density control changed N along the way
+    for k in params:
+        assert torch.equal(fresh[k], params[k]), k
+    for k in TRAINABLE:
+        assert torch.equal(fresh_opts[k].state[fresh[k]]["exp_avg_sq"], optimizers[k].state[params[k]]["exp_avg_sq"])
+    assert torch.equal(fresh_state["grad2d"], state["grad2d"])
+
+
+def test_restore_params_errors():
+    params, _ = _group(3)
+    with pytest.raises(ConfigError, match=r"lacks parameter\(s\) \['face_ids'\]"):
+        restore_params(params, {k: params[k] for k in TRAINABLE})
+    bad = {k: p.detach() for k, p in params.items()}
+    bad["means"] = torch.zeros(3, 2)
+    with pytest.raises(ConfigError, match="'means' has shape"):
+        restore_params(params, bad)

@@ -99,6 +99,28 @@ def update_params_with_optimizer(
             raise ConfigError(f"density strategy: the optimizer of {name!r} does not hold that parameter")
 
 
+@torch.no_grad()
+def restore_params(params: Params, tensors: Mapping[str, Tensor]) -> None:
+    """Replace every parameter by a checkpointed tensor of any row count, keeping ``requires_grad``.
+
+    Density control changes N, so a checkpoint cannot be loaded with
+    ``load_state_dict`` into freshly initialised groups. Restore the
+    parameters with this first, then build the optimizers on them and load
+    the optimizers' state dicts.
+    """
+    missing = sorted(set(params) - set(tensors))
+    if missing:
+        raise ConfigError(f"restore_params: checkpoint lacks parameter(s) {missing}")
+    for name in list(params.keys()):
+        old = params[name]
+        value = tensors[name].to(device=old.device, dtype=old.dtype)
+        if value.shape[1:] != old.shape[1:]:
+            raise ConfigError(
+                f"restore_params: parameter {name!r} has shape {tuple(value.shape)}, expected [N, *{tuple(old.shape[1:])}]"
+            )
+        params[name] = nn.Parameter(value.clone(), requires_grad=old.requires_grad)
+
+
 def _resize_state(state: dict, fn: Callable[[Tensor], Tensor]) -> None:
     for key in ("grad2d", "count"):
         if isinstance(state.get(key), Tensor):
