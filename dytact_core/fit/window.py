@@ -180,6 +180,7 @@ def scene_extent(model: DyTactModel) -> float:
 
 def init_state(capture: Capture, config: FitConfig) -> FitState:
     """A fresh state: the model initialised from the capture and new optimisers."""
+    _set_threads(config)
     torch.manual_seed(config.seed)
     model = DyTactModel.from_capture(capture, config).to(config.device)
     strategies = build_strategies(model, config)
@@ -192,6 +193,12 @@ def init_state(capture: Capture, config: FitConfig) -> FitState:
         strategy_states={k: s.initialize_state(scene_scale=extent) for k, s in strategies.items()},
         generator=torch.Generator().manual_seed(config.seed),
     )
+
+
+def _set_threads(config: FitConfig) -> None:
+    # Results are reproducible bit for bit only at a fixed thread count.
+    if config.threads:
+        torch.set_num_threads(config.threads)
 
 
 # -- one window ------------------------------------------------------------------------
@@ -238,8 +245,7 @@ def fit_window(
     data = data or FitData.from_capture(capture, cfg)
     if state.window != (start, stop) or state.window_step >= cfg.iterations:
         _begin_window(state, start, stop)
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    _set_threads(cfg)
     model = state.model
     frozen = _frozen_poses(model, start, stop)
     total = cfg.iterations

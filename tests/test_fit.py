@@ -1,0 +1,123 @@
+"""Window fitter: configuration, resume-exactness, warm start and the fast end-to-end case."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from dytact_core.errors import ConfigError, FitError
+from dytact_core.fit import FitConfig, fit_window, init_state, load_checkpoint, preset, save_checkpoint
+from dytact_core.fit.window import FitData
+from dytact_core.pipeline import estimate_contacts, windows
+from dytact_core.synth import SynthConfig, generate_capture
+
+
+@pytest.fixture(scope="module")
+def tiny_capture():
+    return generate_capture(SynthConfig(views=3, heldout_views=1, frames=5, width=64, height=64, seed=3))
+
+
+def _params(state) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in state.model.state_dict().items()}
+
+
+def test_config_round_trip_and_overrides():
+    cfg = preset("cpu", iterations=7, **{"density.enabled": False, "lr.colors": 0.1})
+    assert cfg.iterations == 7 and cfg.density.enabled is False and cfg.lr.colors == 0.1
+    back = FitConfig.from_dict(cfg.to_dict())
+    assert back == cfg
+
+
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        ({"iterations": 0}, r"field 'iterations' must be positive, got 0"),
+        ({"backend": "opengl"}, r"field 'backend' must be auto\|cpu\|torch\|gsplat, got 'opengl'"),
+        ({"density.nope": 1}, r"unknown field 'density.nope'"),
+        ({"bogus": 1}, r"unknown field 'bogus'"),
+    ],
+)
+def test_config_errors(change, match):
+    with pytest.raises(ConfigError, match=match):
+        preset("tiny", **change)
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match=r"unknown preset 'fast'"):
+        preset("fast")
+
+
+def test_windows_cover_every_frame():
+    assert windows(10, 0) == [(0, 10)]
+    assert windows(10, 4) == [(0, 4), (4, 8), (8, 10)]
+    assert windows(10, 4, 2) == [(0, 4), (2, 6), (4, 8), (6, 10)]
+    with pytest.raises(ConfigError, match=r"field 'stride' must be in \[1, window=4\], got 5"):
+        windows(10, 4, 5)
+
+
+def test_resumed_fit_continues_exactly(tiny_capture, tmp_path):
+    cfg = preset("tiny", iterations=8, threads=1, **{"density.refine_start_iter": 2, "density.refine_every": 3})
+    data = FitData.from_capture(tiny_capture, cfg)
+    straight = fit_window(tiny_capture, (0, 3), init_state(tiny_capture, cfg), data=data, progress=False)
+
+    first = fit_window(tiny_capture, (0, 3), init_state(tiny_capture, cfg), data=data, progress=False, stop_after=5)
+    assert first.window_step == 5
+    save_checkpoint(first, tmp_path / "ck.pt")
+    resumed = load_checkpoint(tmp_path / "ck.pt", tiny_capture)
+    resumed = fit_window(tiny_capture, (0, 3), resumed, data=data, progress=False)
+
+    assert resumed.step == straight.step == 8
+    a, b = _params(straight), _params(resumed)
+    assert a.keys() == b.keys()
+    # Densification ran at steps 3 and 6, on both sides of the interruption,
+    # so the surfel counts must agree too.
+    for k in a:
+        assert a[k].shape == b[k].shape, k
+        # Same operations in the same order on the same thread count: bitwise equal.
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=k)
+
+
+def test_warm_start_keeps_previous_window_poses(tiny_capture):
+    cfg = preset("tiny", iterations=4)
+    data = FitData.from_capture(tiny_capture, cfg)
+    state = fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), data=data, progress=False)
+    poses_before = state.model.objects[0].pose_trans.detach().clone()
+    state = fit_window(tiny_capture, (2, 4), state, data=data, progress=False)
+    poses_after = state.model.objects[0].pose_trans.detach()
+    # Frames of the finished window are frozen; new frames started from the last fitted one.
+    torch.testing.assert_close(poses_after[:2], poses_before[:2], rtol=0, atol=0)
+    assert state.fitted_until == 4 and state.step == 8
+
+
+def test_checkpoint_errors(tiny_capture, tmp_path):
+    with pytest.raises(FitError, match=r"missing.pt: checkpoint does not exist"):
+        load_checkpoint(tmp_path / "missing.pt", tiny_capture)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(FitError, match=r"bad.pt: not a readable checkpoint"):
+        load_checkpoint(bad, tiny_capture)
+
+
+def test_fit_window_rejects_bad_range(tiny_capture):
+    with pytest.raises(ConfigError, match=r"frame range \[3, 9\) outside the capture's 5 frames"):
+        fit_window(tiny_capture, (3, 9), config=preset("tiny"), progress=False)
+
+
+def test_end_to_end_tiny_capture_gives_contacts(tiny_capture):
+    """The fast end-to-end case: synthesize, fit, read contacts."""
+    cfg = preset("tiny", iterations=15)
+    result = estimate_contacts(tiny_capture, cfg, window=3, stride=2, progress=False)
+    assert len(result.instant) == tiny_capture.num_frames
+    np.testing.assert_array_equal(result.stamps_ns, tiny_capture.stamps_ns)
+    for j, per_side in enumerate(result.instant):
+        for side, contact in per_side.items():
+            assert contact.stamp_ns == int(tiny_capture.stamps_ns[j])
+            assert np.all(contact.distance < cfg.tau)
+    acc = result.accumulated["right"]
+    assert acc.num_frames == tiny_capture.num_frames
+    # The synthetic hand grasps the object: some frames must show contact.
+    gt_frames = tiny_capture.gt.contact["right"].any(axis=1)
+    assert gt_frames.any()
+    assert acc.per_vertex.max() > 0
+    history = result.state.history
+    assert history[-1]["psnr"] > history[0]["psnr"]
