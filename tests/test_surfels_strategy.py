@@ -367,6 +367,8 @@ def test_strategy_errors():
         ContactGuidedStrategy(tau=0.0)
     with pytest.raises(ConfigError, match="voxel_size"):
         contact_voxel_mask(torch.zeros(1, 3), torch.zeros(1, 3), 0.0)
+    with pytest.raises(ConfigError, match="span voxel indices beyond"):
+        contact_voxel_mask(torch.tensor([[1e4, 0.0, 0.0]]), torch.zeros(1, 3), 0.001)
     with pytest.raises(ConfigError, match=r"contact_mask must be \[3\]"):
         ContactGuidedStrategy().step_post_backward(params, optimizers, {}, 1, _info(torch.ones(3)),
                                                    torch.ones(2, dtype=torch.bool))

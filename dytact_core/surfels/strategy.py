@@ -417,6 +417,9 @@ def keep_last_per_face(prune: Tensor, face_ids: Tensor, score: Tensor) -> Tensor
     return prune & ~rescue
 
 
+_VOXEL_OFFSET = 1 << 20
+
+
 def contact_voxel_mask(
     hand_means: Tensor,  # [Nh, 3]
     object_means: Tensor,  # [No, 3]
@@ -442,7 +445,14 @@ def contact_voxel_mask(
     if coords.shape[0] == 0:
         empty = torch.zeros(0, dtype=torch.bool, device=hand_means.device)
         return empty, empty.clone()
-    _, inverse = torch.unique(coords, dim=0, return_inverse=True)
+    # One int64 key per voxel (21 bits per axis): a 1-D unique is ~20x faster than unique(dim=0).
+    coords = coords + _VOXEL_OFFSET
+    if int(coords.min()) < 0 or int(coords.max()) >= 2 * _VOXEL_OFFSET:
+        raise ConfigError(
+            f"contact_voxel_mask: surfels span voxel indices beyond +-{_VOXEL_OFFSET} at voxel size {voxel_size}"
+        )
+    keys = (coords[:, 0] << 42) | (coords[:, 1] << 21) | coords[:, 2]
+    _, inverse = torch.unique(keys, return_inverse=True)
     num_voxels = int(inverse.max()) + 1
     has_hand = torch.zeros(num_voxels, dtype=torch.bool, device=coords.device)
     has_object = torch.zeros_like(has_hand)
