@@ -91,14 +91,10 @@ def vertex_contact_metrics(pred_values: Any, gt_values: Any, threshold: float = 
     return {"iou": iou, "f1": f1}
 
 
-def _cross2(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
 def render_vertex_values(
     vertices: Any,  # [V, 3] world
     faces: Any,  # [F, 3]
-    values: Any,  # [V]
+    values: Any,  # [V] or [V, D]
     camera: Camera,
     near: float = 1e-6,
     return_coverage: bool = False,
@@ -110,9 +106,13 @@ def render_vertex_values(
     with a vertex at depth <= `near` are skipped. Pixels on a shared edge
     are covered by both faces; the z-buffer keeps one.
 
+    Per face, the screen-space barycentrics, 1/z and value/z are affine in
+    the pixel position, so each is precomputed as three coefficients and a
+    candidate pixel costs a few multiply-adds.
+
     Returns
     -------
-    image : (H, W) float64
+    image : (H, W) float64, or (H, W, D) for values (V, D)
     coverage : (H, W) bool, where the mesh was drawn (only with `return_coverage`)
     """
     verts = np.asarray(vertices, dtype=np.float64)
@@ -122,16 +122,38 @@ def render_vertex_values(
         raise ConfigError(f"render_vertex_values: vertices must be [V, 3], got {verts.shape}")
     if tris.ndim != 2 or tris.shape[1] != 3:
         raise ConfigError(f"render_vertex_values: faces must be [F, 3], got {tris.shape}")
-    if vals.shape != (verts.shape[0],):
-        raise ConfigError(f"render_vertex_values: values must be [{verts.shape[0]}], got {vals.shape}")
+    if vals.ndim not in (1, 2) or vals.shape[0] != verts.shape[0]:
+        raise ConfigError(f"render_vertex_values: values must be [{verts.shape[0]}] or [{verts.shape[0]}, D], got {vals.shape}")
+    single = vals.ndim == 1
+    vals = vals.reshape(verts.shape[0], -1)
     w, h = camera.width, camera.height
-    image = np.zeros((h, w))
-    coverage = np.zeros((h, w), dtype=bool)
+    image = np.zeros((h * w, vals.shape[1]))
+    coverage = np.zeros(h * w, dtype=bool)
+
+    def finish() -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        img = image.reshape(h, w, -1)
+        img = img[..., 0] if single else img
+        return (img, coverage.reshape(h, w)) if return_coverage else img
+
     uv, z = camera.project(verts)
-    tri_uv, tri_z, tri_v = uv[tris], z[tris], vals[tris]  # [F, 3, 2], [F, 3], [F, 3]
-    area = _cross2(tri_uv[:, 1] - tri_uv[:, 0], tri_uv[:, 2] - tri_uv[:, 0])
+    tri_uv, tri_z = uv[tris], z[tris]  # [F, 3, 2], [F, 3]
+    a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
     ok = np.all(tri_z > near, axis=1) & (np.abs(area) > 1e-12)
-    tri_uv, tri_z, tri_v, area = tri_uv[ok], tri_z[ok], tri_v[ok], area[ok]
+    tris, tri_uv, tri_z, area = tris[ok], tri_uv[ok], tri_z[ok], area[ok]
+    if len(tris) == 0:
+        return finish()
+    a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
+
+    def edge(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # [F, 3]: cross(p - x, q - x) / area as (A, B, C)
+        return np.stack([p[:, 1] - q[:, 1], q[:, 0] - p[:, 0], p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], -1) / area[:, None]
+
+    bary = np.stack([edge(b, c), edge(c, a)], axis=1)  # [F, 2, 3] for w0, w1
+    bary2 = np.array([0.0, 0.0, 1.0]) - bary[:, 0] - bary[:, 1]  # w2 = 1 - w0 - w1
+    weights = np.concatenate([bary, bary2[:, None]], axis=1)  # [F, 3 (vertex), 3 (coef)]
+    inv_z = np.einsum("fkc,fk->fc", weights, 1.0 / tri_z)  # [F, 3]
+    val_z = np.einsum("fkc,fkd->fdc", weights, vals[tris] / tri_z[..., None])  # [F, D, 3]
+
     # Pixel x has its centre at x + 0.5: the candidates are the centres inside the bounding box.
     x0 = np.clip(np.ceil(tri_uv[:, :, 0].min(1) - 0.5), 0, w).astype(np.int64)
     x1 = np.clip(np.floor(tri_uv[:, :, 0].max(1) - 0.5), -1, w - 1).astype(np.int64)
@@ -140,31 +162,29 @@ def render_vertex_values(
     nx, ny = np.maximum(x1 - x0 + 1, 0), np.maximum(y1 - y0 + 1, 0)
     counts = nx * ny
     if counts.sum() == 0:
-        return (image, coverage) if return_coverage else image
+        return finish()
     face = np.repeat(np.arange(len(counts)), counts)
     local = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     px = x0[face] + local % nx[face]
     py = y0[face] + local // nx[face]
-    p = np.stack([px + 0.5, py + 0.5], axis=-1)
-    a, b, c = tri_uv[face, 0], tri_uv[face, 1], tri_uv[face, 2]
-    w0 = _cross2(b - p, c - p) / area[face]
-    w1 = _cross2(c - p, a - p) / area[face]
-    w2 = 1.0 - w0 - w1
-    bary = np.stack([w0, w1, w2], axis=-1)
+    cx, cy = px + 0.5, py + 0.5
+    wts = weights[face]  # [K, 3, 3]
+    bc = wts[..., 0] * cx[:, None] + wts[..., 1] * cy[:, None] + wts[..., 2]  # [K, 3]
     # A tolerance of 1e-9 keeps pixel centres exactly on an edge from falling through both faces.
-    inside = np.all(bary >= -1e-9, axis=-1)
-    face, px, py, bary = face[inside], px[inside], py[inside], bary[inside]
-    inv_z = (bary / tri_z[face]).sum(-1)
-    value = (bary * tri_v[face] / tri_z[face]).sum(-1) / inv_z
-    depth = 1.0 / inv_z
+    inside = np.all(bc >= -1e-9, axis=-1)
+    face, px, py, cx, cy = face[inside], px[inside], py[inside], cx[inside], cy[inside]
+    iz = inv_z[face]
+    iz = iz[:, 0] * cx + iz[:, 1] * cy + iz[:, 2]
     pid = py * w + px
-    order = np.lexsort((depth, pid))
-    pid, value = pid[order], value[order]
+    order = np.lexsort((-iz, pid))  # nearest first: largest 1/z
+    pid, face, cx, cy, iz = pid[order], face[order], cx[order], cy[order], iz[order]
     first = np.ones(len(pid), dtype=bool)
     first[1:] = pid[1:] != pid[:-1]
-    image.flat[pid[first]] = value[first]
-    coverage.flat[pid[first]] = True
-    return (image, coverage) if return_coverage else image
+    pid, face, cx, cy, iz = pid[first], face[first], cx[first], cy[first], iz[first]
+    vz = val_z[face]  # [P, D, 3]
+    image[pid] = (vz[..., 0] * cx[:, None] + vz[..., 1] * cy[:, None] + vz[..., 2]) / iz[:, None]
+    coverage[pid] = True
+    return finish()
 
 
 def manus_contact_metrics(
@@ -187,11 +207,13 @@ def manus_contact_metrics(
         raise ConfigError("manus_contact_metrics: no evaluation cameras given")
     pred = np.clip(np.asarray(pred_values, dtype=np.float64), 0.0, 1.0)
     gt = np.clip(np.asarray(gt_values, dtype=np.float64), 0.0, 1.0)
+    if pred.ndim != 1 or pred.shape != gt.shape:
+        raise ConfigError(f"manus_contact_metrics: expected two [V] maps, got {pred.shape} and {gt.shape}")
+    both = np.stack([pred, gt], axis=1)  # one raster pass serves both maps
     ious, f1s = [], []
     for cam in cameras:
-        pred_img = render_vertex_values(vertices, faces, pred, cam)
-        gt_img = render_vertex_values(vertices, faces, gt, cam)
-        iou, f1 = binary_iou_f1(pred_img >= threshold, gt_img >= threshold, both_empty=math.nan)
+        img = render_vertex_values(vertices, faces, both, cam)
+        iou, f1 = binary_iou_f1(img[..., 0] >= threshold, img[..., 1] >= threshold, both_empty=math.nan)
         ious.append(iou)
         f1s.append(f1)
     informative = [i for i, v in enumerate(ious) if not math.isnan(v)]

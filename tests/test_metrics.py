@@ -111,6 +111,17 @@ def test_render_matches_brute_force_reference():
     np.testing.assert_allclose(image, ref_image, atol=1e-12)
 
 
+def test_render_several_maps_at_once():
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    values = np.random.default_rng(1).random((len(verts), 2))
+    cam = _camera()
+    both = render_vertex_values(verts, faces, values, cam)
+    assert both.shape == (cam.height, cam.width, 2)
+    for d in range(2):
+        np.testing.assert_array_equal(both[..., d], render_vertex_values(verts, faces, values[:, d], cam))
+
+
 def test_render_single_triangle_by_hand():
     # Fronto-parallel triangle at depth 1 with f = 10: pixel-space linear values are exact.
     K = np.array([[10.0, 0, 5.0], [0, 10.0, 5.0], [0, 0, 1]])
@@ -161,7 +172,7 @@ def test_metric_errors():
         ssim(np.zeros((10, 12)), np.zeros((10, 12)))
     with pytest.raises(ConfigError, match="mask shapes differ"):
         binary_iou_f1(np.zeros(3), np.zeros(4))
-    with pytest.raises(ConfigError, match=r"values must be \[3\]"):
+    with pytest.raises(ConfigError, match=r"values must be \[3\] or \[3, D\]"):
         render_vertex_values(np.zeros((3, 3)), [[0, 1, 2]], np.zeros(2), _camera())
     with pytest.raises(ConfigError, match="no evaluation cameras"):
         manus_contact_metrics(np.zeros(3), np.zeros(3), np.zeros((3, 3)), [[0, 1, 2]], [])
