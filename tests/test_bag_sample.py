@@ -1,0 +1,57 @@
+"""The committed sample bag: readable, complete, and what bags/make_sample_bags.py makes."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dytact_nodes import cli
+from dytact_nodes.bag import BagReader
+from dytact_nodes.capture_bag import bag_to_capture_dir, read_capture
+
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "sample.mcap"
+
+
+def test_sample_bag_holds_a_complete_capture():
+    with BagReader(SAMPLE) as bag:
+        result = read_capture(bag)
+        topics = bag.topics
+    cap = result.capture
+    assert not result.skipped
+    assert cap.num_cameras == 8 and cap.num_frames == 16 and sorted(cap.hands) == ["right"]
+    assert topics["/capture/cam7/image_raw"].count == 16 and topics["/tf_static"].count == 1
+    assert cap.frames[0].masks is not None and len(cap.object_points) > 0
+    assert {"gt.npz", "gt/heldout_cameras.json"} <= set(result.gt_files)
+
+
+def test_bag_info_on_the_sample(monkeypatch, capsys):
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_nodes.bag_cli"])
+    assert cli.main(["bag", "info", str(SAMPLE)]) == 0
+    out = capsys.readouterr().out
+    assert "Messages:          410" in out and "Type: tf2_msgs/msg/TFMessage" in out
+
+
+def test_sample_to_capture_folder_has_ground_truth(tmp_path):
+    from dytact_core.capture import load_capture
+
+    bag_to_capture_dir(SAMPLE, tmp_path / "c")
+    cap = load_capture(tmp_path / "c")
+    assert cap.gt is not None and len(cap.gt.heldout_cameras) == 2
+
+
+@pytest.mark.slow
+def test_sample_matches_a_fresh_generation(tmp_path):
+    """Regenerating with the script gives the same capture (bag bytes differ only in CDR padding)."""
+    spec = importlib.util.spec_from_file_location("make_sample_bags", SAMPLE.parent / "make_sample_bags.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    fresh = mod.make_bag("sample", tmp_path)
+    with BagReader(SAMPLE) as a, BagReader(fresh) as b:
+        ca, cb = read_capture(a), read_capture(b)
+    assert ca.gt_files == cb.gt_files
+    for fa, fb in zip(ca.capture.frames, cb.capture.frames):
+        for x, y in zip(fa.images, fb.images):
+            np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(ca.capture.hands["right"].hand_pose, cb.capture.hands["right"].hand_pose)
