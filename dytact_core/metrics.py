@@ -123,7 +123,8 @@ def render_vertex_values(
     if tris.ndim != 2 or tris.shape[1] != 3:
         raise ConfigError(f"render_vertex_values: faces must be [F, 3], got {tris.shape}")
     if vals.ndim not in (1, 2) or vals.shape[0] != verts.shape[0]:
-        raise ConfigError(f"render_vertex_values: values must be [{verts.shape[0]}] or [{verts.shape[0]}, D], got {vals.shape}")
+        v = verts.shape[0]
+        raise ConfigError(f"render_vertex_values: values must be [{v}] or [{v}, D], got {vals.shape}")
     single = vals.ndim == 1
     vals = vals.reshape(verts.shape[0], -1)
     w, h = camera.width, camera.height
@@ -145,8 +146,10 @@ def render_vertex_values(
         return finish()
     a, b, c = tri_uv[:, 0], tri_uv[:, 1], tri_uv[:, 2]
 
-    def edge(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # [F, 3]: cross(p - x, q - x) / area as (A, B, C)
-        return np.stack([p[:, 1] - q[:, 1], q[:, 0] - p[:, 0], p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], -1) / area[:, None]
+    def edge(p: np.ndarray, q: np.ndarray) -> np.ndarray:  # [F, 3]
+        """cross(p - x, q - x) / area = A x_u + B x_v + C, as (A, B, C)."""
+        coef = np.stack([p[:, 1] - q[:, 1], q[:, 0] - p[:, 0], p[:, 0] * q[:, 1] - p[:, 1] * q[:, 0]], -1)
+        return coef / area[:, None]
 
     bary = np.stack([edge(b, c), edge(c, a)], axis=1)  # [F, 2, 3] for w0, w1
     bary2 = np.array([0.0, 0.0, 1.0]) - bary[:, 0] - bary[:, 1]  # w2 = 1 - w0 - w1
