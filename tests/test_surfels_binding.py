@@ -10,6 +10,7 @@ import trimesh
 from dytact_core.errors import ConfigError, HandModelError
 from dytact_core.surfels import (
     HandSurfels,
+    bind_to_world,
     face_frames,
     matrix_to_quat,
     quat_multiply,
@@ -158,3 +159,23 @@ def test_face_frames_are_permutation_equivariant_in_faces():
     torch.testing.assert_close(op, o[perm])
     torch.testing.assert_close(rp, r[perm])
     torch.testing.assert_close(kp, k[perm])
+
+
+def test_world_gradcheck_float64():
+    verts, faces = _sphere()
+    faces = faces[:6]
+    used = torch.unique(faces)
+    verts = verts[used]
+    faces = torch.searchsorted(used, faces)
+    gen = torch.Generator().manual_seed(4)
+    surfels = HandSurfels(faces, verts.shape[0], per_face=2, generator=gen).double()
+    local = {k: surfels.params[k].detach().clone() for k in ("means", "quats", "scales")}
+    local["quats"] = torch.randn(local["quats"].shape, generator=gen, dtype=torch.float64)
+
+    def fn(v, x, r, s):
+        origin, rot, k = face_frames(v, faces)
+        fid = surfels.params["face_ids"]
+        return bind_to_world(origin[fid], rot[fid], k[fid], x, r, s)
+
+    inputs = (verts.clone().requires_grad_(True), *(local[k].requires_grad_(True) for k in ("means", "quats", "scales")))
+    assert torch.autograd.gradcheck(fn, inputs)

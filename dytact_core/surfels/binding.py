@@ -92,13 +92,19 @@ def bind_to_world(
     local_means: Tensor,  # [N, 3]
     local_quats: Tensor,  # [N, 4]
     local_log_scales: Tensor,  # [N, 2]
+    rotation_quats: Tensor | None = None,  # [N, 4]
 ) -> tuple[Tensor, Tensor, Tensor]:
     """x' = k R x + T, r' = R r, s' = k exp(s), per surfel (frames already gathered by face).
+
+    `rotation_quats` is R as a quaternion, when the caller already has it
+    (converting once per face is cheaper than once per surfel).
 
     Returns means (N, 3), unit quats (N, 4) wxyz and scales (N, 2).
     """
     means = scale[:, None] * (rotation @ local_means[:, :, None])[:, :, 0] + origin
-    quats = normalize_quat(quat_multiply(matrix_to_quat(rotation), normalize_quat(local_quats)))
+    if rotation_quats is None:
+        rotation_quats = matrix_to_quat(rotation)
+    quats = normalize_quat(quat_multiply(rotation_quats, normalize_quat(local_quats)))
     scales = scale[:, None] * torch.exp(local_log_scales)
     return means, quats, scales
 
@@ -187,10 +193,11 @@ class HandSurfels(nn.Module):
                 f"HandSurfels.world: vertices must be [{self.num_vertices}, 3], got {tuple(vertices.shape)}"
             )
         origin, rotation, scale = face_frames(vertices, self.faces)
+        face_quats = matrix_to_quat(rotation)
         fid = self.params["face_ids"]
         return bind_to_world(
             origin[fid], rotation[fid], scale[fid],
-            self.params["means"], self.params["quats"], self.params["scales"],
+            self.params["means"], self.params["quats"], self.params["scales"], face_quats[fid],
         )
 
     def face_scales(self, vertices: Tensor) -> Tensor:  # [V, 3] -> [N]
