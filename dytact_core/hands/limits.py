@@ -3,7 +3,8 @@
 Limits are boxes on each joint's axis-angle vector expressed in an anatomical
 frame built from the rest joints: flexion about t x n (positive curls the
 finger towards the palm), abduction about the palm normal n, twist about the
-bone direction t. Because the frames come from the rest skeleton, the same
+bone direction t. For the thumb, n leans 45 degrees from the palm normal
+towards the index finger (the thumb pulp's direction). Because the frames come from the rest skeleton, the same
 limits serve the right hand, its mirror and the official MANO models.
 """
 from __future__ import annotations
@@ -16,6 +17,8 @@ from torch import Tensor
 
 from dytact_core.errors import HandModelError
 from dytact_core.hands.skeleton import CHAINS, NUM_JOINTS, PARENTS
+
+_THUMB_FIRST = CHAINS[-1][1][0]
 
 # (flex lo, flex hi), (abduction lo, hi), (twist lo, hi) in radians, per
 # position in a chain: proximal, middle, distal.
@@ -77,6 +80,13 @@ def joint_frames(
         t /= np.linalg.norm(t)
         n = palm - (palm @ t) * t
         n /= np.linalg.norm(n)
+        if k >= _THUMB_FIRST:
+            # The thumb pulp faces the palm and the index finger (the thumb is
+            # pronated about 45 degrees), so its flexion curls it towards both.
+            toward = joints[1] - joints[k]
+            toward -= (toward @ t) * t
+            n = n + toward / np.linalg.norm(toward)
+            n /= np.linalg.norm(n)
         flex = np.cross(t, n)
         frames[k] = np.stack([flex, n, t], axis=1)
     return frames

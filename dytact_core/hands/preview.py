@@ -126,17 +126,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def grasp_pose_right() -> np.ndarray:
-    """(45,) a power-grasp pose of the right procedural hand (fingers curled)."""
+    """(45,) a power-grasp pose of the right procedural hand (fingers curled, thumb opposed)."""
     from dytact_core.hands.limits import _procedural_frames
 
     frames = _procedural_frames("right")
-    local = np.zeros((15, 3))
-    curl = {1: 0.9, 2: 1.1, 3: 0.7, 4: 1.0, 5: 1.2, 6: 0.75, 7: 1.1, 8: 1.2, 9: 0.8, 10: 1.05, 11: 1.2, 12: 0.8}
+    local = np.zeros((15, 3))  # per joint: flexion, abduction, twist (radians)
+    curl = {1: 0.8, 2: 1.0, 3: 0.6, 4: 0.85, 5: 1.05, 6: 0.65, 7: 0.95, 8: 1.1, 9: 0.7, 10: 0.9, 11: 1.1, 12: 0.7}
     for joint, angle in curl.items():
         local[joint - 1, 0] = angle
-    local[12] = (0.5, 0.5, 0.2)  # thumb CMC: opposition
-    local[13, 0] = 0.5
-    local[14, 0] = 0.6
+    local[12] = (0.5, 0.15, 0.0)  # thumb CMC: across the palm, towards the fingers
+    local[13, 0] = 0.45
+    local[14, 0] = 0.55
     return np.einsum("jab,jb->ja", frames[1:], local).ravel()
 
 

@@ -79,7 +79,12 @@ _THUMB_RADII = (0.0135, 0.0110, 0.0098, 0.0084)
 _RING = 12  # vertices around every finger and the thumb
 _HALF = _RING // 2  # vertices on the dorsal (or palmar) arc of a finger loop
 _SPLIT_X = 0.050  # palm ring where the thumb branches off
-_SMOOTH_K = 0.007  # smooth-union radius of the SDF (webs, palm-finger fillets)
+_SMOOTH_K = 0.007  # smooth-union radius of the SDF (palm-finger fillets)
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -118,12 +123,56 @@ def _design_skeleton() -> _Skeleton:
 # ---------------------------------------------------------------------------
 # Signed distance field of the hand (approximate; only its zero set matters)
 # ---------------------------------------------------------------------------
-def _capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, ra: float, rb: float) -> np.ndarray:
-    """Tapered capsule: distance to segment ab minus the interpolated radius."""
-    ab = b - a
-    t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
-    closest = a + t[:, None] * ab
-    return np.linalg.norm(p - closest, axis=1) - (ra + (rb - ra) * t)
+def _capsules(skel: _Skeleton) -> tuple[tuple[np.ndarray, ...], np.ndarray, np.ndarray]:
+    """Tapered capsules of the hand, their smooth-union radii and owners.
+
+    Returns ((starts [K, 3], ends [K, 3], start radii [K], end radii [K]),
+    blend [K], group [K]): group -1 is the palm (ridges, hypothenar), c >= 0
+    the digit chain c of `CHAINS`.
+    """
+    starts, ends, r0, r1, blend, group = [], [], [], [], [], []
+
+    def add(a, b, ra, rb, k, owner):
+        starts.append(np.asarray(a, dtype=np.float64))
+        ends.append(np.asarray(b, dtype=np.float64))
+        r0.append(ra)
+        r1.append(rb)
+        blend.append(k)
+        group.append(owner)
+
+    for c, (name, chain) in enumerate(CHAINS):
+        pts = [skel.joints[chain[0]], skel.joints[chain[1]], skel.joints[chain[2]]]
+        rad = skel.radii[c]
+        # The distal capsule ends at the tip: its axis stops one tip radius short.
+        pts.append(skel.tips[c] - rad[3] * _unit(skel.tips[c] - pts[2]))
+        for k in range(3):
+            # The thenar (thumb metacarpal) merges into the palm over a wide fillet.
+            wide = name == "thumb" and k == 0
+            add(pts[k], pts[k + 1], rad[k], rad[k + 1], 2.2 * _SMOOTH_K if wide else _SMOOTH_K, c)
+        if name != "thumb":
+            # Metacarpal ridge: gives the knuckles on the back of the hand.
+            add((0.012, 0.002, 0.75 * pts[0][2]), pts[0], 0.008, rad[0] * 0.95, _SMOOTH_K, -1)
+    # Hypothenar eminence on the ulnar palm side.
+    add((0.008, -0.006, 0.024), (0.060, -0.005, 0.031), 0.0105, 0.0095, 1.5 * _SMOOTH_K, -1)
+    return (np.array(starts), np.array(ends), np.array(r0), np.array(r1)), np.array(blend), np.array(group)
+
+
+def _capsule_sdf(p: np.ndarray, caps: tuple[np.ndarray, ...]) -> np.ndarray:
+    """[M, K] tapered-capsule distances: to the segment minus the interpolated radius.
+
+    Written with matrix products (|p - a - t ab|^2 expanded) so that no
+    [M, K, 3] temporary is needed.
+    """
+    a, b, ra, rb = caps
+    ab = b - a  # [K, 3]
+    ab_sq = (ab * ab).sum(axis=1)
+    pa = p @ a.T  # [M, K]
+    p_sq = (p * p).sum(axis=1)[:, None]
+    rel_sq = p_sq - 2.0 * pa + (a * a).sum(axis=1)  # |p - a|^2
+    rel_ab = p @ ab.T - (a * ab).sum(axis=1)  # (p - a) . ab
+    t = np.clip(rel_ab / ab_sq, 0.0, 1.0)
+    dist_sq = np.maximum(rel_sq - 2.0 * t * rel_ab + t * t * ab_sq, 0.0)
+    return np.sqrt(dist_sq) - (ra + (rb - ra) * t)
 
 
 def _palm_sdf(p: np.ndarray) -> np.ndarray:
@@ -135,56 +184,101 @@ def _palm_sdf(p: np.ndarray) -> np.ndarray:
     taper = 0.80 + 0.20 * np.clip((p[:, 0] + 0.01) / 0.085, 0.0, 1.0)
     q = np.stack([q[:, 0], q[:, 1], q[:, 2] / taper], axis=1)
     d = np.abs(q) - (half - rounding)
-    outside = np.linalg.norm(np.maximum(d, 0.0), axis=1)
+    outside = np.sqrt((np.maximum(d, 0.0) ** 2).sum(axis=1))
     inside = np.minimum(d.max(axis=1), 0.0)
     return outside + inside - rounding
 
 
-def _smooth_min(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+def _smooth_min(a: np.ndarray, b: np.ndarray, k: float | np.ndarray) -> np.ndarray:
+    k = np.maximum(k, 1e-9)
     h = np.maximum(k - np.abs(a - b), 0.0) / k
     return np.minimum(a, b) - h * h * k * 0.25
 
 
-def _hand_sdf(p: np.ndarray, skel: _Skeleton) -> np.ndarray:
-    """Approximate signed distance to the right hand surface, [M] for p [M, 3]."""
-    d = _palm_sdf(p)
-    for c, (name, chain) in enumerate(CHAINS):
-        pts = [skel.joints[chain[0]], skel.joints[chain[1]], skel.joints[chain[2]]]
-        rad = skel.radii[c]
-        tip_dir = _unit(skel.tips[c] - pts[2])
-        # The distal capsule ends at the tip: its axis stops one tip radius short.
-        pts.append(skel.tips[c] - rad[3] * tip_dir)
-        for s in range(3):
-            d = _smooth_min(d, _capsule_sdf(p, pts[s], pts[s + 1], rad[s], rad[s + 1]), _SMOOTH_K)
-        if name != "thumb":
-            # Metacarpal ridge: gives the knuckles on the back of the hand.
-            base = np.array([0.012, 0.002, 0.75 * pts[0][2]])
-            d = _smooth_min(d, _capsule_sdf(p, base, pts[0], 0.008, rad[0] * 0.95), _SMOOTH_K)
-    # Hypothenar eminence on the ulnar palm side.
-    d = _smooth_min(
-        d,
-        _capsule_sdf(p, np.array([0.008, -0.006, 0.024]), np.array([0.060, -0.005, 0.031]), 0.0105, 0.0095),
-        _SMOOTH_K,
-    )
-    return d
+def _hand_sdf(p: np.ndarray, skel: _Skeleton, with_thumb: bool = True) -> np.ndarray:
+    """Approximate signed distance to the right hand surface, [M] for p [M, 3].
+
+    Each digit blends smoothly into the palm, but digits meet each other with
+    a plain minimum: a smooth union between neighbouring fingers would web
+    them together along their length, and the crease where two fingers meet
+    is where the mesh puts the edge they share. with_thumb=False drops the
+    thumb, which gives the palm's own outline.
+    """
+    caps, blend, group = _capsules(skel)
+    dist = _capsule_sdf(p, caps)
+    palm = _palm_sdf(p)
+    for column in np.flatnonzero(group < 0):
+        palm = _smooth_min(palm, dist[:, column], blend[column])
+    out = palm
+    thumb = len(CHAINS) - 1
+    for c in range(len(CHAINS)):
+        if c == thumb and not with_thumb:
+            continue
+        digit = palm
+        for column in np.flatnonzero(group == c):
+            digit = _smooth_min(digit, dist[:, column], blend[column])
+        out = np.minimum(out, digit)
+    return out
 
 
-def _sdf_gradient(p: np.ndarray, skel: _Skeleton, h: float = 1e-5) -> np.ndarray:
-    grad = np.empty_like(p)
-    for axis in range(3):
-        offset = np.zeros(3)
-        offset[axis] = h
-        grad[:, axis] = (_hand_sdf(p + offset, skel) - _hand_sdf(p - offset, skel)) / (2 * h)
-    return grad
+def _thumb_dominates(p: np.ndarray, skel: _Skeleton) -> np.ndarray:
+    """[M] bool: the thumb is nearer than everything else (palm, fingers)."""
+    caps, _, group = _capsules(skel)
+    dist = _capsule_sdf(p, caps)
+    is_thumb = group == len(CHAINS) - 1
+    others = np.minimum(_palm_sdf(p), dist[:, ~is_thumb].min(axis=1))
+    return dist[:, is_thumb].min(axis=1) < others
 
 
-def _project(p: np.ndarray, skel: _Skeleton, steps: int = 4) -> np.ndarray:
-    """Newton steps onto the zero level set along the SDF gradient."""
+def _cross_section(x: float, skel: _Skeleton, with_thumb: bool, samples: int = 180) -> np.ndarray:
+    """[samples, 3] outline of the hand in the plane at x, counter-clockwise about +x.
+
+    Rays from a point inside the palm, at angles phi from +y towards +z;
+    each stops at its first crossing of the surface (bisection).
+    """
+    centre = np.array([x, -0.003, -0.006])
+    phi = 2 * np.pi * np.arange(samples) / samples
+    dirs = np.stack([np.zeros(samples), np.cos(phi), np.sin(phi)], axis=1)
+    radii = np.arange(0.0, 0.075, 0.0015)
+    pts = centre + radii[None, :, None] * dirs[:, None, :]
+    inside = _hand_sdf(pts.reshape(-1, 3), skel, with_thumb).reshape(samples, len(radii)) < 0
+    first_out = np.argmax(~inside, axis=1)
+    lo, hi = radii[first_out - 1], radii[first_out]
+    for _ in range(10):
+        mid = 0.5 * (lo + hi)
+        out = _hand_sdf(centre + mid[:, None] * dirs, skel, with_thumb) >= 0
+        hi = np.where(out, mid, hi)
+        lo = np.where(out, lo, mid)
+    return centre + (0.5 * (lo + hi))[:, None] * dirs
+
+
+def _resample(outline: np.ndarray, start: float, stop: float, count: int) -> np.ndarray:
+    """[count, 3] points evenly spaced by arc length from fraction start to stop (may wrap)."""
+    closed = np.vstack([outline, outline[:1]])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    frac = np.linspace(start, stop, count) % 1.0 * cum[-1]
+    return np.stack([np.interp(frac, cum, closed[:, k]) for k in range(3)], axis=1)
+
+
+def _arc_fraction(outline: np.ndarray) -> np.ndarray:
+    closed = np.vstack([outline, outline[:1]])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    return cum[:-1] / cum[-1]
+
+
+def _sdf_with_gradient(p: np.ndarray, skel: _Skeleton, h: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+    """SDF [M] and its central-difference gradient [M, 3], in one batched evaluation."""
+    offsets = np.concatenate([np.zeros((1, 3)), np.eye(3) * h, -np.eye(3) * h])  # [7, 3]
+    values = _hand_sdf((p[None] + offsets[:, None]).reshape(-1, 3), skel).reshape(7, -1)
+    return values[0], ((values[1:4] - values[4:7]) / (2 * h)).T
+
+
+def _project(p: np.ndarray, skel: _Skeleton, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Newton steps onto the zero level set; returns points and unit normals."""
     for _ in range(steps):
-        f = _hand_sdf(p, skel)
-        g = _sdf_gradient(p, skel)
+        f, g = _sdf_with_gradient(p, skel)
         p = p - (f / np.maximum((g * g).sum(axis=1), 1e-12))[:, None] * g
-    return p
+    return p, _unit(g)
 
 
 # ---------------------------------------------------------------------------
@@ -318,22 +412,60 @@ def _digit_tube(
     mb.cap(prev, pole, forward=True)
 
 
-def _palm_row(x: float, half_width: float, y: float, count: int, z_shift: float = 0.0) -> np.ndarray:
-    z = np.linspace(-half_width, half_width, count) + z_shift
-    return np.stack([np.full(count, x), np.full(count, y), z], axis=1)
+def _angles(points: np.ndarray, x: float) -> np.ndarray:
+    """Polar angle about the ray-cast centre, phi from +y towards +z, in [0, 2 pi)."""
+    return np.arctan2(points[:, 2] + 0.006, points[:, 1] + 0.003) % (2 * np.pi)
+
+
+def _at_angles(outline: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """Points of a ray-cast outline (uniform in angle) at the given angles."""
+    samples = len(outline)
+    grid = 2 * np.pi * np.arange(samples + 1) / samples
+    closed = np.vstack([outline, outline[:1]])
+    phi = phi % (2 * np.pi)
+    return np.stack([np.interp(phi, grid, closed[:, k]) for k in range(3)], axis=1)
+
+
+def _thenar_ring(x: float, skel: _Skeleton, rows: int, arc: int) -> np.ndarray:
+    """[2 rows + arc, 3] palm ring proximal to the thumb split.
+
+    Order d_0..d_R, p_R..p_0 over the palm and t_1..t_arc over the part of
+    the outline where the thumb (thenar) dominates, so that at the split the
+    t's and the chord d_0 -> p_0 encircle the thumb.
+    """
+    outline = _cross_section(x, skel, with_thumb=True)
+    frac = _arc_fraction(outline)
+    dominant = _thumb_dominates(outline, skel)
+    phi = 2 * np.pi * np.arange(len(outline)) / len(outline)
+    lo, hi = np.radians(215.0), np.radians(265.0)  # default window: palmar-radial corner
+    if dominant.sum() >= 0.08 * len(outline):
+        window = phi[dominant]
+        lo, hi = max(window.min(), np.radians(150.0)), min(window.max(), np.radians(285.0))
+    f_lo, f_hi = np.interp([lo, hi], phi, frac)
+    palm = _resample(outline, f_hi, f_lo + 1.0, 2 * rows)
+    thumb = _resample(outline, f_lo, f_hi, arc + 2)[1:-1]
+    return np.vstack([palm, thumb])
 
 
 def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Initial vertices [V, 3], faces [F, 3] and part ids [V] (0 palm, c+1 chain c)."""
+    """Initial vertices [V, 3], faces [F, 3] and part ids [V] (0 palm, c+1 chain c).
+
+    Palm rings are ordered d_0..d_R (dorsal row, radial to ulnar), p_R..p_0
+    (palmar row back), then, proximal to the thumb split, the thumb arc
+    t_1..t_10 from the palm side round the radial side: counter-clockwise
+    about +x. Their initial points lie on ray-cast cross-sections of the SDF.
+    """
     mb = _MeshBuilder()
     chain_of = {name: c for c, (name, _) in enumerate(CHAINS)}
     rows = 4 * (_HALF - 1) + 1  # dorsal (or palmar) vertices across the knuckles
+    arc = _RING - 2
 
-    # Knuckle ring: the four finger root loops side by side, sharing the
-    # vertices where neighbouring fingers meet (the chord ends).
+    # Knuckle ring: the four finger root loops side by side. Neighbouring
+    # loops share the edge between their last and first dorsal/palmar
+    # vertices: it lies on the crease where the two fingers meet.
     dorsal = np.zeros((rows, 3))
     palmar = np.zeros((rows, 3))
-    counts = np.zeros(rows)
+    counts = np.zeros((rows, 1))
     loop_phases = np.radians(165.0 - 30.0 * np.arange(_RING))
     for f, name in enumerate(_Z_ORDER):
         c = chain_of[name]
@@ -345,20 +477,33 @@ def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray
         dorsal[span] += pts[:_HALF]
         palmar[span] += pts[_HALF:][::-1]
         counts[span] += 1
-    dorsal /= counts[:, None]
-    palmar /= counts[:, None]
-    knuckle_d = mb.add(dorsal, 0)
-    knuckle_p = mb.add(palmar, 0)
-
-    # Palm rings between the thumb split and the knuckles: d0..dR, pR..p0.
-    split_d = mb.add(_palm_row(_SPLIT_X, 0.036, 0.0125, rows), 0)
-    split_p = mb.add(_palm_row(_SPLIT_X, 0.036, -0.0135, rows), 0)
-    prev = np.concatenate([split_d, split_p[::-1]])
+    knuckle_d = mb.add(dorsal / counts, 0)
+    knuckle_p = mb.add(palmar / counts, 0)
     knuckle_loop = np.concatenate([knuckle_d, knuckle_p[::-1]])
-    start_pts = np.array([mb.points[i] for i in prev])
-    end_pts = np.array([mb.points[i] for i in knuckle_loop])
-    for a in (1.0 / 3.0, 2.0 / 3.0):
-        ring = mb.add((1 - a) * start_pts + a * end_pts, 0)
+
+    # The split ring: palm rows plus the thumb root arc.
+    split_pts = _thenar_ring(_SPLIT_X, skel, rows, arc)
+    split_ring = mb.add(split_pts, 0)
+    split_rows = split_ring[: 2 * rows]
+    thumb_root = np.concatenate([[split_ring[2 * rows - 1]], split_ring[2 * rows :], [split_ring[0]]])
+
+    # Palm rings from the split to the knuckles: each vertex keeps a polar
+    # angle between its split and knuckle angles, on that x's palm outline.
+    phi_split = _angles(split_pts[: 2 * rows], _SPLIT_X)
+    knuckle_pts = np.array([mb.points[i] for i in knuckle_loop])
+    phi_knuckle = _angles(knuckle_pts, 0.0)
+    # Unwrap both sequences the same way so that interpolation keeps the order.
+    phi_split = np.unwrap(phi_split)
+    phi_knuckle = np.unwrap(phi_knuckle)
+    phi_knuckle += 2 * np.pi * np.round((phi_split[0] - phi_knuckle[0]) / (2 * np.pi))
+    prev = split_rows
+    x_knuckle = knuckle_pts[:, 0]
+    for a in (0.35, 0.7):
+        x = (1 - a) * _SPLIT_X + a * float(x_knuckle.mean())
+        outline = _cross_section(x, skel, with_thumb=False)
+        pts = _at_angles(outline, (1 - a) * phi_split + a * phi_knuckle)
+        pts[:, 0] = (1 - a) * _SPLIT_X + a * x_knuckle
+        ring = mb.add(pts, 0)
         mb.strip(prev, ring)
         prev = ring
     mb.strip(prev, knuckle_loop)
@@ -369,41 +514,14 @@ def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray
         c = chain_of[name]
         _digit_tube(mb, root, c, skel, s_start=-0.25 * float(skel.radii[c, 0]))
 
-    # Thumb root loop: p0, t1..t10, d0 around the thumb axis where it crosses
-    # the split plane; the chord d0 -> p0 is the thumb-index web.
-    c_thumb = chain_of["thumb"]
-    cmc = skel.joints[CHAINS[c_thumb][1][0]]
-    d1 = _unit(skel.joints[CHAINS[c_thumb][1][1]] - cmc)
-    s_split = (_SPLIT_X - cmc[0]) / d1[0]
-    axis_pt = cmc + s_split * d1
-    arc = _RING - 2
-    psi = np.radians(-90.0 + 180.0 * np.arange(1, arc + 1) / (arc + 1))
-    radius = skel.radii[c_thumb, 1] * 1.15
-    thumb_arc = np.stack(
-        [np.full(arc, _SPLIT_X), axis_pt[1] + radius * np.sin(psi), axis_pt[2] - radius * np.cos(psi)], axis=1
-    )
-    split_t = mb.add(thumb_arc, 0)
-    thumb_root = np.concatenate([[split_p[0]], split_t, [split_d[0]]])
-
-    # Palm rings from the wrist to the split: d0..dR, pR..p0, t1..t10.
-    split_ring = np.concatenate([split_d, split_p[::-1], split_t])
-    split_pts = np.array([mb.points[i] for i in split_ring])
-    sections = []
-    for x, scale in ((0.032, 0.93), (0.014, 0.86), (-0.004, 0.80)):
-        pts = split_pts.copy()
-        pts[:, 0] = x
-        pts[:, 2] = scale * (pts[:, 2] + 0.002) - 0.002
-        # The thumb arc pulls in towards the palm edge away from the thumb.
-        pts[-arc:, 1] = 0.6 * pts[-arc:, 1]
-        sections.append(pts)
+    # Palm rings from the split back to the wrist, around the thenar.
     prev = split_ring
-    wrist = split_ring
-    for pts in sections:
-        ring = mb.add(pts, 0)
-        # Rings are generated distal-to-proximal: the proximal ring is "behind".
+    for x in (0.040, 0.030, 0.020, 0.010, 0.001, -0.006):
+        ring = mb.add(_thenar_ring(x, skel, rows, arc), 0)
+        # Rings are generated distal to proximal: the new ring is "behind".
         mb.strip(ring, prev)
         prev = ring
-        wrist = ring
+    wrist = prev
 
     # Wrist cap: two shrinking rings and a pole, joined by zippers.
     wrist_pts = np.array([mb.points[i] for i in wrist])
@@ -412,7 +530,7 @@ def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray
     param = np.concatenate([[0.0], np.cumsum(seg)])[:-1] / seg.sum()
     centre = wrist_pts.mean(axis=0)
     outer, outer_param = wrist, param
-    for count, shrink, dx in ((32, 0.72, -0.006), (12, 0.38, -0.010)):
+    for count, shrink, dx in ((36, 0.72, -0.005), (14, 0.38, -0.009)):
         p_new = np.arange(count) / count
         resampled = np.stack([np.interp(p_new, np.append(param, 1.0), closed[:, k]) for k in range(3)], axis=1)
         pts = centre + shrink * (resampled - centre)
@@ -420,10 +538,13 @@ def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray
         inner = mb.add(pts, 0)
         mb.zipper(inner, p_new, outer, outer_param)
         outer, outer_param = inner, p_new
-    pole = mb.add((centre + np.array([-0.012, 0.0, 0.0]))[None], 0)[0]
+    pole = mb.add((centre + np.array([-0.011, 0.0, 0.0]))[None], 0)[0]
     mb.cap(outer, pole, forward=False)
 
-    _digit_tube(mb, thumb_root, c_thumb, skel, s_start=s_split)
+    thumb = CHAINS[chain_of["thumb"]][1]
+    cmc = skel.joints[thumb[0]]
+    s_split = float((np.array([mb.points[i] for i in thumb_root]).mean(axis=0) - cmc) @ _unit(skel.joints[thumb[1]] - cmc))
+    _digit_tube(mb, thumb_root, chain_of["thumb"], skel, s_start=s_split)
     return np.array(mb.points), np.array(mb.faces, dtype=np.int64), np.array(mb.parts, dtype=np.int64)
 
 
@@ -440,23 +561,17 @@ def _neighbour_matrix(faces: np.ndarray, num_vertices: int) -> sp.csr_matrix:
 def _relax(points: np.ndarray, faces: np.ndarray, skel: _Skeleton, rounds: int = 10) -> np.ndarray:
     """Project onto the SDF, then alternate tangential smoothing and projection."""
     avg = _neighbour_matrix(faces, len(points))
-    p = _project(points, skel, steps=6)
+    p, normals = _project(points, skel, steps=5)
     for _ in range(rounds):
-        n = _unit(_sdf_gradient(p, skel))
         delta = avg @ p - p
-        delta -= (delta * n).sum(axis=1, keepdims=True) * n
-        p = _project(p + 0.6 * delta, skel, steps=2)
-    return p
+        delta -= (delta * normals).sum(axis=1, keepdims=True) * normals
+        p, normals = _project(p + 0.6 * delta, skel, steps=1)
+    return _project(p, skel, steps=2)[0]
 
 
 # ---------------------------------------------------------------------------
 # Skinning weights, joint regressor, shape directions
 # ---------------------------------------------------------------------------
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
 def _chain_param(points: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Arc length of the closest polyline point (extended before its start) and distance."""
     seg = np.diff(poly, axis=0)
@@ -644,7 +759,7 @@ def _pose_pca(joints: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(20260)
     frames = joint_frames(joints, side)  # [16, 3, 3]
     lo, hi = limit_boxes()  # [15, 3] each, local (flex, abduction, twist)
-    count = 4000
+    count = 2000
     curl = rng.uniform(0.0, 1.0, size=(count, 5))
     grip = rng.uniform(0.0, 1.0, size=(count, 1))
     local = np.zeros((count, 15, 3))
@@ -657,8 +772,12 @@ def _pose_pca(joints: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
             local[:, j, 1:] = lo[j, 1:] + span[1:] * rng.uniform(0.3, 0.7, size=(count, 2))
     poses = np.einsum("jab,njb->nja", frames[1:], local).reshape(count, 45)
     mean = poses.mean(axis=0)
-    _, _, vt = np.linalg.svd(poses - mean, full_matrices=False)
-    return vt, mean
+    centred = poses - mean
+    _, vectors = np.linalg.eigh(centred.T @ centred)
+    components = vectors[:, ::-1].T
+    # Fix each component's sign (largest entry positive) so the basis is reproducible.
+    biggest = components[np.arange(45), np.abs(components).argmax(axis=1)]
+    return components * np.sign(biggest)[:, None], mean
 
 
 # ---------------------------------------------------------------------------
