@@ -196,3 +196,18 @@ def test_contact_errors():
         ContactAccumulator([[0, 1, 2]], 3, "left", reduce="sum")
     with pytest.raises(ConfigError, match="missing field"):
         AccumulatedContact.from_dict({"side": "left"})
+
+
+def test_more_contact_errors():
+    with pytest.raises(ConfigError, match="InstantContact.from_dict: missing field"):
+        InstantContact.from_dict({"side": "left"})
+    with pytest.raises(ConfigError, match="hand_normals has 1 rows, hand_means has 2"):
+        instant_contacts(np.zeros((2, 3)), np.zeros((1, 3)), [0, 0], np.zeros((1, 3)), "left", 0)
+    with pytest.raises(ConfigError, match=r"frame_maps: faces must be \[F, 3\]"):
+        frame_maps([0], [1.0], [0, 1, 2], 3)
+    with pytest.raises(ConfigError, match="frame_maps: reduce must be"):
+        frame_maps([0], [1.0], [[0, 1, 2]], 3, reduce="sum")
+    with pytest.raises(ConfigError, match="ContactAccumulator: side must be"):
+        ContactAccumulator([[0, 1, 2]], 3, "both")
+    with pytest.raises(ConfigError, match=r"ContactAccumulator: faces must be \[F, 3\]"):
+        ContactAccumulator([0, 1, 2], 3, "left")

@@ -191,3 +191,23 @@ def test_loss_errors():
         normal_consistency_loss(torch.zeros(1, 3, 3, 3), torch.ones(1, 3, 3, 1), torch.ones(1, 3, 3, 1),
                                 torch.eye(3)[None], torch.eye(3)[None])
     assert math.isfinite(float(scale_regularizer(torch.zeros(0, 2))))
+
+
+@pytest.mark.parametrize(
+    "call,match",
+    [
+        (lambda: gaussian_window(4), "size must be odd and positive"),
+        (lambda: l1_loss(torch.zeros(3), torch.zeros(3)), r"expected \[B, H, W, D\] or \[H, W, D\]"),
+        (lambda: ssim_map(torch.zeros(4, 4, 1), torch.zeros(4, 5, 1)), "ssim: image shapes differ"),
+        (lambda: depth_to_normals(torch.ones(3, 3, 1), torch.eye(4)), r"K must be \[3, 3\] or \[1, 3, 3\]"),
+        (lambda: normal_consistency_loss(torch.zeros(1, 3, 3, 3), torch.ones(1, 3, 4, 1), torch.ones(1, 3, 3, 1),
+                                         torch.eye(3)[None]), r"expected normals \[C, H, W, 3\]"),
+        (lambda: visible_from_radii(torch.ones(3)), r"radii must be \[C, N\]"),
+        (lambda: position_regularizer(torch.zeros(3, 2)), r"local_means must be \[N, 3\]"),
+        (lambda: scale_regularizer(torch.zeros(3, 3)), r"local_log_scales must be \[N, 2\]"),
+        (lambda: isotropy_loss(torch.zeros(3, 3)), r"scales must be \[N, 2\]"),
+    ],
+)
+def test_more_loss_errors(call, match):
+    with pytest.raises(ConfigError, match=match):
+        call()

@@ -178,3 +178,18 @@ def test_metric_errors():
         manus_contact_metrics(np.zeros(3), np.zeros(3), np.zeros((3, 3)), [[0, 1, 2]], [])
     with pytest.raises(ConfigError, match=r"expected two \[V\] maps"):
         vertex_contact_metrics(np.zeros(3), np.zeros(4))
+
+
+def test_more_metric_errors():
+    with pytest.raises(ConfigError, match=r"image must be \[H, W\] or \[H, W, D\]"):
+        psnr(np.zeros(4), np.zeros(4))
+    with pytest.raises(ConfigError, match="ssim: image shapes differ"):
+        ssim(np.zeros((12, 12)), np.zeros((12, 13)))
+    with pytest.raises(ConfigError, match="data_range must be positive"):
+        ssim(np.zeros((12, 12)), np.zeros((12, 12)), data_range=0.0)
+    with pytest.raises(ConfigError, match=r"vertices must be \[V, 3\]"):
+        render_vertex_values(np.zeros((3, 2)), [[0, 1, 2]], np.zeros(3), _camera())
+    with pytest.raises(ConfigError, match=r"faces must be \[F, 3\]"):
+        render_vertex_values(np.zeros((3, 3)), [0, 1, 2], np.zeros(3), _camera())
+    with pytest.raises(ConfigError, match=r"manus_contact_metrics: expected two \[V\] maps"):
+        manus_contact_metrics(np.zeros(3), np.zeros(4), np.zeros((3, 3)), [[0, 1, 2]], [_camera()])

@@ -179,3 +179,16 @@ def test_world_gradcheck_float64():
 
     inputs = (verts.clone().requires_grad_(True), *(local[k].requires_grad_(True) for k in ("means", "quats", "scales")))
     assert torch.autograd.gradcheck(fn, inputs)
+
+
+@pytest.mark.parametrize(
+    "call,match",
+    [
+        (lambda: quat_multiply(torch.zeros(2, 3), torch.zeros(2, 4)), r"quat_multiply\(a\): expected last dimension 4"),
+        (lambda: quat_to_matrix(torch.zeros(5)), "expected last dimension 4, got shape"),
+        (lambda: matrix_to_quat(torch.zeros(2, 3, 4)), r"expected \[\.\.\., 3, 3\]"),
+    ],
+)
+def test_rotation_errors(call, match):
+    with pytest.raises(ConfigError, match=match):
+        call()

@@ -102,3 +102,15 @@ def test_object_errors():
         obj.init_pose_from_previous(0)
     with pytest.raises(ConfigError, match=r"frame 5 outside \[0, 2\)"):
         obj.world(5)
+
+
+def test_object_constructor_errors():
+    means, quats, scales, colors = torch.zeros(4, 3), torch.zeros(4, 4), torch.zeros(4, 2), torch.zeros(4, 3)
+    with pytest.raises(ConfigError, match=r"expected means \[N, 3\], quats \[N, 4\]"):
+        ObjectSurfels(means, quats[:3], scales, colors, num_frames=1)
+    with pytest.raises(ConfigError, match="'num_frames' must be >= 1"):
+        ObjectSurfels(means, quats, scales, colors, num_frames=0)
+    with pytest.raises(ConfigError, match="'init_opacity' must be in"):
+        ObjectSurfels(means, quats, scales, colors, num_frames=1, init_opacity=0.0)
+    with pytest.raises(ConfigError, match=r"expected pose_quats \[2, 4\]"):
+        ObjectSurfels(means, quats, scales, colors, num_frames=2, pose_quats=torch.zeros(3, 4))

@@ -88,3 +88,12 @@ def test_refine_errors():
         mlp(means, quats, scales, frame=2)
     with pytest.raises(ConfigError, match=r"expected means \[N, 3\]"):
         mlp(means, quats[:, :3], scales, frame=0)
+
+
+def test_more_refine_errors():
+    with pytest.raises(ConfigError, match="num_freqs must be >= 0"):
+        positional_encoding(torch.zeros(2, 3), -1)
+    with pytest.raises(ConfigError, match="depth and width must be >= 1"):
+        RefinementMLP(num_frames=2, config=RefineConfig(depth=0))
+    with pytest.raises(ConfigError, match=r"'center' must have shape \(3,\)"):
+        RefinementMLP(num_frames=2, center=(0.0, 0.0))

@@ -434,3 +434,31 @@ def test_restore_params_errors():
     bad["means"] = torch.zeros(3, 2)
     with pytest.raises(ConfigError, match="'means' has shape"):
         restore_params(params, bad)
+
+
+def test_more_strategy_errors():
+    params, optimizers = _group(3)
+    with pytest.raises(ConfigError, match="does not hold that parameter"):
+        other = torch.optim.Adam([nn.Parameter(torch.zeros(3, 3))])
+        remove(params, {**optimizers, "means": other}, {}, torch.zeros(3, dtype=torch.bool))
+    with pytest.raises(ConfigError, match="split_scale_factor"):
+        DefaultStrategy(split_scale_factor=0.0)
+    with pytest.raises(ConfigError, match="grad_factor"):
+        ContactGuidedStrategy(grad_factor=0.0)
+    params, optimizers = _group(3)
+    without_quats = {k: v for k, v in params.items() if k != "quats"}
+    with pytest.raises(ConfigError, match="params lack 'quats'"):
+        DefaultStrategy().check_sanity(without_quats, optimizers)
+    uneven = dict(params)
+    uneven["colors"] = nn.Parameter(torch.zeros(4, 3))
+    with pytest.raises(ConfigError, match=r"params\['colors'\] has 4 rows, means has 3"):
+        DefaultStrategy().check_sanity(uneven, optimizers)
+    without_faces = {k: v for k, v in params.items() if k != "face_ids"}
+    with pytest.raises(ConfigError, match="params lack 'face_ids'"):
+        BindingStrategy().check_sanity(without_faces, optimizers)
+    with pytest.raises(ConfigError, match=r"hand_means must be \[N, 3\]"):
+        contact_voxel_mask(torch.zeros(2, 2), torch.zeros(1, 3), 0.1)
+    info = _info(torch.ones(3))
+    info["grad_threshold_scale"] = torch.ones(2)
+    with pytest.raises(ConfigError, match=r"grad_threshold_scale must be \[3\]"):
+        DefaultStrategy(refine_start_iter=0, refine_every=1).step_post_backward(params, optimizers, {}, 1, info)

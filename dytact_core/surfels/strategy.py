@@ -231,7 +231,9 @@ class DefaultStrategy:
     split in two; surfels with opacity < `prune_opa` are pruned, and after
     the first opacity reset also those larger than `prune_scale3d` x scene
     scale. Every `reset_every` steps opacities are clamped to
-    `reset_opacity`. `enabled=False` turns all of it off.
+    `reset_opacity`. `enabled=False` turns all of it off. `absgrad` reads
+    gsplat's ``.absgrad`` of ``info[key_for_gradient]`` instead of ``.grad``
+    (it does not apply when `info` carries the ``key + "_grad"`` slice).
     """
 
     enabled: bool = True
