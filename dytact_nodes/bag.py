@@ -336,12 +336,13 @@ class _Channel(NamedTuple):
 
 
 class _Index(NamedTuple):
-    """Where one chunk is and which times it holds."""
+    """Where one chunk is, which times and (when indexed) which channels it holds."""
 
     start_ns: int
     end_ns: int
     offset: int
     length: int
+    channels: frozenset[int]
 
 
 def _remaining(f: io.BufferedReader) -> int:
@@ -393,8 +394,9 @@ class BagReader:
     Attributes
     ----------
     skipped : collections.Counter
-        Counted skips by reason: ``truncated``, ``corrupt_chunk``,
-        ``unknown_type``, ``undecodable``, ``no_summary``.
+        Counted skips by reason: ``no_summary`` (read linearly),
+        ``truncated``, ``corrupt_chunk``, ``unknown_channel``,
+        ``unknown_type``, ``undecodable``.
 
     Examples
     --------
@@ -419,7 +421,10 @@ class BagReader:
         self._deserialize = None
         try:
             for i, file in enumerate(self.files):
-                self._handles.append(open(file, "rb"))
+                try:
+                    self._handles.append(open(file, "rb"))
+                except OSError as exc:
+                    raise BagError(f"{file}: cannot open ({exc.strerror})") from None
                 self._open_file(i)
         except BaseException:
             self.close()
@@ -499,16 +504,21 @@ class BagReader:
         f = self._handles[i]
         f.seek(0)
         summary = SeekingReader(f, record_size_limit=os.fstat(f.fileno()).st_size).get_summary()
-        if summary is None or (not summary.chunk_indexes and summary.channels):
-            raise ValueError("no summary section or no chunk index")
+        if summary is None:
+            raise ValueError("the file has no summary section")
         for sid, s in summary.schemas.items():
             self._schemas[(i, sid)] = _Schema(s.name, s.encoding, bytes(s.data))
         for cid, c in summary.channels.items():
             self._channels[(i, cid)] = _Channel(c.topic, c.schema_id, c.message_encoding, dict(c.metadata))
-        self._indexes.append(sorted(
-            (_Index(c.message_start_time, c.message_end_time, c.chunk_start_offset, c.chunk_length)
-             for c in summary.chunk_indexes), key=lambda c: (c.start_ns, c.offset)))
         stats = summary.statistics
+        if not summary.chunk_indexes and (stats is None or stats.message_count > 0):
+            # Messages outside chunks (an unchunked file) have no index: read them linearly.
+            self._indexes.append(None)
+        else:
+            self._indexes.append(sorted(
+                (_Index(c.message_start_time, c.message_end_time, c.chunk_start_offset, c.chunk_length,
+                        frozenset(c.message_index_offsets))
+                 for c in summary.chunk_indexes), key=lambda c: (c.start_ns, c.offset)))
         if stats is not None:
             for cid, n in stats.channel_message_counts.items():
                 if (i, cid) in self._channels:
@@ -559,20 +569,23 @@ class BagReader:
         return out
 
     def time_range(self) -> tuple[int, int]:
-        """``(first, last)`` log time in ns over all indexed chunks (0, 0 when empty)."""
-        starts, ends = [], []
-        for idx in self._indexes:
-            if idx:
-                starts.append(min(c.start_ns for c in idx))
-                ends.append(max(c.end_ns for c in idx))
-        if len(starts) < len(self._indexes):
-            times = [m.log_time_ns for m in self.messages()]
-            return (min(times), max(times)) if times else (0, 0)
-        return (min(starts), max(ends)) if starts else (0, 0)
+        """``(first, last)`` log time in ns, from the chunk indexes ((0, 0) when empty).
+
+        A file without a readable summary is scanned.
+        """
+        if any(idx is None for idx in self._indexes):
+            first, last = 2**63, -1
+            for m in self.messages():
+                first, last = min(first, m.log_time_ns), max(last, m.log_time_ns)
+            return (first, last) if last >= 0 else (0, 0)
+        chunks = [c for idx in self._indexes for c in idx]
+        if not chunks:
+            return (0, 0)
+        return min(c.start_ns for c in chunks), max(c.end_ns for c in chunks)
 
     # -- messages --------------------------------------------------------
 
-    def _chunk_records(self, i: int, body: memoryview, where: str) -> Iterator[tuple[int, int, int, memoryview]]:
+    def _chunk_records(self, i: int, body: memoryview) -> Iterator[tuple[int, int, int, memoryview]]:
         """Decompress one chunk body; yield (log_time, file, channel, data) for its messages."""
         _, _, size, crc = _CHUNK_HEAD.unpack_from(body, 0)
         compression, pos = _read_str(body, _CHUNK_HEAD.size)
@@ -632,7 +645,7 @@ class BagReader:
             op, n = _RECORD_HEAD.unpack_from(raw, 0)
             if op != _OP_CHUNK or n + _RECORD_HEAD.size != idx.length:
                 raise ValueError(f"index points at opcode {op:#x} of {n} bytes, not a chunk")
-            return list(self._chunk_records(i, memoryview(raw)[_RECORD_HEAD.size:], where))
+            return list(self._chunk_records(i, memoryview(raw)[_RECORD_HEAD.size:]))
         except Exception as exc:  # any damage inside one chunk costs that chunk only
             self._skip("corrupt_chunk", f"{where} is corrupt ({exc!s:.200})")
             return []
@@ -673,7 +686,7 @@ class BagReader:
                     cid, _, log_time, _ = _MESSAGE_HEAD.unpack_from(view, 0)
                     yield log_time, i, cid, view[_MESSAGE_HEAD.size:]
                 elif op == _OP_CHUNK:
-                    records = list(self._chunk_records(i, view, f"{self.files[i]}: chunk at {offset}"))
+                    records = list(self._chunk_records(i, view))
                     if not definitions_only:
                         yield from records
             except Exception as exc:
@@ -686,6 +699,10 @@ class BagReader:
         assert indexes is not None
         # Heap entries: (time, kind, seq, item); kind 0 (chunk) sorts before 1 (message) at equal
         # times so a chunk starting at t is opened before any message at t is released.
+        if topics is not None:
+            wanted = {cid for (fi, cid), ch in self._channels.items() if fi == i and ch.topic in topics}
+            # A chunk without message indexes may hold anything; one with them lists its channels.
+            indexes = [c for c in indexes if not c.channels or c.channels & wanted]
         heap: list[tuple[int, int, int, Any]] = [(c.start_ns, 0, k, c) for k, c in enumerate(indexes)]
         heapq.heapify(heap)
         seq = len(heap)
@@ -722,6 +739,22 @@ class BagReader:
                 schema = self._schemas.get((fi, channel.schema_id))
                 yield BagMessage(channel.topic, schema.name if schema else "", log_time, data)
 
+    def _class_of(self, message: BagMessage) -> type:
+        if not message.type_name:
+            raise BagError(f"{self.path}: topic {message.topic!r} has no schema")
+        return message_class(message.type_name)
+
+    def _deserialize_as(self, message: BagMessage, cls: type) -> Any:
+        if self._deserialize is None:
+            from rclpy.serialization import deserialize_message
+
+            self._deserialize = deserialize_message
+        try:
+            return self._deserialize(bytes(message.data), cls)
+        except Exception as exc:  # rclpy raises several types for malformed CDR
+            raise BagError(f"{self.path}: topic {message.topic!r} at {message.log_time_ns} ns: "
+                           f"payload does not deserialize as {message.type_name} ({exc!s:.200})") from None
+
     def decode(self, message: BagMessage) -> Any:
         """Deserialize one message into its rclpy class.
 
@@ -730,28 +763,21 @@ class BagReader:
         BagError
             The type is unknown here or the payload does not deserialize.
         """
-        if self._deserialize is None:
-            from rclpy.serialization import deserialize_message
-
-            self._deserialize = deserialize_message
-        cls = message_class(message.type_name) if message.type_name else None
-        if cls is None:
-            raise BagError(f"{self.path}: topic {message.topic!r} has no schema")
-        try:
-            return self._deserialize(bytes(message.data), cls)
-        except Exception as exc:
-            raise BagError(f"{self.path}: topic {message.topic!r} at {message.log_time_ns} ns: "
-                           f"payload does not deserialize as {message.type_name} ({exc!s:.200})") from None
+        return self._deserialize_as(message, self._class_of(message))
 
     def decoded(self, topics: Iterable[str] | None = None) -> Iterator[DecodedMessage]:
-        """Decoded messages; unknown types and bad payloads are counted, logged skips
-        (or :class:`BagError` when strict)."""
+        """Decoded messages; unknown types (``unknown_type``) and bad payloads
+        (``undecodable``) are counted, logged skips, or :class:`BagError` when strict."""
         for m in self.messages(topics):
             try:
-                msg = self.decode(m)
+                cls = self._class_of(m)
             except BagError as exc:
-                reason = "undecodable" if "deserialize" in str(exc) else "unknown_type"
-                self._skip(reason, str(exc))
+                self._skip("unknown_type", str(exc))
+                continue
+            try:
+                msg = self._deserialize_as(m, cls)
+            except BagError as exc:
+                self._skip("undecodable", str(exc))
                 continue
             yield DecodedMessage(m.topic, m.type_name, m.log_time_ns, msg)
 

@@ -71,6 +71,8 @@ _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _IMAGE = re.compile(r"^/capture/([^/]+)/image_raw$")
 _MANO = re.compile(r"^/hand/(left|right)/mano$")
 MANO_KEYS = ("global_orient", "hand_pose", "betas", "transl")
+COLOR_ENCODINGS = ("rgb8", "bgr8")
+MASK_ENCODINGS = ("mono8",)
 
 
 def camera_topics(name: str) -> dict[str, str]:
@@ -277,9 +279,11 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     for m in reader.messages(wanted):
         try:
             if m.topic.endswith("/image_raw") or m.topic.endswith("/mask"):
-                want = ("rgb8", "bgr8") if m.topic.endswith("/image_raw") else ("mono8",)
+                allowed = COLOR_ENCODINGS if m.topic.endswith("/image_raw") else MASK_ENCODINGS
                 view = image_from_cdr(m.data, where=f"{where}: topic {m.topic!r}")
-                _check_encoding(view.image, want, f"{where}: topic {m.topic!r}")
+                if view.encoding not in allowed:
+                    raise BagError(f"{where}: topic {m.topic!r} at {view.stamp_ns} ns: field 'encoding' is "
+                                   f"{view.encoding!r}, expected one of {list(allowed)}")
                 sets += sync.add(m.topic, view.stamp_ns, np.array(view.image))
                 continue
             msg = reader.decode(m)
@@ -322,6 +326,10 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
             if (int(info.width), int(info.height)) != (cam.width, cam.height):
                 raise BagError(f"{where}: topic {topics_c['camera_info']!r} at {s.stamp_ns} ns changes size to "
                                f"{info.width}x{info.height} from {cam.width}x{cam.height}")
+            k = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
+            if not np.allclose(k, cam.K, rtol=0, atol=1e-9):
+                raise BagError(f"{where}: topic {topics_c['camera_info']!r} at {s.stamp_ns} ns changes field 'k' "
+                               f"to {k.reshape(-1).tolist()} (DyTact needs a fixed calibration)")
             for kind, out in (("image_raw", images), ("mask", masks)):
                 if kind == "mask" and not has_masks:
                     continue
@@ -354,13 +362,6 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
 
 def _stamp(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
-
-
-def _check_encoding(image: np.ndarray, allowed: tuple[str, ...], where: str) -> None:
-    """Colour topics must carry 3 channels and masks 1 (image_from_cdr already rejected unknown encodings)."""
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    if (channels == 3) != (allowed != ("mono8",)):
-        raise BagError(f"{where}: field 'encoding' gives {channels} channel(s), expected one of {list(allowed)}")
 
 
 def _exact_calibration(cam: Camera, record: dict[str, Any], where: str) -> Camera:

@@ -153,6 +153,7 @@ class ImageView(NamedTuple):
 
     stamp_ns: int
     frame_id: str
+    encoding: str
     image: np.ndarray  # [H, W, 3] RGB or [H, W]
 
 
@@ -185,7 +186,7 @@ def image_from_cdr(data: bytes | memoryview, where: str = "image") -> ImageView:
     if pos + size > len(buf):
         raise BagError(f"{where}: field 'data' claims {size} bytes, message has {len(buf) - pos}")
     pixels = _image_array(buf[pos:pos + size], height, width, encoding, step, where)
-    return ImageView(sec * _NS + nanosec, frame_id, pixels)
+    return ImageView(sec * _NS + nanosec, frame_id, encoding, pixels)
 
 
 # ---------------------------------------------------------------------------

@@ -145,14 +145,6 @@ def test_rosbags_reads_our_bags(tmp_path, suffix):
 
     msgs = sample_messages(4)
     path = write_bag(tmp_path / f"ours{suffix}", msgs, chunk_size=400)
-    if suffix == ".mcap":
-        # rosbags reads a bare .mcap only through a bag directory; give it one without metadata.yaml
-        # being ours: a copy of the file under the rosbag2 naming convention with our metadata.
-        d = tmp_path / "as_dir"
-        with BagWriter(d) as w:
-            for t, m, s in msgs:
-                w.write(t, m, s)
-        path = d
     with AnyReader([path], default_typestore=_typestore()) as reader:
         got = [(c.topic, t, reader.deserialize(raw, c.msgtype)) for c, t, raw in reader.messages()]
         qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
@@ -455,3 +447,44 @@ def test_fuzzed_bags_give_bag_errors_or_skips_only(tmp_path, edits, cut):
             bag.metadata()
     except BagError:
         pass
+
+
+def test_empty_bag_and_topic_without_messages(tmp_path):
+    with BagWriter(tmp_path / "empty.mcap"):
+        pass
+    with BagReader(tmp_path / "empty.mcap") as bag:
+        assert bag.topics == {} and list(bag.messages()) == [] and bag.time_range() == (0, 0)
+    with BagWriter(tmp_path / "quiet.mcap") as w:
+        w.add_topic(IMG, "sensor_msgs/msg/Image")
+    with BagReader(tmp_path / "quiet.mcap") as bag:
+        assert bag.topics[IMG].count == 0 and list(bag.messages()) == [] and not bag.skipped
+
+
+def test_closed_reader_says_so(tmp_path, good_bag):
+    path, _ = good_bag
+    bag = BagReader(path)
+    bag.close()
+    with pytest.raises(BagError, match="reader is closed"):
+        list(bag.messages())
+
+
+def test_unchunked_mcap_is_read_without_complaint(tmp_path):
+    from mcap.writer import Writer
+
+    msgs = sample_messages(3)
+    with open(tmp_path / "flat.mcap", "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start(profile="ros2", library="test")
+        sid = w.register_schema("sensor_msgs/msg/Image", "ros2msg",
+                                message_definition("sensor_msgs/msg/Image").text.encode())
+        cid = w.register_channel(IMG, "cdr", sid)
+        for topic, msg, stamp in msgs:
+            if topic == IMG:
+                from rclpy.serialization import serialize_message
+
+                w.add_message(cid, log_time=stamp, data=serialize_message(msg), publish_time=stamp)
+        w.finish()
+    with BagReader(tmp_path / "flat.mcap") as bag:
+        got = list(bag.decoded())
+        assert [g.log_time_ns for g in got] == [s for t, _, s in msgs if t == IMG]
+        assert bag.topics[IMG].count == 3 and not bag.skipped

@@ -155,7 +155,8 @@ def test_mono_image_on_a_colour_topic(tmp_path, source):
         return [(topic, msg, stamp)]
 
     bad = rewrite(source[1], tmp_path / "bad.mcap", edit)
-    with pytest.raises(BagError, match=r"cam0/image_raw.*1 channel\(s\), expected one of \['rgb8', 'bgr8'\]"):
+    with pytest.raises(BagError, match=r"cam0/image_raw' at \d+ ns: field 'encoding' is 'mono8', "
+                                       r"expected one of \['rgb8', 'bgr8'\]"):
         bag_to_capture_dir(bad, tmp_path / "out")
 
 
@@ -264,6 +265,21 @@ def test_nan_in_camera_info(tmp_path, source):
 
     bad = rewrite(source[1], tmp_path / "bad.mcap", edit)
     with pytest.raises(BagError, match=r"'/capture/cam0/camera_info'.*field 'k' has non-finite values"):
+        bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_calibration_that_changes_over_time(tmp_path, source):
+    from test_bag_support import STAMP0
+
+    def edit(topic, msg, stamp):
+        if topic == "/capture/cam1/camera_info" and stamp > STAMP0:
+            k = list(msg.k)
+            k[0] *= 1.01
+            msg.k = k
+        return [(topic, msg, stamp)]
+
+    bad = rewrite(source[1], tmp_path / "bad.mcap", edit)
+    with pytest.raises(BagError, match=r"'/capture/cam1/camera_info' at \d+ ns changes field 'k'"):
         bag_to_capture_dir(bad, tmp_path / "out")
 
 

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
 
 from dytact_core.cameras import Camera, dome_rig, intrinsics
@@ -388,3 +390,14 @@ def test_writer_registers_type_from_message(tmp_path):
     with BagReader(tmp_path / "a.mcap") as bag:
         assert bag.topics["/x"].type_name == "sensor_msgs/msg/Image"
     
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.binary(max_size=200), st.booleans())
+def test_image_fast_path_fuzz_gives_bag_errors_only(data, with_header):
+    payload = (b"\x00\x01\x00\x00" + data) if with_header else data
+    try:
+        view = image_from_cdr(payload)
+    except BagError:
+        return
+    assert view.image.dtype == np.uint8
