@@ -488,3 +488,40 @@ def test_unchunked_mcap_is_read_without_complaint(tmp_path):
         got = list(bag.decoded())
         assert [g.log_time_ns for g in got] == [s for t, _, s in msgs if t == IMG]
         assert bag.topics[IMG].count == 3 and not bag.skipped
+
+
+def test_more_refused_inputs(tmp_path, monkeypatch):
+    from dytact_nodes import bag as bag_module
+
+    with pytest.raises(BagError, match="chunk_size 0 must be positive"):
+        BagWriter(tmp_path / "a.mcap", chunk_size=0)
+    d = tmp_path / "dir"
+    d.mkdir()
+    (d / "metadata.yaml").write_text("just: [unbalanced\n")
+    with pytest.raises(BagError, match="metadata.yaml: not rosbag2 metadata"):
+        BagReader(d)
+    path = write_bag(tmp_path / "ok.mcap", sample_messages(1))
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(bag_module, "open", refuse, raising=False)
+    with pytest.raises(BagError, match=r"ok\.mcap: cannot open \(Permission denied\)"):
+        BagReader(path)
+
+
+def test_channel_without_schema(tmp_path):
+    from mcap.writer import Writer
+
+    with open(tmp_path / "noschema.mcap", "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="test")
+        cid = w.register_channel("/raw", "cdr", 0)
+        w.add_message(cid, log_time=1, data=b"\x00\x01\x00\x00", publish_time=1)
+        w.finish()
+    with BagReader(tmp_path / "noschema.mcap") as bag:
+        (m,) = list(bag.messages())
+        assert m.type_name == "" and bytes(m.data) == b"\x00\x01\x00\x00"
+        with pytest.raises(BagError, match="topic '/raw' has no schema"):
+            bag.decode(m)
+        assert list(bag.decoded()) == [] and bag.skipped == {"unknown_type": 1}

@@ -97,10 +97,17 @@ def test_other_readers_see_the_capture(source):
 
 # -- broken bags ---------------------------------------------------------------------
 
-def rewrite(src: Path, dst: Path, edit) -> Path:
-    """Copy a bag message by message; edit(topic, msg, stamp) returns [(topic, msg, stamp)] (msg may be raw bytes)."""
+def rewrite(src: Path, dst: Path, edit, metadata=None, register_all: bool = False) -> Path:
+    """Copy a bag message by message; edit(topic, msg, stamp) returns [(topic, msg, stamp)] (msg may be raw bytes).
+
+    ``metadata`` replaces the copied metadata records; ``register_all`` keeps topics whose messages were dropped.
+    """
     with BagReader(src) as reader, BagWriter(dst) as writer:
         types = {t: i.type_name for t, i in reader.topics.items()}
+        if register_all:
+            for topic, type_name in types.items():
+                if topic != "/tf_static":
+                    writer.add_topic(topic, type_name)
         for m in reader.messages():
             try:
                 msg = reader.decode(m)
@@ -117,7 +124,8 @@ def rewrite(src: Path, dst: Path, edit) -> Path:
                     writer.write_raw(topic, new, stamp)
                 else:
                     writer.write(topic, new, stamp)
-        for name, meta in reader.metadata().items():
+        records = reader.metadata() if metadata is None else metadata
+        for name, meta in records.items():
             if name != "rosbag2":
                 writer.add_metadata(name, meta)
         for name, data in reader.attachments().items():
@@ -198,6 +206,31 @@ def test_camera_without_extrinsics(tmp_path, source):
                   lambda t, m, s: [] if t == "/capture/cam0/extrinsics" else [(t, m, s)])
     with pytest.raises(BagError, match=r"no '/capture/cam0/extrinsics' topic"):
         bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_extrinsics_topic_without_a_message(tmp_path, source):
+    bad = rewrite(source[1], tmp_path / "bad.mcap",
+                  lambda t, m, s: [] if t == "/capture/cam1/extrinsics" else [(t, m, s)], register_all=True)
+    with pytest.raises(BagError, match=r"topic '/capture/cam1/extrinsics' has no message"):
+        bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_capture_record_that_is_not_json(tmp_path, source):
+    bad = rewrite(source[1], tmp_path / "bad.mcap", keep, metadata={"dytact/capture": {"meta": "{oops"}})
+    with pytest.raises(BagError, match=r"metadata 'dytact/capture' is not JSON"):
+        bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_camera_names_must_be_topic_tokens(tmp_path):
+    from dataclasses import replace
+
+    from test_bag_support import make_capture
+    from dytact_nodes.capture_bag import write_capture
+
+    cap = make_capture(gt=False)
+    cap.cameras[1] = replace(cap.cameras[1], name="cam 1")
+    with BagWriter(tmp_path / "x.mcap") as w, pytest.raises(BagError, match=r"camera name 'cam 1' is not a valid"):
+        write_capture(w, cap)
 
 
 def _drop_name(name):
@@ -404,6 +437,8 @@ def test_cli_errors_are_one_line(tmp_path, dytact, capsys):
     assert "capture folder does not exist" in capsys.readouterr().err
     assert dytact(["bag", "to-capture", "--epsilon-ms", "-1", "a", "b"]) == 2
     assert "--epsilon-ms -1.0 must be >= 0" in capsys.readouterr().err
+    assert dytact(["bag", "from-capture", "--chunk-size", "0", "a", "b"]) == 2
+    assert "--chunk-size 0 must be positive" in capsys.readouterr().err
 
 
 def test_info_on_a_damaged_bag_reports_the_damage(tmp_path, source, dytact, capsys):

@@ -401,3 +401,33 @@ def test_image_fast_path_fuzz_gives_bag_errors_only(data, with_header):
     except BagError:
         return
     assert view.image.dtype == np.uint8
+
+
+def test_more_refused_inputs():
+    from sensor_msgs.msg import PointCloud2, PointField
+
+    from dytact_nodes.convert import set_stamp
+    from dytact_nodes.msgdefs import _parse_field_type
+
+    with pytest.raises(BagError, match="stamp -5 ns is negative"):
+        set_stamp(image_to_msg(np.zeros((1, 1), np.uint8), 0, "f", "mono8").header.stamp, -5)
+    data = serialize_message(image_to_msg(np.zeros((4, 4, 3), np.uint8), 0, "f"))
+    with pytest.raises(BagError, match="field 'data' claims 48 bytes, message has 10"):
+        image_from_cdr(data[:-38])
+    bad = PointCloud2(height=1, width=2, point_step=4, row_step=4, data=bytes(8),
+                      fields=[PointField(name="x", offset=0, datatype=7, count=1)])
+    with pytest.raises(BagError, match="field 'row_step' is 4, smaller than width \\* point_step = 8"):
+        pointcloud_from_msg(bad)
+    with pytest.raises(BagError, match="wstring"):
+        _parse_field_type("wstring")
+    with pytest.raises(BagError, match=r"Nope\.json does not exist"):
+        computed_type_hash("sensor_msgs/msg/Nope")
+
+
+def test_corrupt_installed_type_description(tmp_path, monkeypatch):
+    from dytact_nodes import msgdefs
+
+    (tmp_path / "Bad.json").write_text("{not json")
+    monkeypatch.setattr(msgdefs, "_msg_dir", lambda pkg: tmp_path)
+    with pytest.raises(BagError, match=r"Bad\.json is not JSON"):
+        computed_type_hash("fakepkg/msg/Bad")
