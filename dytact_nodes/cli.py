@@ -16,6 +16,7 @@ from dytact_core.errors import DytactError
 # Modules that add subcommands, in --help order.
 COMMAND_MODULES = [
     "dytact_core.synth.cli",
+    "dytact_core.fit.cli",
     "dytact_nodes.bag_cli",
 ]
 

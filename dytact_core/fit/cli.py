@@ -1,0 +1,108 @@
+"""`dytact fit CAPTURE_DIR --out DIR`: fit a capture and write its contacts."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from dytact_core.errors import ConfigError
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """["iterations=100", "density.enabled=false"] -> {"iterations": 100, "density.enabled": False}."""
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set: expected KEY=VALUE, got {item!r}")
+        try:
+            value = json.loads(text.lower() if text.lower() in ("true", "false", "null") else text)
+        except json.JSONDecodeError:
+            value = text
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def add_fit_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by every command that fits (fit, eval, demo, nodes)."""
+    p.add_argument("--preset", default="cpu", help="paper | cpu | tiny (default cpu)")
+    p.add_argument("--iterations", type=int, default=None, help="steps per window (default: the preset's)")
+    p.add_argument("--window", type=int, default=0, help="frames per window, 0 = all (default 0)")
+    p.add_argument("--stride", type=int, default=None, help="frames between window starts (default: window)")
+    p.add_argument("--mano-dir", default=None, help="folder with MANO_*.pkl (uses the official MANO model)")
+    p.add_argument("--device", default=None, help="torch device (default cpu)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override any config field, e.g. --set density.contact_guided=false")
+
+
+def config_from_args(args: argparse.Namespace):
+    from dytact_core.fit import preset
+
+    overrides = parse_overrides(args.set)
+    if args.iterations is not None:
+        overrides["iterations"] = args.iterations
+    if args.mano_dir is not None:
+        overrides.update(hand_model="mano", mano_dir=args.mano_dir)
+    if args.device is not None:
+        overrides["device"] = args.device
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    return preset(args.preset, **overrides)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "fit",
+        help="fit a capture and write its contacts",
+        description="Fit hand and object surfels to a capture folder (see `dytact synth`) window by "
+                    "window, then write contacts.npz (schema in dytact_core/export.py), the model "
+                    "checkpoint and a summary.",
+    )
+    p.add_argument("capture", type=Path, help="capture folder")
+    p.add_argument("--out", required=True, type=Path, help="output folder")
+    add_fit_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import numpy as np
+
+    from dytact_core.capture import load_capture
+    from dytact_core.export import contacts_to_arrays, save_contacts
+    from dytact_core.fit import save_checkpoint
+    from dytact_core.pipeline import estimate_contacts
+
+    config = config_from_args(args)
+    capture = load_capture(args.capture)
+    capture.validate()
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"fit: field '--out' is {str(args.out)!r}, which exists and is not a folder")
+    args.out.mkdir(parents=True, exist_ok=True)
+    print(f"fitting {args.capture}: {capture.num_frames} frames, {capture.num_cameras} cameras, "
+          f"hands {sorted(capture.hands)}, preset {config.preset}, {config.iterations} steps per window")
+    t0 = time.perf_counter()
+    result = estimate_contacts(capture, config, window=args.window, stride=args.stride)
+    seconds = time.perf_counter() - t0
+    save_contacts(args.out / "contacts.npz",
+                  contacts_to_arrays(result.instant, result.accumulated, result.stamps_ns, config.tau))
+    save_checkpoint(result.state, args.out / "checkpoint.pt")
+    counts = [{side: len(c) for side, c in frame.items()} for frame in result.instant]
+    summary = {
+        "capture": str(args.capture), "frames": capture.num_frames, "config": config.to_dict(),
+        "fit_seconds": seconds, "fit_seconds_per_frame": seconds / capture.num_frames,
+        "surfels": result.state.model.num_surfels(),
+        "model_mb": result.state.model.size_bytes() / 2**20,
+        "contact_points_per_frame": counts,
+    }
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    for j, c in enumerate(counts):
+        print(f"  frame {j:3d}  stamp {int(result.stamps_ns[j])}  contact points " +
+              "  ".join(f"{s}={n}" for s, n in c.items()))
+    for side, acc in result.accumulated.items():
+        print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact")
+    print(f"fit took {seconds:.1f} s ({seconds / capture.num_frames:.2f} s per frame), "
+          f"{summary['surfels']} surfels, {summary['model_mb']:.2f} MB -> {args.out}")
+    return 0
