@@ -428,7 +428,7 @@ def _fuzz_source(tmp: Path) -> bytes:
     return _FUZZ_SOURCE["bag"]
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(edits=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=6),
        cut=st.one_of(st.none(), st.floats(0, 1)))
 def test_fuzzed_bags_give_bag_errors_or_skips_only(tmp_path, edits, cut):
