@@ -710,7 +710,9 @@ class BagReader:
             t, kind, _, item = heapq.heappop(heap)
             if kind == 0:
                 for rec in self._load_chunk(i, item):
-                    if topics is None or self._channels[(i, rec[2])].topic in topics:
+                    channel = self._channels.get((i, rec[2]))
+                    # Unknown channels go through, so messages() can count them.
+                    if topics is None or channel is None or channel.topic in topics:
                         heapq.heappush(heap, (rec[0], 1, seq, rec))
                         seq += 1
             else:

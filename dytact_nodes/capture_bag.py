@@ -221,9 +221,20 @@ def _record(reader: BagReader) -> dict[str, Any]:
     if raw is None:
         return {}
     try:
-        return {k: json.loads(v) if k not in ("version", "num_frames") else v for k, v in raw.items()}
+        record = {k: json.loads(v) if k not in ("version", "num_frames") else v for k, v in raw.items()}
     except json.JSONDecodeError as exc:
         raise BagError(f"{reader.path}: metadata {CAPTURE_RECORD!r} is not JSON ({exc})") from None
+    shapes = {
+        "camera_names": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
+        "cameras": lambda v: isinstance(v, list) and all(isinstance(x, dict) for x in v),
+        "mano_dtypes": lambda v: isinstance(v, dict) and all(isinstance(x, dict) for x in v.values()),
+        "meta": lambda v: isinstance(v, dict),
+    }
+    for key, ok in shapes.items():
+        if key in record and not ok(record[key]):
+            raise BagError(f"{reader.path}: metadata {CAPTURE_RECORD!r} field {key!r} has the wrong form: "
+                           f"{str(record[key])[:80]!r}")
+    return record
 
 
 def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = False) -> BagCapture:
@@ -339,12 +350,11 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
                                    f"{img.shape[1]}x{img.shape[0]}, camera_info says {cam.width}x{cam.height}")
                 out.append(img)
         frames.append(Frame(stamp_ns=int(s.stamp_ns), images=images, masks=masks if has_masks else None))
-    dtypes = record.get("mano_dtypes", {})
     hands = {}
     for side in sides:
         per = [s.messages[mano_topic(side)].payload for s in sets]
         hands[side] = ManoSequence(side, *(
-            np.stack([p[k] for p in per]).astype(dtypes.get(side, {}).get(k, "float64")) for k in MANO_KEYS))
+            np.stack([p[k] for p in per]).astype(_mano_dtype(record, side, k, where)) for k in MANO_KEYS))
     if cloud is None:
         raise BagError(f"{where}: topic {INIT_CLOUD!r} has no message (the object initialization is required)")
     points = np.stack([cloud[k].astype(np.float64) for k in "xyz"], axis=1)
@@ -360,6 +370,15 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     return BagCapture(capture, gt_files, skipped)
 
 
+def _mano_dtype(record: dict[str, Any], side: str, key: str, where: str) -> str:
+    """The dtype the capture stored for one MANO array (float64 for bags from elsewhere)."""
+    name = record.get("mano_dtypes", {}).get(side, {}).get(key, "float64")
+    if name not in ("float32", "float64"):
+        raise BagError(f"{where}: metadata {CAPTURE_RECORD!r} field 'mano_dtypes' has {name!r} for "
+                       f"{side} {key}, expected 'float32' or 'float64'")
+    return name
+
+
 def _stamp(msg: Any) -> int:
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
 
@@ -368,7 +387,10 @@ def _exact_calibration(cam: Camera, record: dict[str, Any], where: str) -> Camer
     """The bit-exact calibration from the capture record when it agrees with the topics."""
     for d in record.get("cameras", []):
         if d.get("name") == cam.name:
-            exact = Camera.from_dict(d, where=f"{where}: metadata {CAPTURE_RECORD!r}")
+            try:
+                exact = Camera.from_dict(d, where=f"{where}: metadata {CAPTURE_RECORD!r}")
+            except DytactError as exc:
+                raise BagError(str(exc)) from None
             same = (exact.width, exact.height) == (cam.width, cam.height) and all(
                 np.allclose(getattr(exact, k), getattr(cam, k), rtol=0, atol=1e-9) for k in ("K", "R", "t"))
             if same:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from dytact_core.capture import load_capture
 from dytact_core.errors import BagError
@@ -454,3 +456,53 @@ def test_metadata_record_is_json(source):
         record = reader.metadata()["dytact/capture"]
     assert json.loads(record["camera_names"]) == ["cam0", "cam1"]
     assert json.loads(record["mano_dtypes"])["right"]["betas"] == "float32"
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("camera_names", '"cam0"', "field 'camera_names' has the wrong form"),
+    ("cameras", "[1, 2]", "field 'cameras' has the wrong form"),
+    ("mano_dtypes", '{"right": {"betas": "int8"}}', r"'mano_dtypes' has 'int8' for right betas"),
+    ("meta", "[]", "field 'meta' has the wrong form"),
+])
+def test_capture_record_with_wrong_fields(tmp_path, source, field, value, match):
+    with BagReader(source[1]) as reader:
+        record = reader.metadata()["dytact/capture"]
+    record[field] = value
+    bad = rewrite(source[1], tmp_path / "bad.mcap", keep, metadata={"dytact/capture": record})
+    with pytest.raises(BagError, match=match):
+        bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_exact_calibration_record_that_is_not_a_camera(tmp_path, source):
+    with BagReader(source[1]) as reader:
+        record = reader.metadata()["dytact/capture"]
+    cams = json.loads(record["cameras"])
+    del cams[0]["height"]
+    record["cameras"] = json.dumps(cams)
+    bad = rewrite(source[1], tmp_path / "bad.mcap", keep, metadata={"dytact/capture": record})
+    with pytest.raises(BagError, match=r"camera entry is missing field\(s\) \['height'\]"):
+        bag_to_capture_dir(bad, tmp_path / "out")
+
+
+_FUZZ: dict[str, bytes] = {}
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(edits=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), min_size=1, max_size=6),
+       skip_bad=st.booleans())
+def test_fuzzed_capture_bags_give_bag_errors_only(tmp_path, edits, skip_bad):
+    if "bag" not in _FUZZ:
+        src = make_capture_dir(tmp_path / "fuzz_src", size=(8, 6))
+        # Uncompressed, so that edits land in message payloads rather than only breaking zstd frames.
+        _FUZZ["bag"] = capture_dir_to_bag(src, tmp_path / "fuzz.mcap", compression="none",
+                                          chunk_size=2000).read_bytes()
+    data = bytearray(_FUZZ["bag"])
+    for where, value in edits:
+        data[min(int(where * len(data)), len(data) - 1)] = value
+    path = tmp_path / "f.mcap"
+    path.write_bytes(bytes(data))
+    try:
+        with BagReader(path) as reader:
+            read_capture(reader, skip_bad=skip_bad)
+    except BagError:
+        pass
