@@ -117,3 +117,81 @@ def test_shape_errors_name_the_argument():
         model(zeros3, torch.zeros(2, 45), torch.zeros(2, 10), torch.zeros(2, 1, 3))
     with pytest.raises(HandModelError, match="hand_pose must be a torch tensor"):
         model(zeros3, np.zeros((2, 45)), torch.zeros(2, 10), zeros3)
+
+
+def test_build_is_deterministic():
+    from dytact_core.hands import procedural
+
+    first = procedural._right_hand.__wrapped__()
+    second = procedural._right_hand.__wrapped__()
+    for field in ("v_template", "faces", "shapedirs", "weights", "hands_components", "hands_mean"):
+        np.testing.assert_array_equal(getattr(first, field), getattr(second, field), err_msg=field)
+    np.testing.assert_array_equal(first.J_regressor.toarray(), second.J_regressor.toarray())
+
+
+def _shaped(beta_index: int, value: float = 1.0):
+    model = load_hand_model(dtype=torch.float64)
+    betas = torch.zeros(1, 10, dtype=torch.float64)
+    betas[0, beta_index] = value
+    zeros = torch.zeros(1, 3, dtype=torch.float64)
+    out = model(zeros, torch.zeros(1, 45, dtype=torch.float64), betas, zeros)
+    return out.vertices[0].numpy(), out.joints[0].numpy()
+
+
+def _axis_distance(vertices: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fraction along segment ab and distance to its line, per vertex."""
+    axis = (b - a) / np.linalg.norm(b - a)
+    rel = vertices - a
+    along = rel @ axis
+    return along / np.linalg.norm(b - a), np.linalg.norm(rel - along[:, None] * axis, axis=1)
+
+
+def _measures(vertices: np.ndarray, joints: np.ndarray) -> dict[str, float]:
+    tip = vertices[np.argmax(vertices[:, 0])]  # the middle fingertip is the most distal point
+    frac, radial = _axis_distance(vertices, joints[4], joints[5])
+    # Vertices around the middle proximal phalanx: nearer its axis than any other proximal phalanx.
+    others = np.min([_axis_distance(vertices, joints[j], joints[j + 1])[1] for j in (1, 7, 10)], axis=0)
+    ring = (frac > 0.3) & (frac < 0.7) & (radial < others) & (radial < 0.015)
+    return {
+        "finger_length": float(np.linalg.norm(tip - joints[4])),
+        "palm_length": float(np.linalg.norm(joints[4] - joints[0])),
+        "palm_width": float(np.linalg.norm(joints[1] - joints[7])),
+        "finger_radius": float(radial[ring].mean()),
+    }
+
+
+@pytest.mark.parametrize(
+    "beta, grows, ratio",
+    [
+        (0, "finger_length", 1.04),
+        (1, "finger_length", 1.05),
+        (2, "finger_radius", 1.08),
+        (3, "palm_width", 1.06),
+        (4, "palm_length", 1.05),
+    ],
+)
+def test_shape_directions_change_what_they_say(beta, grows, ratio):
+    rest = _measures(*_shaped(beta, 0.0))
+    shaped = _measures(*_shaped(beta, 1.0))
+    change = {k: shaped[k] / rest[k] for k in rest}
+    # 1 % slack: the measures are taken on the regressed joints and the surface.
+    assert abs(change[grows] - ratio) < 0.01, change
+    if beta == 0:
+        assert all(abs(c - 1.04) < 0.01 for c in change.values()), change
+    else:
+        others = [k for k in change if k != grows and not (beta == 3 and k == "finger_radius")]
+        assert all(abs(change[k] - 1.0) < 0.01 for k in others), change
+
+
+def test_overall_size_is_an_exact_scale_about_the_wrist():
+    rest_v, rest_j = _shaped(0, 0.0)
+    v, _ = _shaped(0, 2.0)
+    np.testing.assert_allclose(v, rest_j[0] + 1.08 * (rest_v - rest_j[0]), atol=1e-6)
+
+
+def test_all_ten_shape_directions_are_distinct():
+    shapedirs = build_procedural_hand("right").shapedirs.reshape(-1, 10)
+    norms = np.linalg.norm(shapedirs, axis=0)
+    assert (norms > 1e-3).all()
+    cosines = (shapedirs / norms).T @ (shapedirs / norms)
+    assert np.abs(cosines - np.eye(10)).max() < 0.95

@@ -2,9 +2,11 @@
 
 Limits are boxes on each joint's axis-angle vector expressed in an anatomical
 frame built from the rest joints: flexion about t x n (positive curls the
-finger towards the palm), abduction about the palm normal n, twist about the
-bone direction t. For the thumb, n leans 45 degrees from the palm normal
-towards the index finger (the thumb pulp's direction). Because the frames come from the rest skeleton, the same
+finger towards the palm), abduction about the palm normal n (positive moves a
+digit towards the radial, thumb side), twist about the bone direction t. For
+the thumb, n leans 45 degrees from the palm normal towards the index finger
+(the thumb pulp's direction), and positive abduction moves it away from the
+index. Because the frames come from the rest skeleton, the same
 limits serve the right hand, its mirror and the official MANO models.
 """
 from __future__ import annotations
@@ -50,17 +52,22 @@ def joint_frames(
     joints: np.ndarray,  # [16, 3] rest joints
     side: str,
 ) -> np.ndarray:  # [16, 3, 3]
-    """Anatomical frames; columns are (flexion axis, palm normal, bone direction).
+    """Anatomical frames; columns are the (flexion, abduction, twist) axes.
+
+    With t the bone direction and n the palmar normal: flexion = t x n,
+    abduction = -s n, twist = s t, where s is +1 for the right hand and -1
+    for the left. The frames are right-handed, and the left hand's are
+    exactly -M times the right's (M the mirror x -> -x), so a mirrored pose
+    has the same local coordinates and the same limits apply to both sides.
 
     Parameters
     ----------
     joints : (16, 3) rest-pose joints in MANO order.
-    side : "left" | "right"; the palm normal of a mirrored hand flips with
-        the handedness of the cross product.
+    side : "left" | "right".
 
     Returns
     -------
-    frames : (16, 3, 3) orthonormal; frame 0 (wrist) is the identity.
+    frames : (16, 3, 3) orthonormal, det +1; frame 0 (wrist) is the identity.
     """
     joints = np.asarray(joints, dtype=np.float64)
     if joints.shape != (NUM_JOINTS, 3):
@@ -87,8 +94,7 @@ def joint_frames(
             toward -= (toward @ t) * t
             n = n + toward / np.linalg.norm(toward)
             n /= np.linalg.norm(n)
-        flex = np.cross(t, n)
-        frames[k] = np.stack([flex, n, t], axis=1)
+        frames[k] = np.stack([np.cross(t, n), -sign * n, sign * t], axis=1)
     return frames
 
 

@@ -134,7 +134,7 @@ def grasp_pose_right() -> np.ndarray:
     curl = {1: 0.8, 2: 1.0, 3: 0.6, 4: 0.85, 5: 1.05, 6: 0.65, 7: 0.95, 8: 1.1, 9: 0.7, 10: 0.9, 11: 1.1, 12: 0.7}
     for joint, angle in curl.items():
         local[joint - 1, 0] = angle
-    local[12] = (0.5, 0.15, 0.0)  # thumb CMC: across the palm, towards the fingers
+    local[12] = (0.5, -0.15, 0.0)  # thumb CMC: across the palm, towards the fingers
     local[13, 0] = 0.45
     local[14, 0] = 0.55
     return np.einsum("jab,jb->ja", frames[1:], local).ravel()
