@@ -142,8 +142,9 @@ def _image_array(buffer: Any, height: int, width: int, encoding: str, step: int,
 def image_from_msg(msg: Any, where: str = "image") -> np.ndarray:
     """``sensor_msgs/Image`` -> (H, W, 3) uint8 RGB (rgb8, bgr8) or (H, W) uint8 (mono8).
 
-    The result is a read-only view of the message buffer where the layout
-    allows (no padding, rgb8/mono8); copy it to modify.
+    The result shares memory with the message buffer where the layout
+    allows (rgb8/mono8, with or without row padding); copy it before
+    changing either.
     """
     return _image_array(msg.data, int(msg.height), int(msg.width), str(msg.encoding), int(msg.step), where)
 

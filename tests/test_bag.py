@@ -18,7 +18,6 @@ from dytact_nodes.convert import (
     camera_to_msgs,
     image_from_msg,
     image_to_msg,
-    joint_state_to_mano,
     mano_to_joint_state,
     tf_message_cdr,
 )

@@ -384,8 +384,11 @@ def test_unknown_topics_are_ignored(tmp_path, source):
     from std_msgs.msg import String
 
     src, bag = source
-    bad = rewrite(bag, tmp_path / "extra.mcap",
-                  lambda t, m, s: [(t, m, s)] + ([("/chatter", String(data="hi"), s)] if t == "/hand/right/mano" else []))
+    def add_chatter(topic, msg, stamp):
+        extra = [("/chatter", String(data="hi"), stamp)] if topic == "/hand/right/mano" else []
+        return [(topic, msg, stamp)] + extra
+
+    bad = rewrite(bag, tmp_path / "extra.mcap", add_chatter)
     bag_to_capture_dir(bad, tmp_path / "back")
     assert files_of(src) == files_of(tmp_path / "back")
 
