@@ -71,6 +71,15 @@ _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 _IMAGE = re.compile(r"^/capture/([^/]+)/image_raw$")
 _MANO = re.compile(r"^/hand/(left|right)/mano$")
 MANO_KEYS = ("global_orient", "hand_pose", "betas", "transl")
+# Message type of each contract topic, by its last name component.
+_CONTRACT_TYPES = {
+    "image_raw": "sensor_msgs/msg/Image",
+    "mask": "sensor_msgs/msg/Image",
+    "camera_info": "sensor_msgs/msg/CameraInfo",
+    "extrinsics": "geometry_msgs/msg/TransformStamped",
+    "mano": "sensor_msgs/msg/JointState",
+    "init_cloud": "sensor_msgs/msg/PointCloud2",
+}
 COLOR_ENCODINGS = ("rgb8", "bgr8")
 MASK_ENCODINGS = ("mono8",)
 
@@ -287,6 +296,10 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     camera_of = {camera_topics(n)[k]: n for n in names for k in ("camera_info", "extrinsics", "image_raw", "mask")}
 
     wanted = set(frame_topics) | {camera_topics(n)["extrinsics"] for n in names} | {INIT_CLOUD}
+    for topic in sorted(wanted & set(topics)):
+        expected = _CONTRACT_TYPES[topic.rsplit("/", 1)[1]]
+        if topics[topic].type_name != expected:
+            raise BagError(f"{where}: topic {topic!r} has type {topics[topic].type_name!r}, expected {expected!r}")
     for m in reader.messages(wanted):
         try:
             if m.topic.endswith("/image_raw") or m.topic.endswith("/mask"):

@@ -509,3 +509,17 @@ def test_fuzzed_capture_bags_give_bag_errors_only(tmp_path, edits, skip_bad):
             read_capture(reader, skip_bad=skip_bad)
     except BagError:
         pass
+
+
+def test_contract_topic_with_the_wrong_type(tmp_path, source):
+    from sensor_msgs.msg import CompressedImage
+
+    def edit(topic, msg, stamp):
+        if topic == "/capture/cam0/image_raw":
+            msg = CompressedImage(header=msg.header, format="jpeg", data=b"\xff\xd8")
+        return [(topic, msg, stamp)]
+
+    bad = rewrite(source[1], tmp_path / "bad.mcap", edit)
+    with pytest.raises(BagError, match=r"topic '/capture/cam0/image_raw' has type 'sensor_msgs/msg/CompressedImage', "
+                                       r"expected 'sensor_msgs/msg/Image'"):
+        bag_to_capture_dir(bad, tmp_path / "out")
