@@ -1,0 +1,223 @@
+"""The contact benchmark: DyTact against the MANO-only baseline and its ablations.
+
+For each synthetic capture (sphere grasp, mug grasp, two-hand handover) it
+fits the full method and two ablations (no contact-guided density control,
+no refinement module), evaluates every row under the MANUS protocol and on
+held-out views, and writes a Markdown report with heatmaps and renders.
+`bench/contact_benchmark.py` and `dytact eval` both run it.
+"""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dytact_core.capture import Capture
+from dytact_core.evaluate import (
+    canonical_hand,
+    contact_metrics,
+    evaluation_cameras,
+    heldout_metrics,
+    mano_baseline,
+    mean_over_sides,
+)
+from dytact_core.fit import FitConfig, preset
+from dytact_core.fit.window import render_views
+from dytact_core.metrics import render_vertex_values
+from dytact_core.pipeline import estimate_contacts
+from dytact_core.synth import SynthConfig, generate_capture
+
+ROWS = ("MANO baseline", "DyTact full", "w/o contact-guided density", "w/o refinement")
+COLUMNS = ("mIoU", "F1", "vertex IoU", "vertex F1", "PSNR", "SSIM", "surfels", "MB", "fit s/frame")
+
+
+@dataclass(frozen=True)
+class BenchCase:
+    name: str
+    synth: SynthConfig
+
+
+def default_cases(frames: int = 12, views: int = 8, heldout: int = 2) -> list[BenchCase]:
+    """The three captures of the benchmark, at the synthesizer's automatic resolution
+    (the smallest with at most 1.4 mm per pixel at the hand)."""
+    common = dict(frames=frames, views=views, heldout_views=heldout, width=None, height=None)
+    return [
+        BenchCase("sphere grasp", SynthConfig(object="sphere", scenario="grasp", seed=0, **common)),
+        BenchCase("mug grasp", SynthConfig(object="mug", scenario="grasp", seed=1, **common)),
+        BenchCase("handover", SynthConfig(object="box", scenario="handover", seed=2, **common)),
+    ]
+
+
+def ablations(config: FitConfig) -> dict[str, FitConfig]:
+    return {
+        "DyTact full": config,
+        "w/o contact-guided density": config.override(**{"density.contact_guided": False}),
+        "w/o refinement": config.override(use_refine=False),
+    }
+
+
+def _heat(values: np.ndarray, coverage: np.ndarray) -> np.ndarray:
+    """(H, W) values in [0, 1] -> (H, W, 3) uint8: grey hand, dark red to yellow contact."""
+    v = np.clip(values, 0, 1)[..., None]
+    hot = np.concatenate([np.ones_like(v), v, np.zeros_like(v)], axis=-1) * (0.35 + 0.65 * v)
+    img = np.where(v > 0.05, hot, 0.55) * coverage[..., None]
+    return (img * 255).astype(np.uint8)
+
+
+def heatmap_panel(side: str, gt: np.ndarray, pred: np.ndarray, hand_model: str = "procedural") -> np.ndarray:
+    """Ground truth (top row) and predicted (bottom row) accumulated contact, four views."""
+    verts, faces = canonical_hand(side, hand_model)
+    cams = evaluation_cameras(verts, n=4, size=192)
+    rows = []
+    for values in (gt, pred):
+        tiles = []
+        for cam in cams:
+            img, cov = render_vertex_values(verts, faces, np.clip(values, 0, 1), cam, return_coverage=True)
+            tiles.append(_heat(img, cov))
+        rows.append(np.concatenate(tiles, axis=1))
+    return np.concatenate(rows, axis=0)
+
+
+def view_panel(state, capture: Capture, frame: int) -> np.ndarray:
+    """Held-out views at `frame`: truth (top) and the fitted model's render (bottom)."""
+    import torch
+
+    gt = capture.gt
+    cams = gt.heldout_cameras
+    viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
+    Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
+    renders = render_views(state.model, frame, viewmats, Ks, cams[0].width, cams[0].height).numpy()
+    truth = np.concatenate(gt.heldout_images[frame], axis=1)
+    pred = np.concatenate([(r * 255).round().astype(np.uint8) for r in renders], axis=1)
+    return np.concatenate([truth, pred], axis=0)
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
+
+
+def run_case(case: BenchCase, config: FitConfig, out: Path, log=print) -> dict[str, dict]:
+    """Every row of one capture; writes its PNGs into `out`."""
+    t0 = time.perf_counter()
+    capture = generate_capture(case.synth)
+    mm = capture.meta.get("mm_per_pixel_at_hand", {}).get("max", float("nan"))
+    log(f"[{case.name}] synthesized {capture.num_frames} frames x {capture.num_cameras} views at "
+        f"{capture.cameras[0].width}x{capture.cameras[0].height} in {time.perf_counter() - t0:.1f} s")
+    rows: dict[str, dict] = {}
+    base = mano_baseline(capture, config.hand_model, config.mano_dir)
+    m = contact_metrics(base, capture, hand_model=config.hand_model, mano_dir=config.mano_dir)
+    rows["MANO baseline"] = _row(m)
+    slug = case.name.replace(" ", "_")
+    for name, cfg in ablations(config).items():
+        t0 = time.perf_counter()
+        result = estimate_contacts(capture, cfg, progress=False)
+        seconds = time.perf_counter() - t0
+        pred = {s: a.per_vertex for s, a in result.accumulated.items()}
+        m = contact_metrics(pred, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
+        views = heldout_metrics(result.state.model, capture, backend=cfg.backend)
+        model = result.state.model
+        rows[name] = _row(m, views, model.num_surfels(), model.size_bytes() / 2**20, seconds / capture.num_frames)
+        log(f"[{case.name}] {name}: F1 {rows[name]['F1']:.3f}, PSNR {views['psnr']:.2f} dB, "
+            f"{seconds:.0f} s ({seconds / capture.num_frames:.1f} s/frame)")
+        if name == "DyTact full":
+            for side in pred:
+                panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model)
+                _write_png(out / f"{slug}_{side}_contact.png", panel)
+            grasp = int(np.argmax([c.sum() for c in capture.gt.contact["right" if "right" in pred else "left"]]))
+            _write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))
+    rows["_meta"] = {"frames": capture.num_frames, "views": capture.num_cameras,
+                     "resolution": f"{capture.cameras[0].width}x{capture.cameras[0].height}",
+                     "mm_per_pixel": mm, "slug": slug}
+    return rows
+
+
+def _row(metrics: dict, views: dict | None = None, surfels: int | None = None, mb: float | None = None,
+         sec: float | None = None) -> dict:
+    return {
+        "mIoU": mean_over_sides(metrics, "iou"), "F1": mean_over_sides(metrics, "f1"),
+        "vertex IoU": mean_over_sides(metrics, "vertex_iou"), "vertex F1": mean_over_sides(metrics, "vertex_f1"),
+        "PSNR": views["psnr"] if views else None, "SSIM": views["ssim"] if views else None,
+        "surfels": surfels, "MB": mb, "fit s/frame": sec,
+    }
+
+
+def _fmt(value) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, int):
+        return str(value)
+    return f"{value:.3f}" if abs(value) < 10 else f"{value:.2f}"
+
+
+def table(results: dict[str, dict]) -> str:
+    """Markdown table: one block of rows per capture."""
+    lines = ["| capture | method | " + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
+    for case, rows in results.items():
+        for name in ROWS:
+            lines.append(f"| {case} | {name} | " + " | ".join(_fmt(rows[name][c]) for c in COLUMNS) + " |")
+    return "\n".join(lines)
+
+
+def run_benchmark(out: Path, config: FitConfig | None = None, cases: list[BenchCase] | None = None,
+                  log=print) -> dict[str, dict]:
+    """Run every case, print the table and write `out/report.md` with its PNGs."""
+    config = config or preset("cpu")
+    cases = cases or default_cases()
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = {c.name: run_case(c, config, out, log) for c in cases}
+    total = time.perf_counter() - t0
+    text = table(results)
+    log(text)
+    log(f"benchmark took {total / 60:.1f} min")
+    (out / "results.json").write_text(json.dumps({"config": config.to_dict(), "results": results,
+                                                  "seconds": total}, indent=1, default=str))
+    (out / "report.md").write_text(_report(results, config, total, text, out))
+    return results
+
+
+def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path) -> str:
+    lines = [
+        "# DyTact contact benchmark", "",
+        f"Preset `{config.preset}`: {config.iterations} steps per window, {config.cameras_per_step or 'all'} "
+        f"cameras per step, refinement MLP {config.refine.depth}x{config.refine.width}, "
+        f"{config.surfels_per_face} surfels per face, tau = {config.tau * 1e3:.1f} mm. "
+        f"Total time {seconds / 60:.1f} min on this machine.", "",
+    ]
+    for case, rows in results.items():
+        meta = rows["_meta"]
+        lines.append(f"- {case}: {meta['frames']} frames, {meta['views']} training views at "
+                     f"{meta['resolution']} ({meta['mm_per_pixel']} mm per pixel at the hand, worst view)")
+    lines += ["", text, "",
+              "Contact metrics follow the MANUS protocol: accumulated maps clipped to [0, 1], rendered on the "
+              "canonical hand from 8 cameras around it, binarised at 0.5; per-vertex metrics need no "
+              "rendering. PSNR/SSIM are on held-out cameras, background masked to black.", ""]
+    for case, rows in results.items():
+        slug = rows["_meta"]["slug"]
+        lines.append(f"## {case}")
+        for png in sorted(out.glob(f"{slug}_*_contact.png")):
+            lines.append(f"Ground truth (top) and DyTact (bottom) accumulated contact: ![]({png.name})")
+        lines.append(f"Held-out views, truth (top) and render (bottom): ![]({slug}_views.png)")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("bench_out/contact"))
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--iterations", type=int, default=None)
+    p.add_argument("--frames", type=int, default=12)
+    p.add_argument("--views", type=int, default=8)
+    args = p.parse_args(argv)
+    cfg = preset(args.preset, **({"iterations": args.iterations} if args.iterations else {}))
+    run_benchmark(args.out, cfg, default_cases(args.frames, args.views),
+                  log=lambda s: print(s, flush=True, file=sys.stdout))
+    return 0
