@@ -89,7 +89,8 @@ def rasterize_mesh(
         raise RenderError(f"rasterize_mesh: field 'scale' must be a positive integer, got {scale!r}")
     W, H = camera.width * scale, camera.height * scale
     K = scaled_camera_matrix(camera, scale)
-    pc = vertices @ camera.R.T + camera.t  # [V, 3] camera frame
+    # einsum, not matmul: BLAS threading overhead dominates these skinny products.
+    pc = np.einsum("vi,ji->vj", vertices, camera.R) + camera.t  # [V, 3] camera frame
     tri = pc[faces]  # [F, 3, 3]
     keep = np.all(tri[:, :, 2] > near, axis=1)
     if cull_backfaces:
@@ -98,7 +99,7 @@ def rasterize_mesh(
     face_ids = np.nonzero(keep)[0]
     tri = tri[face_ids]
     z = tri[:, :, 2]  # [F', 3]
-    uv = (tri @ K.T)[:, :, :2] / z[:, :, None]  # [F', 3, 2]
+    uv = np.einsum("fki,ji->fkj", tri, K)[:, :, :2] / z[:, :, None]  # [F', 3, 2]
 
     # Pixel index range whose centres (i + 0.5) fall inside the bounding box.
     lo = np.ceil(uv.min(axis=1) - 0.5)
@@ -179,11 +180,15 @@ def interpolate(fragments: Fragments, faces: np.ndarray, attributes: np.ndarray)
 
 
 def box_downsample(image: np.ndarray, scale: int) -> np.ndarray:
-    """(s H, s W, ...) -> (H, W, ...) mean over s x s blocks."""
+    """(s H, s W, ...) -> (H, W, ...) float64 mean over s x s blocks."""
     if scale == 1:
-        return image
-    H, W = image.shape[0] // scale, image.shape[1] // scale
-    return image.reshape(H, scale, W, scale, *image.shape[2:]).mean(axis=(1, 3))
+        return image.astype(np.float64)
+    # Summing s^2 strided views is much faster than a mean over interleaved axes.
+    out = np.zeros((image.shape[0] // scale, image.shape[1] // scale, *image.shape[2:]))
+    for dy in range(scale):
+        for dx in range(scale):
+            out += image[dy::scale, dx::scale]
+    return out / (scale * scale)
 
 
 @dataclass(frozen=True)
@@ -262,19 +267,18 @@ def render_scene(
         else:
             raise RenderError(f"render_scene: mesh {k} has neither 'vertex_normals' nor 'normal'")
         n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        shade = lighting.ambient + lighting.diffuse * np.clip(n @ light, 0.0, None)
+        shade = lighting.ambient + lighting.diffuse * np.clip(np.einsum("pi,i->p", n, light), 0.0, None)
         color[sel] = mesh.albedo(attr) * shade[:, None]
         label[sel] = mesh.label
     s = supersample
     H, W = Hs // s, Ws // s
     image = box_downsample(color, s)
     image = np.clip(np.floor(image * 255.0 + 0.5), 0, 255).astype(np.uint8)
-    # Majority label per pixel over its sub-samples (background counts as label 0).
+    # Majority label per pixel over its sub-samples; foreground needs more than half of them.
     max_label = int(label.max())
-    votes = np.stack([(label == k).reshape(H, s, W, s).sum(axis=(1, 3)) for k in range(max_label + 1)], axis=-1)
-    fg = votes[..., 0] * 2 < s * s
+    cover = box_downsample(label > 0, s)
     if max_label == 0:
         return image, np.zeros((H, W), dtype=np.uint8)
-    fg_label = np.argmax(votes[..., 1:], axis=-1) + 1
-    labels = np.where(fg, fg_label, 0).astype(np.uint8)
+    votes = np.stack([box_downsample(label == k, s) for k in range(1, max_label + 1)], axis=-1)
+    labels = np.where(cover > 0.5, np.argmax(votes, axis=-1) + 1, 0).astype(np.uint8)
     return image, labels

@@ -95,7 +95,9 @@ def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 def _shade_variation(p: np.ndarray) -> np.ndarray:
     """A gentle smooth brightness variation so flat cells still carry photometric gradients."""
-    return 0.92 + 0.08 * np.sin(p @ np.array([61.0, -47.0, 83.0]) + 0.3) * np.cos(p @ np.array([-29.0, 71.0, 37.0]))
+    a = np.einsum("pi,i->p", p, np.array([61.0, -47.0, 83.0])) + 0.3
+    b = np.einsum("pi,i->p", p, np.array([-29.0, 71.0, 37.0]))
+    return 0.92 + 0.08 * np.sin(a) * np.cos(b)
 
 
 def _sphere_albedo(p: np.ndarray) -> np.ndarray:
@@ -209,7 +211,7 @@ def make_object(name: str) -> ObjectShape:
     import trimesh
 
     if name == "sphere":
-        r = 0.035
+        r = 0.042
         mesh = trimesh.creation.icosphere(subdivisions=4, radius=r)
         # Longest icosphere edge at level 4 subtends < 0.08 rad; sagitta r (1 - cos(a / 2)) plus margin.
         tol = r * (1 - np.cos(0.04)) * 1.5

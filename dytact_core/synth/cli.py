@@ -1,0 +1,100 @@
+"""`dytact synth`: write a synthetic capture with ground truth and print its summary."""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from dytact_core.errors import ConfigError
+
+
+def _resolution(text: str) -> tuple[int, int] | None:
+    """'auto', 'N' (square) or 'WxH'."""
+    if text == "auto":
+        return None
+    try:
+        if "x" in text:
+            w, h = text.lower().split("x")
+            return int(w), int(h)
+        n = int(text)
+        return n, n
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must be 'auto', N or WxH, got {text!r}") from None
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "synth",
+        help="synthesize a capture with exact ground truth",
+        description="Render a hand grasping (or handing over) an object on a camera dome, with exact "
+                    "ground-truth contact, tracker-noised MANO input and a noisy object sample.",
+    )
+    p.add_argument("--out", required=True, type=Path, help="output capture folder")
+    p.add_argument("--views", type=int, default=8, help="training cameras (default 8)")
+    p.add_argument("--heldout-views", type=int, default=2, help="held-out cameras (default 2)")
+    p.add_argument("--frames", type=int, default=16, help="frames (default 16)")
+    p.add_argument("--resolution", type=_resolution, default=None,
+                   help="'auto' (default: smallest size with <= 1.4 mm per pixel at the hand), N or WxH")
+    p.add_argument("--object", default="sphere", help="sphere | box | cylinder | mug (default sphere)")
+    p.add_argument("--scenario", default="grasp", help="grasp | handover (default grasp)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--noise-rot-deg", type=float, default=3.0, help="tracker rotation noise per joint (deg)")
+    p.add_argument("--noise-transl-mm", type=float, default=3.0, help="tracker translation noise (mm)")
+    p.add_argument("--noise-betas", type=float, default=0.5, help="tracker shape error (std per beta)")
+    p.set_defaults(func=run)
+
+
+def _folder_size(root: Path) -> int:
+    return sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import cv2
+    import numpy as np
+
+    from dytact_core.capture import save_capture
+    from dytact_core.synth.generate import SynthConfig, generate_capture, mm_per_pixel
+    from dytact_core.synth.sheet import contact_sheet, grasp_frame
+
+    if args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"synth: field '--out' is {str(args.out)!r}, which exists and is not a folder")
+    width, height = args.resolution if args.resolution else (None, None)
+    cfg = SynthConfig(views=args.views, heldout_views=args.heldout_views, frames=args.frames, width=width,
+                      height=height, object=args.object, scenario=args.scenario, seed=args.seed,
+                      noise_rot_deg=args.noise_rot_deg, noise_transl_mm=args.noise_transl_mm,
+                      noise_betas=args.noise_betas)
+    start = time.perf_counter()
+    capture = generate_capture(cfg)
+    t_gen = time.perf_counter() - start
+    save_capture(capture, args.out)
+    t_total = time.perf_counter() - start
+    frame = grasp_frame(capture)
+    sheet = contact_sheet(capture, frame)
+    cv2.imwrite(str(args.out / "contact_sheet.png"), np.ascontiguousarray(sheet[..., ::-1]))
+
+    cam = capture.cameras[0]
+    gt = capture.gt
+    hand_points = np.concatenate([v.mean(axis=1) for v in gt.hand_vertices.values()])
+    footprint = mm_per_pixel(capture.cameras, hand_points)
+    print(f"synthetic capture -> {args.out}")
+    print(f"  scenario {cfg.scenario}, object {cfg.object}, seed {cfg.seed}, hands {sorted(capture.hands)}")
+    print(f"  frames {capture.num_frames}, views {capture.num_cameras} training + {len(gt.heldout_cameras)} held out, "
+          f"resolution {cam.width}x{cam.height}")
+    print(f"  mm per pixel at the hand: max {footprint.max():.3f}, median {np.median(footprint):.3f}")
+    print(f"  contact (tau = {gt.tau * 1e3:.1f} mm), fraction of hand vertices per frame:")
+    phases = capture.meta["phases"]
+    sides = sorted(gt.distance)
+    print("    frame  phase            " + "  ".join(f"{s:>6}" for s in sides))
+    for t in range(capture.num_frames):
+        fr = "  ".join(f"{(gt.distance[s][t] < gt.tau).mean():6.3f}" for s in sides)
+        print(f"    {t:5d}  {phases[t]:<15}  {fr}")
+    for s in sides:
+        acc = gt.accumulated[s]
+        print(f"  {s}: {int((gt.contact_frames[s] > 0).sum())} vertices touch in some frame, "
+              f"max accumulated contact {acc.max():.2f}")
+    size = _folder_size(args.out)
+    print(f"  time: {t_gen:.1f} s to synthesize, {t_total:.1f} s with writing")
+    print(f"  size on disk: {size / 2**20:.2f} MiB")
+    print(f"  contact sheet (frame {frame}): {args.out / 'contact_sheet.png'}")
+    return 0
