@@ -34,7 +34,7 @@ import yaml
 
 from dytact_core.errors import BagError
 
-from .msgdefs import cdr_size, message_class, message_definition, normalize_type_name
+from .msgdefs import canonical_cdr, message_class, message_definition, normalize_type_name
 
 log = logging.getLogger(__name__)
 
@@ -236,10 +236,8 @@ class BagWriter:
             self._serialize = serialize_message
         if topic not in self._topics:
             self.add_topic(topic, type_name_of(msg))
-        data = self._serialize(msg)
-        # rclpy may append uninitialized bytes (see msgdefs.cdr_size); strict readers reject them.
-        size = cdr_size(msg)
-        self.write_raw(topic, data[:size] if size < len(data) else data, stamp_ns)
+        # rclpy's bytes may be over-long with uninitialized padding (see msgdefs.canonical_cdr).
+        self.write_raw(topic, canonical_cdr(msg, self._serialize(msg)), stamp_ns)
 
     def write_raw(self, topic: str, data: bytes, stamp_ns: int) -> None:
         """Write an already CDR-serialized payload on a registered topic."""

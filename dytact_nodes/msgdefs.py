@@ -250,8 +250,9 @@ def message_class(type_name: str) -> type:
 # ---------------------------------------------------------------------------
 # rclpy's serialize_message (Fast-CDR) reports a buffer a few bytes too long
 # when a message holds an empty sequence of 8-byte values (JointState's
-# velocity and effort, Marker's points...): the tail is uninitialized memory.
-# rosbags rejects such payloads, so the writer trims them to the exact size.
+# velocity and effort, Marker's points...), and leaves alignment padding
+# uninitialized: the same message gives different bytes each time. rosbags
+# rejects the long payloads; the writer trims them and zeroes the padding.
 _PRIMITIVE_SIZES = {
     "boolean": 1, "octet": 1, "char": 1, "byte": 1, "uint8": 1, "int8": 1,
     "int16": 2, "uint16": 2, "int32": 4, "uint32": 4, "float": 4,
@@ -290,73 +291,99 @@ def _layout(cls: type) -> tuple[tuple[str, _FieldType], ...]:
 
 
 @lru_cache(maxsize=None)
-def _fixed_layout(cls: type) -> tuple[int, int, int] | None:
-    """(size, max alignment, first field alignment) of a struct with no strings or sequences, else None."""
-    pos, top, first = 0, 1, None
+def _fixed_layout(cls: type) -> tuple[int, int, bool] | None:
+    """(size, alignment, packed) of a struct with no strings or sequences, else None.
+
+    The alignment is that of its first member, and ``packed`` says no
+    padding falls inside it, both for a start aligned to that member.
+    """
+    pos, first, packed = 0, None, True
     for _, ft in _layout(cls):
         if ft.container == "sequence" or ft.kind == "string":
             return None
+        count = ft.length if ft.container == "array" else 1
         if ft.kind == "primitive":
-            size = _PRIMITIVE_SIZES[ft.name]
-            pos += -pos % size
-            pos += size * (ft.length if ft.container == "array" else 1)
-            align = size
+            size = align = _PRIMITIVE_SIZES[ft.name]
         else:
             inner = _fixed_layout(message_class(ft.name))
-            if inner is None or inner[0] % inner[1]:
+            if inner is None or not inner[2] or inner[0] % inner[1]:
                 return None
-            pos += -pos % inner[2]
-            pos += inner[0] * (ft.length if ft.container == "array" else 1)
-            align = inner[2]
-        top = max(top, align)
+            size, align = inner[0], inner[1]
+        packed = packed and pos % align == 0
+        pos += -pos % align
+        pos += size * count
         first = align if first is None else first
     if first is None:
-        return (1, 1, 1)  # an empty struct is one padding byte in CDR
-    return pos, top, first
+        return None  # an empty struct is one padding byte in CDR: walk it
+    return pos, first, packed
 
 
-def _end(value: Any, ft: _FieldType, pos: int) -> int:
-    """CDR position after ``value`` of type ``ft`` serialized at ``pos`` (from the CDR origin)."""
+def _align(pos: int, n: int, pads: list[tuple[int, int]] | None) -> int:
+    gap = -pos % n
+    if gap and pads is not None:
+        pads.append((pos, pos + gap))
+    return pos + gap
+
+
+def _end(value: Any, ft: _FieldType, pos: int, pads: list[tuple[int, int]] | None) -> int:
+    """CDR position after ``value`` of type ``ft`` serialized at ``pos`` (from the CDR origin).
+
+    Alignment gaps are appended to ``pads`` (when given) as (start, stop).
+    """
     n = ft.length if ft.container == "array" else None
     if ft.container == "sequence":
-        pos += -pos % 4
-        pos += 4
+        pos = _align(pos, 4, pads) + 4
         n = len(value)
     if ft.kind == "primitive":
         size = _PRIMITIVE_SIZES[ft.name]
         count = 1 if n is None else n
         if count:
-            pos += -pos % size
-            pos += size * count
+            pos = _align(pos, size, pads) + size * count
         return pos
     items = [value] if n is None else value
     if ft.kind == "string":
         for s in items:
-            pos += -pos % 4
-            pos += 4 + len(s.encode("utf-8")) + 1
+            pos = _align(pos, 4, pads) + 4 + len(s.encode("utf-8")) + 1
         return pos
-    cls = message_class(ft.name)
-    fixed = _fixed_layout(cls)
-    if fixed is not None and fixed[0] % fixed[1] == 0 and fixed[1] == fixed[2]:
-        # Every element starts aligned to the struct's largest member: a constant stride.
+    fixed = _fixed_layout(message_class(ft.name))
+    if fixed is not None and fixed[2] and fixed[0] % fixed[1] == 0:
+        # Packed elements whose size is a multiple of their alignment: a constant stride, no gaps inside.
         if len(items):
-            pos += -pos % fixed[2]
-            pos += fixed[0] * len(items)
+            pos = _align(pos, fixed[1], pads) + fixed[0] * len(items)
         return pos
     for item in items:
-        pos = _message_end(item, pos)
+        pos = _message_end(item, pos, pads)
     return pos
 
 
-def _message_end(msg: Any, pos: int) -> int:
+def _message_end(msg: Any, pos: int, pads: list[tuple[int, int]] | None) -> int:
     layout = _layout(type(msg))
     if not layout:
+        if pads is not None:
+            pads.append((pos, pos + 1))
         return pos + 1
     for name, ft in layout:
-        pos = _end(getattr(msg, name), ft, pos)
+        pos = _end(getattr(msg, name), ft, pos, pads)
     return pos
 
 
 def cdr_size(msg: Any) -> int:
     """Exact size in bytes of ``msg`` as little-endian CDR, the 4-byte encapsulation header included."""
-    return 4 + _message_end(msg, 0)
+    return 4 + _message_end(msg, 0, None)
+
+
+def canonical_cdr(msg: Any, data: bytes) -> bytes:
+    """``data`` (rclpy's serialization of ``msg``) trimmed to its exact size, with zeroed padding.
+
+    So the same message always gives the same bytes, and strict readers
+    accept them.
+    """
+    pads: list[tuple[int, int]] = []
+    size = 4 + _message_end(msg, 0, pads)
+    if size > len(data):
+        raise BagError(f"{type(msg).__name__}: serialization has {len(data)} bytes, layout needs {size}")
+    out = bytearray(data[:size])
+    out[2:4] = b"\x00\x00"  # encapsulation options
+    for start, stop in pads:
+        out[4 + start:4 + stop] = bytes(stop - start)
+    return bytes(out)

@@ -10,7 +10,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 
 from dytact_core.errors import BagError
 from dytact_nodes.bag import BagReader, BagWriter, is_latched, qos_profile, qos_yaml
@@ -21,7 +21,7 @@ from dytact_nodes.convert import (
     mano_to_joint_state,
     tf_message_cdr,
 )
-from dytact_nodes.msgdefs import TF_MESSAGE, message_definition
+from dytact_nodes.msgdefs import TF_MESSAGE, canonical_cdr, message_definition
 
 from dytact_core.cameras import dome_rig
 
@@ -45,8 +45,9 @@ def sample_messages(n: int = 12, size: tuple[int, int] = (8, 6), seed: int = 0):
 
 
 def same(data, msg) -> bool:
-    """Payload decodes to msg (bytes differ between serializations: CDR padding is not zeroed)."""
-    return deserialize_message(bytes(data), type(msg)) == msg
+    """Payload is msg's canonical CDR (trimmed, zero padding) and decodes back to msg."""
+    return (bytes(data) == canonical_cdr(msg, serialize_message(msg))
+            and deserialize_message(bytes(data), type(msg)) == msg)
 
 
 def write_bag(path: Path, messages, **kwargs) -> Path:
@@ -479,8 +480,6 @@ def test_unchunked_mcap_is_read_without_complaint(tmp_path):
         cid = w.register_channel(IMG, "cdr", sid)
         for topic, msg, stamp in msgs:
             if topic == IMG:
-                from rclpy.serialization import serialize_message
-
                 w.add_message(cid, log_time=stamp, data=serialize_message(msg), publish_time=stamp)
         w.finish()
     with BagReader(tmp_path / "flat.mcap") as bag:

@@ -523,3 +523,10 @@ def test_contract_topic_with_the_wrong_type(tmp_path, source):
     with pytest.raises(BagError, match=r"topic '/capture/cam0/image_raw' has type 'sensor_msgs/msg/CompressedImage', "
                                        r"expected 'sensor_msgs/msg/Image'"):
         bag_to_capture_dir(bad, tmp_path / "out")
+
+
+def test_conversion_is_deterministic(tmp_path, source):
+    src, bag = source
+    # Same file name: it is recorded inside the bag.
+    again = capture_dir_to_bag(src, tmp_path / bag.name, chunk_size=20_000)
+    assert again.read_bytes() == bag.read_bytes()

@@ -371,6 +371,39 @@ def test_cdr_size_matches_rosbags_serializer():
         assert cdr_size(msg) == len(theirs), name
 
 
+def _random_contract_messages(rng):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    cam = dome_rig(1, 1, width=int(rng.integers(1, 50)), height=int(rng.integers(1, 50)))[0]
+    name = "x" * int(rng.integers(0, 7))
+    p = rng.normal(size=61)
+    img = rng.integers(0, 256, (int(rng.integers(1, 5)), int(rng.integers(1, 5)), 3), dtype=np.uint8)
+    pts = np.zeros(int(rng.integers(0, 5)), dtype=[("x", "<f8"), ("s", "u1"), ("v", "<f4")])
+    diag = DiagnosticArray(status=[DiagnosticStatus(name=name, message="m" * int(rng.integers(0, 5)),
+                                                    values=[KeyValue(key="k", value=name)])])
+    return [mano_to_joint_state(p[:3], p[3:48], p[51:], p[48:51], int(rng.integers(0, 2**40))),
+            *camera_to_msgs(cam, 3), image_to_msg(img, 5, name, step=img.shape[1] * 3 + int(rng.integers(0, 3))),
+            pointcloud_to_msg(pts, 1, name), contact_markers(rng.normal(size=(3, 3)), rng.random(3), 2, name), diag]
+
+
+def test_canonical_cdr_is_what_an_independent_serializer_writes():
+    """Trimmed, zero-padded bytes equal rosbags' serialization of the decoded message, byte for byte."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from dytact_nodes.msgdefs import canonical_cdr
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    rng = np.random.default_rng(7)
+    for _ in range(15):
+        for msg in _random_contract_messages(rng):
+            name = f"{type(msg).__module__.split('.')[0]}/msg/{type(msg).__name__}"
+            ours = canonical_cdr(msg, serialize_message(msg))
+            assert canonical_cdr(msg, serialize_message(msg)) == ours  # deterministic
+            assert ts.serialize_cdr(ts.deserialize_cdr(ours, name), name) == ours, name
+            back = deserialize_message(ours, type(msg))
+            assert canonical_cdr(back, serialize_message(back)) == ours
+
+
 def test_unknown_packages_and_types():
     with pytest.raises(BagError, match="no share/nope_msgs/msg folder"):
         message_definition("nope_msgs/msg/X")
