@@ -42,16 +42,18 @@ def test_sample_to_capture_folder_has_ground_truth(tmp_path):
 
 
 @pytest.mark.slow
-def test_sample_matches_a_fresh_generation(tmp_path):
-    """Regenerating with the script gives the same capture (bag bytes differ only in CDR padding)."""
+def test_sample_is_what_the_script_makes(tmp_path):
+    """Regenerating gives the committed bag byte for byte (synthesis and conversion are deterministic);
+    if this fails after a change to dytact_core.synth, rerun bags/make_sample_bags.py."""
     spec = importlib.util.spec_from_file_location("make_sample_bags", SAMPLE.parent / "make_sample_bags.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     fresh = mod.make_bag("sample", tmp_path)
-    with BagReader(SAMPLE) as a, BagReader(fresh) as b:
-        ca, cb = read_capture(a), read_capture(b)
-    assert ca.gt_files == cb.gt_files
-    for fa, fb in zip(ca.capture.frames, cb.capture.frames):
-        for x, y in zip(fa.images, fb.images):
-            np.testing.assert_array_equal(x, y)
-    np.testing.assert_array_equal(ca.capture.hands["right"].hand_pose, cb.capture.hands["right"].hand_pose)
+    if fresh.read_bytes() != SAMPLE.read_bytes():
+        with BagReader(SAMPLE) as a, BagReader(fresh) as b:
+            ca, cb = read_capture(a), read_capture(b)
+        for fa, fb in zip(ca.capture.frames, cb.capture.frames):
+            for x, y in zip(fa.images, fb.images):
+                np.testing.assert_array_equal(x, y)
+        assert ca.gt_files == cb.gt_files
+        pytest.fail("sample.mcap differs from a fresh generation in its bytes only")
