@@ -69,7 +69,8 @@ def blend_shapes(
     shapedirs: Tensor,  # [V, 3, K]
 ) -> Tensor:  # [B, V, 3]
     """Per-vertex displacement S . beta."""
-    return torch.einsum("bk,vck->bvc", betas, shapedirs)
+    num_v = shapedirs.shape[0]
+    return (betas @ shapedirs.reshape(num_v * 3, -1).T).view(-1, num_v, 3)
 
 
 def vertices2joints(
@@ -77,7 +78,7 @@ def vertices2joints(
     vertices: Tensor,  # [B, V, 3]
 ) -> Tensor:  # [B, J, 3]
     """Joints regressed from vertices: J = J_reg . v."""
-    return torch.einsum("jv,bvc->bjc", J_regressor, vertices)
+    return torch.matmul(J_regressor, vertices)
 
 
 def batch_rigid_transform(
@@ -161,9 +162,10 @@ def lbs(
     rot_mats = batch_rodrigues(full_pose.reshape(-1, 3)).view(batch, num_joints, 3, 3)
     eye = torch.eye(3, dtype=rot_mats.dtype, device=rot_mats.device)
     pose_feature = (rot_mats[:, 1:] - eye).reshape(batch, -1)  # [B, 9 (J-1)]
-    v_posed = v_shaped + torch.einsum("bp,vcp->bvc", pose_feature, posedirs)
+    num_v = v_template.shape[0]
+    v_posed = v_shaped + (pose_feature @ posedirs.reshape(num_v * 3, -1).T).view(batch, num_v, 3)
 
     posed_joints, rel_transforms = batch_rigid_transform(rot_mats, rest_joints, parents)
-    blended = torch.einsum("vj,bjrc->bvrc", weights, rel_transforms)  # [B, V, 4, 4]
-    vertices = torch.einsum("bvrc,bvc->bvr", blended[:, :, :3, :3], v_posed) + blended[:, :, :3, 3]
+    blended = torch.matmul(weights, rel_transforms.reshape(batch, num_joints, 16)).view(batch, num_v, 4, 4)
+    vertices = torch.matmul(blended[:, :, :3, :3], v_posed.unsqueeze(-1)).squeeze(-1) + blended[:, :, :3, 3]
     return vertices, posed_joints

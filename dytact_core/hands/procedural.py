@@ -45,6 +45,7 @@ Model data
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -96,6 +97,7 @@ class _Skeleton:
     joints: np.ndarray  # [16, 3] designed joint centres
     tips: np.ndarray  # [5, 3] fingertips, chains in MANO order
     radii: np.ndarray  # [5, 4] radius at the chain's three joints and tip
+    capsules: tuple = ()  # `_capsules(self)`, filled in by `_design_skeleton`
 
 
 def _design_skeleton() -> _Skeleton:
@@ -117,7 +119,8 @@ def _design_skeleton() -> _Skeleton:
         joints[list(chain)] = points[:3]
         tips[c] = points[3]
         radii[c] = rad
-    return _Skeleton(joints=joints, tips=tips, radii=radii)
+    skel = _Skeleton(joints=joints, tips=tips, radii=radii)
+    return dataclasses.replace(skel, capsules=_capsules(skel))
 
 
 # ---------------------------------------------------------------------------
@@ -195,25 +198,27 @@ def _smooth_min(a: np.ndarray, b: np.ndarray, k: float | np.ndarray) -> np.ndarr
     return np.minimum(a, b) - h * h * k * 0.25
 
 
-def _hand_sdf(p: np.ndarray, skel: _Skeleton, with_thumb: bool = True) -> np.ndarray:
+def _hand_sdf(p: np.ndarray, skel: _Skeleton, with_thumb: bool = True, with_fingers: bool = True) -> np.ndarray:
     """Approximate signed distance to the right hand surface, [M] for p [M, 3].
 
     Each digit blends smoothly into the palm, but digits meet each other with
     a plain minimum: a smooth union between neighbouring fingers would web
     them together along their length, and the crease where two fingers meet
     is where the mesh puts the edge they share. with_thumb=False drops the
-    thumb, which gives the palm's own outline.
+    thumb, which gives the palm's own outline; with_fingers=False drops the
+    four fingers (cheaper where they are absent).
     """
-    caps, blend, group = _capsules(skel)
+    caps, blend, group = skel.capsules
+    thumb = len(CHAINS) - 1
+    keep = (group < 0) | np.where(group == thumb, with_thumb, with_fingers)
+    caps = tuple(c[keep] for c in caps)
+    blend, group = blend[keep], group[keep]
     dist = _capsule_sdf(p, caps)
     palm = _palm_sdf(p)
     for column in np.flatnonzero(group < 0):
         palm = _smooth_min(palm, dist[:, column], blend[column])
     out = palm
-    thumb = len(CHAINS) - 1
-    for c in range(len(CHAINS)):
-        if c == thumb and not with_thumb:
-            continue
+    for c in np.unique(group[group >= 0]):
         digit = palm
         for column in np.flatnonzero(group == c):
             digit = _smooth_min(digit, dist[:, column], blend[column])
@@ -223,30 +228,32 @@ def _hand_sdf(p: np.ndarray, skel: _Skeleton, with_thumb: bool = True) -> np.nda
 
 def _thumb_dominates(p: np.ndarray, skel: _Skeleton) -> np.ndarray:
     """[M] bool: the thumb is nearer than everything else (palm, fingers)."""
-    caps, _, group = _capsules(skel)
+    caps, _, group = skel.capsules
     dist = _capsule_sdf(p, caps)
     is_thumb = group == len(CHAINS) - 1
     others = np.minimum(_palm_sdf(p), dist[:, ~is_thumb].min(axis=1))
     return dist[:, is_thumb].min(axis=1) < others
 
 
-def _cross_section(x: float, skel: _Skeleton, with_thumb: bool, samples: int = 180) -> np.ndarray:
+def _cross_section(x: float, skel: _Skeleton, with_thumb: bool, samples: int = 128) -> np.ndarray:
     """[samples, 3] outline of the hand in the plane at x, counter-clockwise about +x.
 
     Rays from a point inside the palm, at angles phi from +y towards +z;
-    each stops at its first crossing of the surface (bisection).
+    each stops at its first crossing of the surface (bisection). The four
+    fingers are left out: the outline only seeds palm rings.
     """
     centre = np.array([x, -0.003, -0.006])
     phi = 2 * np.pi * np.arange(samples) / samples
     dirs = np.stack([np.zeros(samples), np.cos(phi), np.sin(phi)], axis=1)
-    radii = np.arange(0.0, 0.075, 0.0015)
+    # The palm is at least 6 mm thick around the centre: start the search there.
+    radii = np.arange(0.006, 0.075, 0.002)
     pts = centre + radii[None, :, None] * dirs[:, None, :]
-    inside = _hand_sdf(pts.reshape(-1, 3), skel, with_thumb).reshape(samples, len(radii)) < 0
+    inside = _hand_sdf(pts.reshape(-1, 3), skel, with_thumb, False).reshape(samples, len(radii)) < 0
     first_out = np.argmax(~inside, axis=1)
     lo, hi = radii[first_out - 1], radii[first_out]
-    for _ in range(10):
+    for _ in range(8):
         mid = 0.5 * (lo + hi)
-        out = _hand_sdf(centre + mid[:, None] * dirs, skel, with_thumb) >= 0
+        out = _hand_sdf(centre + mid[:, None] * dirs, skel, with_thumb, False) >= 0
         hi = np.where(out, mid, hi)
         lo = np.where(out, lo, mid)
     return centre + (0.5 * (lo + hi))[:, None] * dirs
