@@ -195,3 +195,21 @@ def test_all_ten_shape_directions_are_distinct():
     assert (norms > 1e-3).all()
     cosines = (shapedirs / norms).T @ (shapedirs / norms)
     assert np.abs(cosines - np.eye(10)).max() < 0.95
+
+
+def test_pose_correctives_reduce_the_skinning_volume_loss():
+    import dataclasses
+
+    from dytact_core.hands import hand_model_from_data
+    from dytact_core.hands.preview import grasp_pose_right
+
+    data = build_procedural_hand("right")
+    rest_volume = trimesh.Trimesh(data.v_template, data.faces, process=False).volume
+    pose = torch.as_tensor(grasp_pose_right())[None]
+    zeros = torch.zeros(1, 3, dtype=torch.float64)
+    loss = {}
+    for name, posedirs in (("with", data.posedirs), ("without", np.zeros_like(data.posedirs))):
+        model = hand_model_from_data(dataclasses.replace(data, posedirs=posedirs), "procedural", dtype=torch.float64)
+        volume = trimesh.Trimesh(model(zeros, pose).vertices[0].numpy(), data.faces, process=False).volume
+        loss[name] = abs(volume - rest_volume) / rest_volume
+    assert loss["without"] > 0.03 and loss["with"] < 0.5 * loss["without"], loss

@@ -37,8 +37,11 @@ Model data
   3 palm width (+6 %), 4 palm length (+5 %), 5 thumb length (+6 %),
   6 palm thickness (+10 %), 7 finger spread (about 2.3 degrees per 2 cm from
   the middle finger), 8 fingertip size (+10 %), 9 thumb thickness (+8 %).
-* posedirs: zeros (no pose-corrective blend shapes). The layout is MANO's,
-  [V, 3, 135], so the full LBS path is exercised with official models.
+* posedirs: MANO's layout [V, 3, 135]. One smooth corrective per joint
+  against the volume loss of linear blend skinning: vertices in the joint's
+  blend zone (weight product w_joint w_parent) move along their rest normal
+  by 0.25 r (1 - cos angle), r the joint's radius. 1 - cos angle is
+  -trace(R - I) / 2, which is linear in the pose feature, as MANO requires.
 * hands_components / hands_mean: a PCA basis and mean of a fixed set of
   plausible poses (finger curl synergies within the joint limits), so the PCA
   pose option and the "mean hand" behave as with MANO.
@@ -757,6 +760,25 @@ def _shape_directions(points: np.ndarray, weights: np.ndarray, skel: _Skeleton) 
     return dirs
 
 
+def _pose_correctives(points: np.ndarray, faces: np.ndarray, weights: np.ndarray, skel: _Skeleton) -> np.ndarray:
+    """[V, 3, 135] joint-bulge correctives (see the module docstring)."""
+    tri = points[faces]
+    face_normals = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normals = np.zeros_like(points)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_normals)
+    normals = _unit(normals)
+    posedirs = np.zeros((len(points), 3, 9 * (NUM_JOINTS - 1)))
+    for c, (_, chain) in enumerate(CHAINS):
+        for pos, joint in enumerate(chain):
+            zone = 4.0 * weights[:, joint] * weights[:, PARENTS[joint]]  # 1 at an even blend
+            bulge = 0.25 * skel.radii[c, pos] * zone[:, None] * normals  # [V, 3] per unit (1 - cos)
+            for axis in range(3):
+                # 1 - cos(angle) = -(1/2) trace(R - I): the diagonal entries of R_k - I.
+                posedirs[:, :, 9 * (joint - 1) + 4 * axis] = -0.5 * bulge
+    return posedirs
+
+
 def _pose_pca(joints: np.ndarray, side: str) -> tuple[np.ndarray, np.ndarray]:
     """PCA basis [45, 45] (rows) and mean [45] of plausible curl poses.
 
@@ -866,7 +888,7 @@ def _right_hand() -> HandData:
         v_template=points,
         faces=faces,
         shapedirs=shapedirs,
-        posedirs=np.zeros((len(points), 3, 9 * (NUM_JOINTS - 1))),
+        posedirs=_pose_correctives(points, faces, weights, skel),
         J_regressor=regressor,
         weights=weights,
         parents=np.array(PARENTS, dtype=np.int64),
