@@ -345,7 +345,8 @@ def test_means2d_gradient_is_projected_centre_gradient():
         T = maps.transmittance[..., None]
         return _contract([maps.features[..., :3] + T * scene["background"]])
 
-    fd = (shifted(eps) - shifted(-eps)) / (2 * eps)
+    with torch.no_grad():
+        fd = (shifted(eps) - shifted(-eps)) / (2 * eps)
     assert abs(float(fd) - float(g[n, 0])) < 1e-5 * max(1.0, abs(float(fd)))
 
 
@@ -452,3 +453,25 @@ def test_gsplat_backend_matches_cpu_kernel_on_colour_and_alpha():
     # angles: colour and alpha agree to a few 1e-2 on this smooth scene.
     torch.testing.assert_close(out.alphas.cpu(), cpu.alphas.detach(), atol=3e-2, rtol=0)
     torch.testing.assert_close(out.colors.cpu(), cpu.colors.detach(), atol=3e-2, rtol=0)
+
+
+def test_kernels_compile_without_a_writable_cache(monkeypatch):
+    """numba refuses cache=True where no cache directory is usable: fall back."""
+    from dytact_core.render import _cpu
+
+    real_njit = _cpu.numba.njit
+    calls = []
+
+    def njit(cache=False, **options):
+        calls.append(cache)
+        if cache:
+            raise RuntimeError("cannot cache function 'f': no locator available")
+        return real_njit(cache=False, **options)
+
+    monkeypatch.setattr(_cpu.numba, "njit", njit)
+
+    def add_one(x):
+        return x + 1
+
+    assert _cpu._jit()(add_one)(1) == 2
+    assert calls == [True, False]

@@ -50,7 +50,7 @@ def _jit(**options):
 
 
 @_jit()
-def _bin_tiles(bbox, tiles_x, tiles_y):  # pragma: no cover - compiled
+def _bin_tiles(bbox, tiles_x, tiles_y):
     """Tile lists: offsets [C * tiles + 1] and surfel ids, in index order per tile."""
     C, N = bbox.shape[0], bbox.shape[1]
     n_tiles = tiles_x * tiles_y
@@ -80,7 +80,7 @@ def _bin_tiles(bbox, tiles_x, tiles_y):  # pragma: no cover - compiled
 
 
 @_jit(parallel=True)
-def _sort_tiles(offsets, ids, depths, n_tiles):  # pragma: no cover - compiled
+def _sort_tiles(offsets, ids, depths, n_tiles):
     """Sort each tile's list by centre depth in place (stable merge sort)."""
     for job in numba.prange(offsets.shape[0] - 1):
         start, end = offsets[job], offsets[job + 1]
@@ -97,7 +97,7 @@ def _sort_tiles(offsets, ids, depths, n_tiles):  # pragma: no cover - compiled
 
 
 @_jit()
-def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):  # pragma: no cover - compiled
+def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):
     """One surfel at one pixel, exactly as ``_torch._composite`` does it.
 
     Returns (valid, alpha, unclamped alpha, depth, use3d, u, v, p_z, h_u, h_v).
@@ -134,7 +134,7 @@ def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):  # pragma: no cover
 def _forward(
     Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x,
     near, far, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
-):  # pragma: no cover - compiled
+):
     C = depths.shape[0]
     D = colors.shape[1]
     n_jobs = offsets.shape[0] - 1
@@ -195,7 +195,7 @@ def _backward(
     Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x,
     near, far, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
-):  # pragma: no cover - compiled
+):
     C = depths.shape[0]
     D = colors.shape[1]
     n_jobs = offsets.shape[0] - 1
