@@ -11,18 +11,22 @@ Both follow MANO's joint order, kinematic tree and parameter layout (see
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import torch
 
 from dytact_core.errors import HandModelError
 from dytact_core.hands.lbs import batch_rodrigues, lbs
 from dytact_core.hands.limits import clamp_pose, joint_frames, limit_boxes
+from dytact_core.hands.mano import (
+    MANO_DIR_ENV,
+    export_mano_pickle,
+    load_mano_data,
+    read_mano_pickle,
+    resolve_mano_path,
+)
 from dytact_core.hands.model import HandModel, HandOutput
 from dytact_core.hands.procedural import HandData, build_procedural_hand, mirror_pose
 from dytact_core.hands.skeleton import CHAINS, JOINT_NAMES, NUM_BETAS, NUM_JOINTS, PARENTS
-
-MANO_DIR_ENV = "DYTACT_MANO_DIR"
 
 
 def hand_model_from_data(
@@ -89,20 +93,11 @@ def load_hand_model(
             build_procedural_hand(side), "procedural", use_pca, num_pca_comps, flat_hand_mean, "procedural", dtype
         )
     if kind == "mano":
-        from dytact_core.hands.mano import load_mano_data, resolve_mano_path
-
         path = resolve_mano_path(side, mano_dir)
         return hand_model_from_data(
             load_mano_data(path, side), "mano", use_pca, num_pca_comps, flat_hand_mean, str(path), dtype
         )
     raise HandModelError(f"load_hand_model: kind {kind!r} is not 'procedural' or 'mano'")
-
-
-def export_mano_pickle(model: HandModel | HandData, path: str | os.PathLike) -> Path:
-    """Write a model as a MANO-format pickle (see `dytact_core.hands.mano.export_mano_pickle`)."""
-    from dytact_core.hands.mano import export_mano_pickle as _export
-
-    return _export(model, path)
 
 
 __all__ = [
@@ -124,5 +119,8 @@ __all__ = [
     "limit_boxes",
     "lbs",
     "load_hand_model",
+    "load_mano_data",
     "mirror_pose",
+    "read_mano_pickle",
+    "resolve_mano_path",
 ]

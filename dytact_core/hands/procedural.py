@@ -384,7 +384,7 @@ def _digit_tube(
     mb: _MeshBuilder, root: np.ndarray, chain_idx: int, skel: _Skeleton, s_start: float
 ) -> None:
     """Extend a digit from its root loop (12 vertex ids) to a capped tip."""
-    name, chain = CHAINS[chain_idx]
+    chain = CHAINS[chain_idx][1]
     part = chain_idx + 1
     poly = np.vstack([skel.joints[list(chain)], skel.tips[chain_idx]])
     lengths = np.linalg.norm(np.diff(poly, axis=0), axis=1)
@@ -397,7 +397,7 @@ def _digit_tube(
     stations = [s for s in stations if s > s_start + 0.5 * rad[0]]
 
     root_pts = np.array([mb.points[i] for i in root])
-    first_centre, first_dir = _polyline_point(poly, stations[0])
+    _, first_dir = _polyline_point(poly, stations[0])
     phase0 = _loop_phase(root_pts, root_pts.mean(axis=0), first_dir)
     phases = phase0 - 2 * np.pi * np.arange(_RING) / _RING
 
@@ -422,7 +422,7 @@ def _digit_tube(
     mb.cap(prev, pole, forward=True)
 
 
-def _angles(points: np.ndarray, x: float) -> np.ndarray:
+def _angles(points: np.ndarray) -> np.ndarray:
     """Polar angle about the ray-cast centre, phi from +y towards +z, in [0, 2 pi)."""
     return np.arctan2(points[:, 2] + 0.006, points[:, 1] + 0.003) % (2 * np.pi)
 
@@ -499,9 +499,9 @@ def _build_topology(skel: _Skeleton) -> tuple[np.ndarray, np.ndarray, np.ndarray
 
     # Palm rings from the split to the knuckles: each vertex keeps a polar
     # angle between its split and knuckle angles, on that x's palm outline.
-    phi_split = _angles(split_pts[: 2 * rows], _SPLIT_X)
+    phi_split = _angles(split_pts[: 2 * rows])
     knuckle_pts = np.array([mb.points[i] for i in knuckle_loop])
-    phi_knuckle = _angles(knuckle_pts, 0.0)
+    phi_knuckle = _angles(knuckle_pts)
     # Unwrap both sequences the same way so that interpolation keeps the order.
     phi_split = np.unwrap(phi_split)
     phi_knuckle = np.unwrap(phi_knuckle)
@@ -607,6 +607,7 @@ def _chain_weights(s: np.ndarray, cum: np.ndarray, widths: tuple[float, float, f
 
 
 def _skinning_weights(points: np.ndarray, parts: np.ndarray, faces: np.ndarray, skel: _Skeleton) -> np.ndarray:
+    """[V, 16] weights: along-chain smoothsteps per part, then mesh smoothing."""
     num = len(points)
     weights = np.zeros((num, NUM_JOINTS))
     palm = parts == 0
