@@ -4,9 +4,10 @@ It shares no code with the surfel rasterizer (dytact_core.render): images
 rendered here are the "real" observations a fit is measured against.
 
 Rasterization is vectorised per triangle: every triangle expands into the
-pixel centres of its clipped bounding box, each candidate gets screen-space
-edge-function barycentrics, and a lexicographic sort on (pixel, depth) keeps
-the nearest fragment per pixel. Barycentrics are perspective-corrected, so
+rows of its clipped bounding box, each row into the span of pixel centres
+inside the triangle's three edge half-planes, each covered pixel gets
+edge-function barycentrics, and a lexicographic sort on (pixel, depth)
+keeps the nearest fragment per pixel. Barycentrics are perspective-corrected, so
 interpolated attributes (canonical positions for textures, normals) are the
 exact values at the surface point seen through the pixel centre.
 
@@ -101,16 +102,24 @@ def rasterize_mesh(
     z = tri[:, :, 2]  # [F', 3]
     uv = np.einsum("fki,ji->fkj", tri, K)[:, :, :2] / z[:, :, None]  # [F', 3, 2]
 
+    # Edge functions e_i(x, y) = A_i x + B_i y + C_i of the edge opposite vertex i,
+    # signed so that the inside is e_i >= 0; each equals the sub-triangle's doubled
+    # area, so e_i / sum(e) are the screen-space barycentrics.
+    tj, tk = uv[:, [1, 2, 0]], uv[:, [2, 0, 1]]
+    A = tj[:, :, 1] - tk[:, :, 1]
+    B = tk[:, :, 0] - tj[:, :, 0]
+    C = -(A * tj[:, :, 0] + B * tj[:, :, 1])
+    area = A[:, 0] * uv[:, 0, 0] + B[:, 0] * uv[:, 0, 1] + C[:, 0]
+    sign = np.where(area < 0, -1.0, 1.0)[:, None]
+    A, B, C = A * sign, B * sign, C * sign
+
     # Pixel index range whose centres (i + 0.5) fall inside the bounding box.
-    lo = np.ceil(uv.min(axis=1) - 0.5)
-    hi = np.floor(uv.max(axis=1) - 0.5)
-    lo = np.maximum(lo, 0)
-    hi = np.minimum(hi, [W - 1, H - 1])
-    ok = np.all(hi >= lo, axis=1)
-    face_ids, tri, z, uv, lo, hi = face_ids[ok], tri[ok], z[ok], uv[ok], lo[ok].astype(np.int64), hi[ok].astype(np.int64)
-    bw = hi[:, 0] - lo[:, 0] + 1
-    bh = hi[:, 1] - lo[:, 1] + 1
-    counts = bw * bh
+    lo = np.maximum(np.ceil(uv.min(axis=1) - 0.5), 0)
+    hi = np.minimum(np.floor(uv.max(axis=1) - 0.5), [W - 1, H - 1])
+    ok = np.all(hi >= lo, axis=1) & (np.abs(area) > 1e-20)
+    face_ids, z, lo, hi = face_ids[ok], z[ok], lo[ok].astype(np.int64), hi[ok].astype(np.int64)
+    A, B, C, area = A[ok], B[ok], C[ok], np.abs(area[ok])
+    counts = (hi[:, 0] - lo[:, 0] + 1) * (hi[:, 1] - lo[:, 1] + 1)
 
     zbuf = np.full(H * W, np.inf)
     fbuf = np.full(H * W, -1, dtype=np.int64)
@@ -119,34 +128,43 @@ def rasterize_mesh(
     while start < len(counts):
         stop = start + max(1, int(np.searchsorted(np.cumsum(counts[start:]), _CHUNK_CANDIDATES)))
         stop = min(stop, len(counts))
-        _rasterize_chunk(slice(start, stop), face_ids, uv, z, lo, bw, counts, W, zbuf, fbuf, bbuf)
+        sl = slice(start, stop)
+        _rasterize_chunk(face_ids[sl], z[sl], lo[sl], hi[sl], A[sl], B[sl], C[sl], area[sl], W, zbuf, fbuf, bbuf)
         start = stop
     return Fragments(face=fbuf.reshape(H, W), bary=bbuf.reshape(H, W, 3), depth=zbuf.reshape(H, W))
 
 
-def _rasterize_chunk(sl, face_ids, uv, z, lo, bw, counts, W, zbuf, fbuf, bbuf) -> None:
-    cnt = counts[sl]
-    total = int(cnt.sum())
-    local_face = np.repeat(np.arange(len(cnt)), cnt)
-    offset = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    width = bw[sl][local_face]
-    px = lo[sl][local_face, 0] + offset % width
-    py = lo[sl][local_face, 1] + offset // width
-    cx, cy = px + 0.5, py + 0.5
-    t = uv[sl][local_face]  # [P, 3, 2]
-    # Edge functions: l_i is the signed area opposite vertex i; their signs agree inside.
-    e0 = (t[:, 2, 0] - t[:, 1, 0]) * (cy - t[:, 1, 1]) - (t[:, 2, 1] - t[:, 1, 1]) * (cx - t[:, 1, 0])
-    e1 = (t[:, 0, 0] - t[:, 2, 0]) * (cy - t[:, 2, 1]) - (t[:, 0, 1] - t[:, 2, 1]) * (cx - t[:, 2, 0])
-    e2 = (t[:, 1, 0] - t[:, 0, 0]) * (cy - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (cx - t[:, 0, 0])
-    area = e0 + e1 + e2
-    inside = (((e0 >= 0) & (e1 >= 0) & (e2 >= 0)) | ((e0 <= 0) & (e1 <= 0) & (e2 <= 0))) & (np.abs(area) > 1e-20)
-    if not inside.any():
+def _expand(starts: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For runs (start, count): the run index and the value start + k of every element."""
+    run = np.repeat(np.arange(len(counts)), counts)
+    offset = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    return run, starts[run] + offset
+
+
+def _rasterize_chunk(face_ids, z, lo, hi, A, B, C, area, W, zbuf, fbuf, bbuf) -> None:
+    # Scanline spans: on each bounding-box row the inside of the three half-planes
+    # A_i x >= -(B_i y + C_i) is one interval of x, so only covered pixels are visited.
+    row_face, py = _expand(lo[:, 1], hi[:, 1] - lo[:, 1] + 1)
+    cy = py + 0.5
+    Ar = A[row_face]
+    rhs = -(B[row_face] * cy[:, None] + C[row_face])  # [R, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bound = rhs / Ar
+    x_lo = np.where(Ar > 0, bound, -np.inf).max(axis=1)
+    x_hi = np.where(Ar < 0, bound, np.inf).min(axis=1)
+    blocked = np.any((Ar == 0) & (rhs > 0), axis=1)  # an edge parallel to the row excludes it
+    px0 = np.maximum(np.ceil(x_lo - 0.5), lo[row_face, 0])
+    px1 = np.minimum(np.floor(x_hi - 0.5), hi[row_face, 0])
+    n = np.where(blocked, 0, np.maximum(px1 - px0 + 1, 0)).astype(np.int64)
+    if not n.any():
         return
-    local_face, px, py = local_face[inside], px[inside], py[inside]
-    lam = np.stack([e0[inside], e1[inside], e2[inside]], axis=1) / area[inside, None]
-    zf = z[sl][local_face]
+    run, px = _expand(px0.astype(np.int64), n)
+    face, py = row_face[run], py[run]
+    cx, cy = px + 0.5, py + 0.5
+    e = A[face] * cx[:, None] + B[face] * cy[:, None] + C[face]  # [P, 3]
+    lam = np.clip(e, 0.0, None) / area[face, None]
     # Perspective correction: screen barycentrics weight 1/z, which is affine on screen.
-    w = lam / zf
+    w = lam / z[face]
     inv_depth = w.sum(axis=1)
     depth = 1.0 / inv_depth
     bary = w / inv_depth[:, None]
@@ -160,7 +178,7 @@ def _rasterize_chunk(sl, face_ids, uv, z, lo, bw, counts, W, zbuf, fbuf, bbuf) -
     closer = depth[win] < zbuf[pix_w]
     win, pix_w = win[closer], pix_w[closer]
     zbuf[pix_w] = depth[win]
-    fbuf[pix_w] = face_ids[sl][local_face[win]]
+    fbuf[pix_w] = face_ids[face[win]]
     bbuf[pix_w] = bary[win]
 
 
@@ -248,16 +266,21 @@ def render_scene(
     faces = np.concatenate([np.asarray(m.faces, dtype=np.int64) + o for m, o in zip(meshes, offsets[:-1])])
     frag = rasterize_mesh(verts, faces, camera, scale=supersample)
     Hs, Ws = frag.face.shape
-    color = np.zeros((Hs, Ws, 3)) + np.asarray(background, dtype=np.float64)
-    label = np.zeros((Hs, Ws), dtype=np.int64)
+    # Shade only the covered sub-pixels.
+    hit = np.flatnonzero(frag.face.ravel() >= 0)
+    fid = frag.face.ravel()[hit]
+    bary_hit = frag.bary.reshape(-1, 3)[hit]
+    color = np.empty((Hs * Ws, 3))
+    color[:] = np.asarray(background, dtype=np.float64)
+    label = np.zeros(Hs * Ws, dtype=np.int64)
     light = np.asarray(lighting.direction, dtype=np.float64)
     light = light / np.linalg.norm(light)
     for k, mesh in enumerate(meshes):
-        sel = (frag.face >= face_offsets[k]) & (frag.face < face_offsets[k + 1])
+        sel = (fid >= face_offsets[k]) & (fid < face_offsets[k + 1])
         if not sel.any():
             continue
-        local = frag.face[sel] - face_offsets[k]
-        bary = frag.bary[sel]
+        local = fid[sel] - face_offsets[k]
+        bary = bary_hit[sel]
         tri = np.asarray(mesh.faces, dtype=np.int64)[local]
         attr = np.einsum("pk,pkd->pd", bary, np.asarray(mesh.attributes, dtype=np.float64)[tri])
         if mesh.vertex_normals is not None:
@@ -268,8 +291,10 @@ def render_scene(
             raise RenderError(f"render_scene: mesh {k} has neither 'vertex_normals' nor 'normal'")
         n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         shade = lighting.ambient + lighting.diffuse * np.clip(np.einsum("pi,i->p", n, light), 0.0, None)
-        color[sel] = mesh.albedo(attr) * shade[:, None]
-        label[sel] = mesh.label
+        color[hit[sel]] = mesh.albedo(attr) * shade[:, None]
+        label[hit[sel]] = mesh.label
+    color = color.reshape(Hs, Ws, 3)
+    label = label.reshape(Hs, Ws)
     s = supersample
     H, W = Hs // s, Ws // s
     image = box_downsample(color, s)
