@@ -70,11 +70,10 @@ def windows(num_frames: int, window: int, stride: int | None = None) -> list[tup
 def fit_windows(
     capture: Capture,
     config: FitConfig | None = None,
-    window: int = 0,
-    stride: int | None = None,
     progress: bool = True,
 ) -> Iterator[tuple[FitState, range]]:
-    """Fit the windows in order, each warm-started from the last.
+    """Fit the windows of `config.window` frames every `config.stride` in order,
+    each warm-started from the last.
 
     After each window, yields the state and the frames that no later window
     revisits: their contacts are final (what a live node publishes then).
@@ -82,7 +81,7 @@ def fit_windows(
     config = config or preset("cpu")
     state = init_state(capture, config)
     data = FitData.from_capture(capture, config)
-    ranges = windows(capture.num_frames, window, stride)
+    ranges = windows(capture.num_frames, config.window, config.stride or None)
     for i, (a, b) in enumerate(ranges):
         if progress and len(ranges) > 1:
             print(f"window {i + 1}/{len(ranges)}: frames {a}-{b - 1}", file=sys.stderr, flush=True)
@@ -127,8 +126,6 @@ def model_contacts(
 def estimate_contacts(
     capture: Capture,
     config: FitConfig | None = None,
-    window: int = 0,
-    stride: int | None = None,
     progress: bool = True,
 ) -> ContactResult:
     """Fit the DyTact model to `capture` and return its contacts frame by frame.
@@ -136,14 +133,14 @@ def estimate_contacts(
     Parameters
     ----------
     capture : a validated capture (see ``dytact_core.capture``)
-    config : fitting configuration (default: the "cpu" preset)
-    window, stride : frames per window and step between windows (0: one window)
+    config : fitting configuration (default: the "cpu" preset); its `window`
+        and `stride` set the windows
     progress : print progress to stderr
     """
     config = config or preset("cpu")
     instant: list[dict[str, InstantContact]] = []
     acc = None
-    for state, final in fit_windows(capture, config, window, stride, progress):
+    for state, final in fit_windows(capture, config, progress):
         frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc)
         instant.extend(frames)
     return ContactResult(

@@ -56,7 +56,7 @@ def test_windows_cover_every_frame():
 
 
 def test_resumed_fit_continues_exactly(tiny_capture, tmp_path):
-    cfg = preset("tiny", iterations=8, threads=1, **{"density.refine_start_iter": 2, "density.refine_every": 3})
+    cfg = preset("tiny", iterations=8, threads=1, window=3, **{"density.refine_start_iter": 2, "density.refine_every": 3})
     data = FitData.from_capture(tiny_capture, cfg)
     straight = fit_window(tiny_capture, (0, 3), init_state(tiny_capture, cfg), data=data, progress=False)
 
@@ -78,7 +78,7 @@ def test_resumed_fit_continues_exactly(tiny_capture, tmp_path):
 
 
 def test_warm_start_keeps_previous_window_poses(tiny_capture):
-    cfg = preset("tiny", iterations=4)
+    cfg = preset("tiny", iterations=4, window=2)
     data = FitData.from_capture(tiny_capture, cfg)
     state = fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), data=data, progress=False)
     poses_before = state.model.objects[0].pose_trans.detach().clone()
@@ -105,8 +105,8 @@ def test_fit_window_rejects_bad_range(tiny_capture):
 
 def test_end_to_end_tiny_capture_gives_contacts(tiny_capture):
     """The fast end-to-end case: synthesize, fit, read contacts."""
-    cfg = preset("tiny", iterations=15)
-    result = estimate_contacts(tiny_capture, cfg, window=3, stride=2, progress=False)
+    cfg = preset("tiny", iterations=15, window=3, stride=2)
+    result = estimate_contacts(tiny_capture, cfg, progress=False)
     assert len(result.instant) == tiny_capture.num_frames
     np.testing.assert_array_equal(result.stamps_ns, tiny_capture.stamps_ns)
     for j, per_side in enumerate(result.instant):

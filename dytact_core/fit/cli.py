@@ -27,7 +27,7 @@ def add_fit_options(p: argparse.ArgumentParser) -> None:
     """Options shared by every command that fits (fit, eval, demo, nodes)."""
     p.add_argument("--preset", default="cpu", help="paper | cpu | tiny (default cpu)")
     p.add_argument("--iterations", type=int, default=None, help="steps per window (default: the preset's)")
-    p.add_argument("--window", type=int, default=0, help="frames per window, 0 = all (default 0)")
+    p.add_argument("--window", type=int, default=None, help="frames per window, 0 = all (default 0)")
     p.add_argument("--stride", type=int, default=None, help="frames between window starts (default: window)")
     p.add_argument("--mano-dir", default=None, help="folder with MANO_*.pkl (uses the official MANO model)")
     p.add_argument("--device", default=None, help="torch device (default cpu)")
@@ -40,8 +40,9 @@ def config_from_args(args: argparse.Namespace):
     from dytact_core.fit import preset
 
     overrides = parse_overrides(args.set)
-    if args.iterations is not None:
-        overrides["iterations"] = args.iterations
+    for name in ("iterations", "window", "stride"):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
     if args.mano_dir is not None:
         overrides.update(hand_model="mano", mano_dir=args.mano_dir)
     if args.device is not None:
@@ -96,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"fitting {args.capture}: {capture.num_frames} frames, {capture.num_cameras} cameras, "
           f"hands {sorted(capture.hands)}, preset {config.preset}, {config.iterations} steps per window")
     t0 = time.perf_counter()
-    result = estimate_contacts(capture, config, window=args.window, stride=args.stride)
+    result = estimate_contacts(capture, config)
     seconds = time.perf_counter() - t0
     save_contacts(args.out / "contacts.npz",
                   contacts_to_arrays(result.instant, result.accumulated, result.stamps_ns, config.tau))

@@ -61,6 +61,8 @@ class FitConfig:
     ----------
     preset : name of the preset this config started from (for the record)
     iterations : optimisation steps per window
+    window : frames per window (0: the whole sequence is one window)
+    stride : frames between window starts (0: equal to `window`, no overlap)
     hand_model : "procedural" or "mano"; mano_dir: where MANO_*.pkl lie
         (None: $DYTACT_MANO_DIR)
     surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
@@ -79,6 +81,8 @@ class FitConfig:
 
     preset: str = "paper"
     iterations: int = 3000
+    window: int = 0
+    stride: int = 0
     hand_model: str = "procedural"
     mano_dir: str | None = None
     surfels_per_face: int = 5
@@ -105,9 +109,11 @@ class FitConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be positive, got {value!r}")
-        for name in ("object_surfels", "cameras_per_step", "threads"):
+        for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
+        if self.stride and (not self.window or self.stride > self.window):
+            raise ConfigError(f"FitConfig: field 'stride' must be in [1, window={self.window}], got {self.stride}")
         if self.hand_model not in ("procedural", "mano"):
             raise ConfigError(f"FitConfig: field 'hand_model' must be 'procedural' or 'mano', got {self.hand_model!r}")
         if self.backend not in ("auto", "cpu", "torch", "gsplat"):

@@ -4,6 +4,12 @@ One hand group per tracked side, bound to that side's hand mesh posed by the
 tracked MANO parameters (fixed inputs, as in the paper); one refinement MLP
 shared by both hands (its input includes the surfel position, so it tells
 them apart); one object group per object with a learnable pose per frame.
+
+The MLP's time input is the frame's position in the window being fitted
+(j - window start, over the window length), not in the whole sequence: a
+live stream has no known length, and a window's frames are final once it is
+fitted, so the module only ever needs to tell the frames of one window
+apart. The frame count can grow (`extend_frames`) as a stream delivers frames.
 `scene(frame)` assembles every surfel of a frame in world space, in a fixed
 group order, ready for one joint rasterization.
 """
@@ -60,15 +66,18 @@ class Scene(NamedTuple):
 
 
 def posed_vertices(model: HandModel, mano, where: str) -> Tensor:  # [T, V, 3]
-    """The hand mesh at every frame's tracked MANO parameters (no gradient)."""
+    """The hand mesh at every frame's tracked MANO parameters (no gradient).
+
+    Frames are posed one at a time, so a frame's mesh is bit-identical
+    whether it arrives alone (a stream) or with the whole sequence.
+    """
+    verts = []
     with torch.no_grad():
-        out = model(
-            torch.as_tensor(mano.global_orient, dtype=torch.float32),
-            torch.as_tensor(mano.hand_pose, dtype=torch.float32),
-            torch.as_tensor(mano.betas, dtype=torch.float32),
-            torch.as_tensor(mano.transl, dtype=torch.float32),
-        )
-    verts = out.vertices
+        for j in range(mano.num_frames):
+            out = model(*(torch.as_tensor(getattr(mano, k)[j:j + 1], dtype=torch.float32)
+                          for k in ("global_orient", "hand_pose", "betas", "transl")))
+            verts.append(out.vertices)
+    verts = torch.cat(verts)
     if not torch.isfinite(verts).all():
         raise CaptureError(f"{where}: MANO parameters of hand {mano.side!r} give non-finite vertices")
     return verts
@@ -87,8 +96,11 @@ class DyTactModel(nn.Module):
         vertices: dict[str, Tensor],  # side -> [T, V, 3]
         objects: list[ObjectSurfels],
         refine: RefinementMLP | None,
+        source: str = "capture",
     ) -> None:
         super().__init__()
+        self.source = source
+        self.window_start = 0
         self.hands = nn.ModuleDict(hands)
         self.hand_models = dict(hand_models)  # not trained, not saved: rebuilt from the config
         for side, v in vertices.items():
@@ -129,12 +141,36 @@ class DyTactModel(nn.Module):
         objects = [ObjectSurfels.from_points(points, colors, num_frames=T, name="object0")]
         refine = None
         if config.use_refine:
-            all_v = torch.cat([v.reshape(-1, 3) for v in verts.values()])
+            # Normalise by the first window only: a stream knows nothing later.
+            all_v = torch.cat([v[: config.window or T].reshape(-1, 3) for v in verts.values()])
             lo, hi = all_v.min(0).values, all_v.max(0).values
             refine = RefinementMLP(
-                num_frames=T, center=(lo + hi) / 2, extent=float((hi - lo).max() / 2) + 1e-3, config=config.refine,
+                num_frames=config.window or T, center=(lo + hi) / 2, extent=float((hi - lo).max() / 2) + 1e-3,
+                config=config.refine,
             )
-        return cls(hands, models, verts, objects, refine)
+        return cls(hands, models, verts, objects, refine, source=capture.source)
+
+    def extend_frames(self, capture: Capture) -> int:
+        """Grow to `capture.num_frames` frames (a stream delivered more); returns frames added.
+
+        New frames get their tracked hand meshes and identity object poses
+        (a window's start copies the previous frame's pose into them). The
+        pose tensors are replaced, so their optimisers must be rebuilt.
+        """
+        old, new = self.num_frames, capture.num_frames
+        if new < old:
+            raise ConfigError(f"DyTactModel: capture has {new} frames, fewer than the model's {old}")
+        if new == old:
+            return 0
+        for side in self.sides:
+            if side not in capture.hands:
+                raise CaptureError(f"{capture.source}: hand {side!r} is no longer tracked")
+            mano = capture.hands[side].subset(range(old, new))
+            v = posed_vertices(self.hand_models[side], mano, capture.source).to(self.hand_vertices(side, 0))
+            setattr(self, f"vertices_{side}", torch.cat([getattr(self, f"vertices_{side}"), v]))
+        for obj in self.objects:
+            obj.extend_frames(new)
+        return new - old
 
     # -- per-frame assembly ----------------------------------------------------
     @property
@@ -152,7 +188,13 @@ class DyTactModel(nn.Module):
         """World means [N, 3], quats [N, 4], scales [N, 2] of one hand at `frame`."""
         means, quats, scales = self.hands[side].world(self.hand_vertices(side, frame))
         if refine and self.refine is not None:
-            means, quats, scales = self.refine.refine(means, quats, scales, frame)
+            local = frame - self.window_start
+            if not 0 <= local < self.refine.num_frames:
+                raise ConfigError(
+                    f"DyTactModel: frame {frame} is outside the current window starting at {self.window_start} "
+                    f"({self.refine.num_frames} frames long)"
+                )
+            means, quats, scales = self.refine.refine(means, quats, scales, local)
         return means, quats, scales
 
     def scene(self, frame: int) -> Scene:

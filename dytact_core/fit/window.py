@@ -171,9 +171,9 @@ def build_strategies(model: DyTactModel, config: FitConfig) -> dict[str, Any]:
     return out
 
 
-def scene_extent(model: DyTactModel) -> float:
-    """Radius of the hands' bounding sphere over all frames: the 3DGS 'scene scale'."""
-    pts = torch.cat([getattr(model, f"vertices_{s}").reshape(-1, 3) for s in model.sides])
+def scene_extent(model: DyTactModel, frames: int) -> float:
+    """Radius of the hands' bounding sphere over the first `frames` frames: the 3DGS 'scene scale'."""
+    pts = torch.cat([getattr(model, f"vertices_{s}")[:frames].reshape(-1, 3) for s in model.sides])
     center = pts.mean(0)
     return float((pts - center).norm(dim=-1).max())
 
@@ -184,7 +184,7 @@ def init_state(capture: Capture, config: FitConfig) -> FitState:
     torch.manual_seed(config.seed)
     model = DyTactModel.from_capture(capture, config).to(config.device)
     strategies = build_strategies(model, config)
-    extent = scene_extent(model)
+    extent = scene_extent(model, config.window or capture.num_frames)
     return FitState(
         config=config,
         model=model,
@@ -240,9 +240,13 @@ def fit_window(
     start, stop = (int(x) for x in frame_range)
     if not 0 <= start < stop <= capture.num_frames:
         raise ConfigError(f"fit_window: frame range [{start}, {stop}) outside the capture's {capture.num_frames} frames")
-    if state.model.num_frames != capture.num_frames:
-        raise FitError(f"fit_window: state was built for {state.model.num_frames} frames, capture has {capture.num_frames}")
+    if state.model.num_frames > capture.num_frames:
+        raise FitError(f"fit_window: state has {state.model.num_frames} frames, the capture only {capture.num_frames}")
+    if state.model.extend_frames(capture):
+        _rebuild_pose_optimizers(state)
     data = data or FitData.from_capture(capture, cfg)
+    if data.images.shape[0] != capture.num_frames:
+        raise FitError(f"fit_window: data holds {data.images.shape[0]} frames, the capture {capture.num_frames}")
     if state.window != (start, stop) or state.window_step >= cfg.iterations:
         _begin_window(state, start, stop)
     _set_threads(cfg)
@@ -274,8 +278,22 @@ def fit_window(
     return state
 
 
+def _rebuild_pose_optimizers(state: FitState) -> None:
+    lr = state.config.lr
+    for i, obj in enumerate(state.model.objects):
+        state.optimizers[f"object{i}_pose"] = {
+            "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
+            "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
+        }
+
+
 def _begin_window(state: FitState, start: int, stop: int) -> None:
     """Start a new window: frames never fitted take the previous frame's object pose."""
+    refine = state.model.refine
+    if refine is not None and stop - start > refine.num_frames:
+        raise ConfigError(f"fit_window: window [{start}, {stop}) is longer than the {refine.num_frames} frames "
+                          "the model was built for (FitConfig.window)")
+    state.model.window_start = start
     for j in range(max(start, state.fitted_until, 1), stop):
         for obj in state.model.objects:
             obj.init_pose_from_previous(j)
@@ -438,6 +456,7 @@ def save_checkpoint(state: FitState, path: str | Path) -> Path:
         "numpy_rng": np.random.get_state(),
         "python_rng": random.getstate(),
         "counters": {"step": state.step, "window": state.window, "window_step": state.window_step,
+                     "window_start": state.model.window_start,
                      "fitted_until": state.fitted_until, "fit_seconds": state.fit_seconds},
         "history": state.history,
     }
@@ -460,8 +479,13 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
         raise FitError(f"{path}: field 'version' is {payload.get('version') if isinstance(payload, dict) else None!r}, "
                        f"expected {CHECKPOINT_VERSION}")
     config = FitConfig.from_dict(payload["config"])
-    state = init_state(capture, config)
     sd = payload["model"]
+    saved_frames = int(sd["objects.0.pose_quats"].shape[0])
+    if saved_frames > capture.num_frames:
+        raise FitError(f"{path}: checkpoint covers {saved_frames} frames, the capture only {capture.num_frames}")
+    # A streamed fit may have seen fewer frames than the capture now holds.
+    state = init_state(capture.subset(frames=range(saved_frames)) if saved_frames < capture.num_frames
+                       else capture, config)
     # Density control changed the surfel counts: resize before loading.
     for name, params in state.model.group_params().items():
         prefix = _param_prefix(state.model, name)
@@ -483,6 +507,7 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     random.setstate(payload["python_rng"])
     c = payload["counters"]
     state.step, state.window_step, state.fitted_until = c["step"], c["window_step"], c["fitted_until"]
+    state.model.window_start = c["window_start"]
     state.window = tuple(c["window"]) if c["window"] is not None else None
     state.fit_seconds = c["fit_seconds"]
     state.history = payload["history"]

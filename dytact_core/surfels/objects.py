@@ -194,6 +194,22 @@ class ObjectSurfels(nn.Module):
         return int(frame)
 
     @torch.no_grad()
+    def extend_frames(self, num_frames: int) -> None:
+        """Grow the per-frame poses to `num_frames`; new frames start at the identity.
+
+        The pose tensors are replaced by new parameters (rebuild their optimisers).
+        """
+        old = self.num_frames
+        if num_frames < old:
+            raise ConfigError(f"ObjectSurfels {self.name!r}: cannot shrink from {old} to {num_frames} frames")
+        extra = num_frames - old
+        q = torch.zeros(extra, 4, dtype=self.pose_quats.dtype, device=self.pose_quats.device)
+        q[:, 0] = 1.0
+        t = torch.zeros(extra, 3, dtype=self.pose_trans.dtype, device=self.pose_trans.device)
+        self.pose_quats = nn.Parameter(torch.cat([self.pose_quats.detach(), q]))
+        self.pose_trans = nn.Parameter(torch.cat([self.pose_trans.detach(), t]))
+
+    @torch.no_grad()
     def init_pose_from_previous(self, frame: int) -> None:
         """Copy frame `frame - 1`'s pose into frame `frame` (a new frame starts where the last ended)."""
         j = self._check_frame(frame)

@@ -1,0 +1,203 @@
+"""Fitting a capture that arrives frame by frame (a live stream or a bag).
+
+`StreamingFitter` buffers synchronized frames, fits each window as soon as
+its last frame arrives (warm-started from the previous window), and hands
+back the frames that no later window revisits, with their contacts and
+surfels. The offline `estimate_contacts` fits the same windows with the
+same calls, so a stream and an offline run give the same contacts.
+
+    fitter = StreamingFitter(cameras, object_points, object_colors, config)
+    for frame, mano in frames:                    # mano: side -> MANO params of this frame
+        for result in fitter.add_frame(frame, mano):
+            publish(result)
+    for result in fitter.finish():                # flushes the last, partial window
+        publish(result)
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from dytact_core.cameras import Camera
+from dytact_core.capture import MANO_FIELDS, Capture, Frame, ManoSequence
+from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact
+from dytact_core.errors import CaptureError, ConfigError
+from dytact_core.fit import FitConfig, FitState, fit_window, init_state
+from dytact_core.fit.window import FitData
+from dytact_core.pipeline import model_contacts
+
+
+@dataclass
+class FrameResult:
+    """One final frame: its contacts and its surfels.
+
+    index : frame number in the stream (0-based); stamp_ns : capture time, ns
+    contacts : side -> InstantContact
+    surfels : group name ("hand_right", "object0", ...) -> arrays
+        positions (N, 3), normals (N, 3), scales (N, 2), opacity (N,), rgb (N, 3) in [0, 1]
+    """
+
+    index: int
+    stamp_ns: int
+    contacts: dict[str, InstantContact]
+    surfels: dict[str, dict[str, np.ndarray]]
+
+
+@dataclass
+class WindowReport:
+    """What one fitted window did, for diagnostics and progress lines."""
+
+    start: int
+    stop: int
+    seconds: float
+    surfels: int
+    history: list[dict] = field(default_factory=list)
+
+
+class StreamingFitter:
+    """Window-by-window fitting of frames that arrive one at a time.
+
+    Parameters
+    ----------
+    cameras : the C calibrated training cameras, in the order of each frame's images
+    object_points : (M, 3) object initialization points (world, first frame)
+    object_colors : (M, 3) uint8 or None
+    config : fitting configuration; `window` (0 is not allowed here: a stream
+        has no end to wait for) and `stride` set the windows
+    progress : print the fitter's progress bar to stderr
+    """
+
+    def __init__(
+        self,
+        cameras: list[Camera],
+        object_points: np.ndarray,
+        object_colors: np.ndarray | None,
+        config: FitConfig,
+        progress: bool = False,
+        source: str = "stream",
+    ) -> None:
+        if config.window < 1:
+            raise ConfigError("StreamingFitter: FitConfig.window must be >= 1 for a stream (0 means 'all frames')")
+        if not cameras:
+            raise CaptureError(f"{source}: no cameras")
+        self.cameras = list(cameras)
+        self.object_points = np.asarray(object_points, dtype=np.float64)
+        self.object_colors = object_colors
+        self.config = config
+        self.progress = progress
+        self.source = source
+        self.stride = config.stride or config.window
+        self.frames: list[Frame] = []
+        self.mano: dict[str, list[np.ndarray]] = {}
+        self.state: FitState | None = None
+        self.next_start = 0  # first frame of the next window
+        self.emitted = 0  # frames handed out so far
+        self.last_stop = 0  # end of the last fitted window
+        self.accumulators: dict[str, ContactAccumulator] = {}
+        self.reports: list[WindowReport] = []
+
+    # -- input -----------------------------------------------------------------
+    def add_frame(self, frame: Frame, mano: Mapping[str, Mapping[str, np.ndarray]]) -> list[FrameResult]:
+        """Add one synchronized frame; returns the frames that became final (often none).
+
+        `mano` maps each hand side to its parameters of this frame:
+        global_orient (3,), hand_pose (45,), betas (10,), transl (3,).
+        """
+        if len(frame.images) != len(self.cameras):
+            raise CaptureError(f"{self.source}: frame {len(self.frames)} has {len(frame.images)} images, "
+                               f"expected {len(self.cameras)} cameras")
+        if self.frames and frame.stamp_ns <= self.frames[-1].stamp_ns:
+            raise CaptureError(f"{self.source}: frame stamps must increase: {frame.stamp_ns} after "
+                               f"{self.frames[-1].stamp_ns}")
+        sides = sorted(mano)
+        if self.frames and sides != sorted(self.mano):
+            raise CaptureError(f"{self.source}: frame {len(self.frames)} tracks hands {sides}, "
+                               f"earlier frames {sorted(self.mano)}")
+        if not sides:
+            raise CaptureError(f"{self.source}: frame {len(self.frames)} has no tracked hand")
+        for side in sides:
+            row = np.concatenate([np.asarray(mano[side][k], dtype=np.float64).reshape(-1) for k in MANO_FIELDS])
+            self.mano.setdefault(side, []).append(row)
+        self.frames.append(frame)
+        out = []
+        while len(self.frames) >= self.next_start + self.config.window:
+            stop = self.next_start + self.config.window
+            self._fit(self.next_start, stop)
+            out += self._emit(self.next_start + self.stride)
+            self.next_start += self.stride
+        return out
+
+    def finish(self) -> list[FrameResult]:
+        """Fit the last, partial window (unless the last window already reached the end) and emit the rest."""
+        total = len(self.frames)
+        if self.emitted >= total:
+            return []
+        if self.last_stop < total:
+            self._fit(self.next_start, total)
+        return self._emit(total)
+
+    # -- results ---------------------------------------------------------------
+    @property
+    def accumulated(self) -> dict[str, AccumulatedContact]:
+        """side -> contact accumulated over every frame emitted so far."""
+        return {side: acc.result() for side, acc in self.accumulators.items()}
+
+    def capture(self) -> Capture:
+        """The frames received so far as a Capture (what the fitter sees)."""
+        hands = {}
+        for side, rows in self.mano.items():
+            arr = np.stack(rows)
+            parts = np.split(arr, np.cumsum([3, 45, 10])[:3], axis=1)
+            hands[side] = ManoSequence(side, *parts)
+        return Capture(cameras=self.cameras, frames=list(self.frames), hands=hands,
+                       object_points=self.object_points, object_colors=self.object_colors, source=self.source)
+
+    # -- internals -------------------------------------------------------------
+    def _fit(self, start: int, stop: int) -> None:
+        capture = self.capture()
+        if self.state is None:
+            self.state = init_state(capture, self.config)
+        data = FitData.from_capture(capture, self.config)
+        t0 = time.perf_counter()
+        before = len(self.state.history)
+        self.state = fit_window(capture, (start, stop), self.state, data=data, progress=self.progress)
+        self.reports.append(WindowReport(start, stop, time.perf_counter() - t0, self.state.model.num_surfels(),
+                                         self.state.history[before:]))
+        self.last_stop = stop
+
+    def _emit(self, until: int) -> list[FrameResult]:
+        until = min(until, len(self.frames))
+        if until <= self.emitted:
+            return []
+        model = self.state.model
+        stamps = np.array([f.stamp_ns for f in self.frames], dtype=np.int64)
+        frames = range(self.emitted, until)
+        contacts, self.accumulators = model_contacts(model, frames, stamps, self.config.tau,
+                                                     self.accumulators or None)
+        out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j)) for j, c in zip(frames, contacts)]
+        self.emitted = until
+        return out
+
+
+@torch.no_grad()
+def surfel_arrays(model, frame: int) -> dict[str, dict[str, np.ndarray]]:
+    """Every group's surfels at `frame` as numpy arrays (what /dytact/surfels/* carry)."""
+    scene = model.scene(frame)
+    normals = scene.normals()
+    out = {}
+    for g in scene.groups:
+        sl = slice(g.start, g.stop)
+        out[g.name] = {
+            "positions": scene.means[sl].double().numpy(),
+            "normals": normals[sl].double().numpy(),
+            "scales": scene.scales[sl].double().numpy(),
+            "opacity": scene.opacities[sl].double().numpy(),
+            "rgb": scene.colors[sl].double().numpy(),
+        }
+        if g.kind == "hand":
+            out[g.name]["face_id"] = model.hands[g.name.removeprefix("hand_")].params["face_ids"].numpy().copy()
+    return out
