@@ -213,3 +213,15 @@ def test_pose_correctives_reduce_the_skinning_volume_loss():
         volume = trimesh.Trimesh(model(zeros, pose).vertices[0].numpy(), data.faces, process=False).volume
         loss[name] = abs(volume - rest_volume) / rest_volume
     assert loss["without"] > 0.03 and loss["with"] < 0.5 * loss["without"], loss
+
+
+def test_skinning_weights_blend_at_every_joint_without_seams():
+    data = build_procedural_hand("right")
+    mesh = trimesh.Trimesh(data.v_template, data.faces, process=False)
+    edges = mesh.edges_unique
+    # A rigid segmentation would jump by 1 across the part boundaries.
+    assert np.abs(data.weights[edges[:, 0]] - data.weights[edges[:, 1]]).max() < 0.5
+    for joint in range(1, 16):
+        parent = PARENTS[joint]
+        both = (data.weights[:, joint] > 0.2) & (data.weights[:, parent] > 0.2)
+        assert both.sum() >= 12, (JOINT_NAMES[joint], int(both.sum()))
