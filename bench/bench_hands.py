@@ -27,6 +27,9 @@ def _median_seconds(fn, repeats: int) -> float:
 def main() -> None:
     from dytact_core.hands import export_mano_pickle, load_hand_model, procedural
 
+    # One thread: on a shared 2-core machine, thread contention dominates otherwise.
+    torch.set_num_threads(1)
+
     build = _median_seconds(lambda: procedural._right_hand.__wrapped__(), 3)
     print(f"procedural build (uncached, right hand): median {build * 1e3:.0f} ms over 3")
 
@@ -46,9 +49,9 @@ def main() -> None:
             betas = torch.randn(batch, 10)
             transl = torch.zeros(batch, 3)
             with torch.no_grad():
-                ours = _median_seconds(lambda: model(orient, pose, betas, transl), 20)
+                ours = _median_seconds(lambda: model(orient, pose, betas, transl), 50)
                 theirs = (
-                    _median_seconds(lambda: ref(global_orient=orient, hand_pose=pose, betas=betas, transl=transl), 20)
+                    _median_seconds(lambda: ref(global_orient=orient, hand_pose=pose, betas=betas, transl=transl), 50)
                     if ref
                     else float("nan")
                 )
@@ -56,7 +59,7 @@ def main() -> None:
             def step():
                 model(orient, pose, betas, transl).vertices.sum().backward()
 
-            both = _median_seconds(step, 10)
+            both = _median_seconds(step, 20)
             print(f"{batch:>6} {ours * 1e3:>12.2f} {theirs * 1e3:>13.2f} {theirs / ours:>6.2f} {both * 1e3:>16.2f}")
 
 
