@@ -475,3 +475,10 @@ def test_kernels_compile_without_a_writable_cache(monkeypatch):
 
     assert _cpu._jit()(add_one)(1) == 2
     assert calls == [True, False]
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cpu_backends_refuse_cuda_tensors():
+    args = {k: (v.cuda() if isinstance(v, torch.Tensor) else v) for k, v in _good_args().items()}
+    with pytest.raises(KernelUnavailable, match="runs on CPU tensors; got device cuda"):
+        rasterize(**args, backend="cpu")

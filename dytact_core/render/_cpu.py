@@ -311,8 +311,9 @@ class _RasterizeCPU(torch.autograd.Function):
         )
         ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, trans, last, median_at, sum_wm, sum_wm2)
         ctx.config = (width, height, near, far)
+        # Copies: the outputs must not alias the arrays saved for backward.
         out = (features, trans, median, distortion)
-        return tuple(torch.from_numpy(a).to(dtype=colors.dtype) for a in out)
+        return tuple(torch.from_numpy(a).to(dtype=colors.dtype, copy=True) for a in out)
 
     @staticmethod
     def backward(ctx, g_features, g_trans, g_median, g_distortion):
