@@ -10,8 +10,9 @@ the surface, spacing-sized scales):
   S3  50k surfels, 1 camera, 256 x 256
   S4  S1 seen by 8 cameras (dome), 128 x 128 each
 
-Each (scene, implementation) runs in a fresh process: one untimed warm-up
-(numba loads or compiles its kernels there), then `repeats` timed iterations
+Each (scene, implementation) runs in a fresh process: for the kernel one
+untimed warm-up (numba loads or compiles its kernels there; the reference
+has nothing to warm up), then `repeats` timed iterations
 of forward (``rasterize`` with grad-requiring inputs), backward (of a loss
 that uses every output map) and their sum; medians are printed. Peak memory
 is the growth of the process's max RSS (``resource.getrusage``) over its RSS
@@ -23,8 +24,9 @@ iterations. It renders only a band of R rows through the middle of the
 image (R = ``--ref-rows``, default per scene in ``SCENES``; 0 = all rows), and
 its printed times are scaled by H / R: being dense, its cost per pixel does
 not depend on what the pixel sees, so the cost is linear in pixels (on S1,
-the full image took 263.9 s forward+backward against 33 s x 8 from a 16-row
-band). A full S1 reference run takes about 5 minutes, S3 would take 1.5 hours.
+the full image once took 263.9 s forward+backward; its 16-row band, scaled,
+278.8 s on a busier machine). A full S1 reference run takes about 5 minutes,
+S3 would take an hour or more.
 The kernel always renders the full image; its peak memory is for the full
 image, the reference's for its band.
 """
@@ -136,7 +138,8 @@ def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int 
         return t1 - t0, t2 - t1, t2 - t0
 
     base_rss = _rss_mb()
-    step()  # warm-up: numba cache load / compile, allocator growth
+    if impl == "cpu":
+        step()  # warm-up: numba loads (or compiles) its kernels here
     times = [step() for _ in range(repeats)]
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     scale = H / rows
