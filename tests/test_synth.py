@@ -159,6 +159,24 @@ def test_true_hand_reproduces_from_gt_mano_and_differs_from_template():
     assert np.abs(tracked.hand_pose - mano.hand_pose).max() > 1e-3
 
 
+@pytest.mark.parametrize("obj,scenario", [("sphere", "grasp"), ("mug", "handover")])
+def test_soft_tissue_compresses_only_a_few_millimetres(obj, scenario):
+    from dytact_core.synth.generate import _subject
+    from dytact_core.synth.true_hand import apply_detail
+
+    cap = small_capture(obj, scenario)
+    gt = cap.gt
+    shape = make_object(obj)
+    for side, mano in gt.mano.items():
+        hand = _subject(side, mano.betas[0])
+        verts, _ = hand.evaluator(mano.global_orient, mano.hand_pose, mano.betas, mano.transl)
+        verts = apply_detail(verts, hand.evaluator.faces, hand.offsets)
+        for t, pose in enumerate(gt.object_poses):
+            depth = -shape.signed_distance((verts[t] - pose[:3, 3]) @ pose[:3, :3])[0].min()
+            # The grasp search bounds the press: 2.5 mm fingers, 1.5 mm palm, 3.5 mm thenar.
+            assert depth <= 3.5e-3 + 1e-6
+
+
 def test_tracker_noise_has_the_configured_size():
     cfg = SynthConfig(frames=6, views=1, heldout_views=0, width=32, height=32, noise_rot_deg=4.0,
                       noise_transl_mm=5.0, noise_betas=0.0)

@@ -91,15 +91,22 @@ def test_grasp_search_stops_at_first_press(obj):
     # Palm: pressed by palm_squeeze at the grasp; 1 mm further back it is clear of that depth.
     assert min_sdf(g.b, open_c) == pytest.approx(-planner.palm_squeeze, abs=1e-7)
     assert min_sdf(g.b - 1e-3 * a, open_c) > -planner.palm_squeeze
+    def gap(closure, c):  # how far chain c is from its stopping press (0 at the stop)
+        g = min_sdf(g_b, closure, planner.chain_vertices[c]) + planner.finger_squeeze
+        if c == 4:
+            g = min(g, min_sdf(g_b, closure, planner.thenar_vertices) + planner.thenar_squeeze)
+        return g
+
+    g_b = g.b
     touching = 0
-    for c, mask in enumerate(planner.chain_vertices):
-        if g.closure[c] == 0.6 and min_sdf(g.b, g.closure, mask) > -planner.finger_squeeze:
+    for c in range(5):
+        if g.closure[c] == 0.6 and gap(g.closure, c) > 0:
             continue  # missed the object: curled loosely, not pressing
         touching += 1
-        assert min_sdf(g.b, g.closure, mask) == pytest.approx(-planner.finger_squeeze, abs=2e-6)
+        assert gap(g.closure, c) == pytest.approx(0.0, abs=2e-6)
         less = g.closure.copy()
         less[c] -= 0.01
-        assert min_sdf(g.b, less, mask) > -planner.finger_squeeze
+        assert gap(less, c) > 0
     assert touching >= 4
 
 

@@ -25,9 +25,9 @@ from dytact_core.synth.true_hand import CHAINS, HandEvaluator, apply_detail, han
 # Flexion (radians) at closure 1 per chain position (proximal, middle, distal),
 # inside the joint limits of dytact_core.hands.limits.
 _FINGER_CLOSE = np.array([1.35, 1.6, 1.1])
-_THUMB_CLOSE = np.array([0.75, 0.8, 1.1])
+_THUMB_CLOSE = np.array([0.35, 0.9, 1.3])
 # Thumb CMC abduction towards the palm at closure 1 (opposition).
-_THUMB_OPPOSE = 0.6
+_THUMB_OPPOSE = 0.5
 OPEN_CLOSURE = 0.12
 
 
@@ -73,7 +73,8 @@ class GraspPlanner:
     """Plans grasps of one true hand (model + betas + detail offsets) on one shape."""
 
     def __init__(self, hand: HandEvaluator, betas: np.ndarray, offsets: np.ndarray, shape,
-                 palm_squeeze: float = 0.0015, finger_squeeze: float = 0.0025) -> None:
+                 palm_squeeze: float = 0.0015, finger_squeeze: float = 0.0025,
+                 thenar_squeeze: float = 0.0035) -> None:
         from dytact_core.hands import joint_frames
 
         self.hand, self.betas, self.offsets, self.shape = hand, betas, offsets, shape
@@ -82,11 +83,15 @@ class GraspPlanner:
         self.frames = joint_frames(self.rest_joints, hand.side)
         self.canon = hand_frame(self.rest_joints, hand.side)
         dominant = np.argmax(hand.weights, axis=1)
-        # A finger stops when its own skin presses the object. The thumb's CMC
-        # region is the thenar eminence, part of the palm, already pressed by
-        # the palm placement, so only the thumb's two distal segments count.
+        # A finger stops when its own skin presses the object by finger_squeeze.
+        # The thumb's CMC region is the thenar eminence, part of the palm and
+        # already pressed by the palm placement: it only stops the thumb when it
+        # would sink deeper than thenar_squeeze; otherwise the two distal
+        # segments decide.
+        self.thenar_squeeze = thenar_squeeze
         self.chain_vertices = [np.isin(dominant, chain) for chain in CHAINS[:4]]
         self.chain_vertices.append(np.isin(dominant, CHAINS[4][1:]))
+        self.thenar_vertices = dominant == CHAINS[4][0]
 
     def true_vertices(self, R: np.ndarray, b: np.ndarray, closures: np.ndarray) -> np.ndarray:
         """(B, V, 3) true hand (template + detail, no soft tissue) for closures (B, 5)."""
@@ -158,7 +163,9 @@ class GraspPlanner:
     def _close_fingers(self, R: np.ndarray, b: np.ndarray, open_c: np.ndarray, object_pose: np.ndarray) -> np.ndarray:
         def gaps(closures: np.ndarray) -> np.ndarray:  # (B, 5) -> (B, 5) per-chain min sdf + squeeze
             sdf = self._sdf(self.true_vertices(R, b, closures), object_pose)
-            return np.stack([sdf[:, m].min(axis=1) for m in self.chain_vertices], 1) + self.finger_squeeze
+            gap = np.stack([sdf[:, m].min(axis=1) for m in self.chain_vertices], 1) + self.finger_squeeze
+            gap[:, 4] = np.minimum(gap[:, 4], sdf[:, self.thenar_vertices].min(axis=1) + self.thenar_squeeze)
+            return gap
 
         grid = np.linspace(open_c[0], 1.0, 45)
         g = gaps(np.repeat(grid[:, None], 5, axis=1))  # [45, 5]
