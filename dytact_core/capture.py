@@ -87,7 +87,8 @@ class ManoSequence:
             bad = ~np.isfinite(arr)
             if bad.any():
                 t, j = np.argwhere(bad)[0]
-                raise CaptureError(f"{where}: field {fname!r} has a non-finite value {arr[t, j]} at frame {t}, index {j}")
+                raise CaptureError(
+                    f"{where}: field {fname!r} has a non-finite value {arr[t, j]} at frame {t}, index {j}")
 
 
 @dataclass

@@ -160,7 +160,11 @@ def _tracked(true: ManoSequence, cfg: SynthConfig, rng: np.random.Generator) -> 
     return ManoSequence(true.side, noisy[:, 0].copy(), noisy[:, 1:].reshape(T, 45), betas, transl)
 
 
-def _frame_rig(points: np.ndarray, hand_points: np.ndarray, cfg: SynthConfig) -> tuple[list[Camera], list[Camera], dict]:
+def _frame_rig(
+    points: np.ndarray,  # [N, 3]
+    hand_points: np.ndarray,  # [M, 3]
+    cfg: SynthConfig,
+) -> tuple[list[Camera], list[Camera], dict]:
     """Dome cameras whose field of view just holds the bounding sphere of `points` (N, 3).
 
     Without a configured size the square image size is the smallest multiple
@@ -320,7 +324,7 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     shape, subjects, motion, poses = scene.shape, scene.subjects, scene.motion, scene.motion.object_poses
     true_mano, true_verts, distance = scene.true_mano, scene.true_vertices, scene.distance
     cameras, heldout, rig, footprint = scene.cameras, scene.heldout, scene.rig, scene.footprint
-    betas, sides, T = scene.betas, tuple(true_mano), cfg.frames
+    sides, T = tuple(true_mano), cfg.frames
 
     # -- rendering ------------------------------------------------------------
     frames, held_images, held_masks = [], [], []
@@ -338,7 +342,8 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     pts, _ = sample_surface(shape, cfg.object_points, rng_points)
     colors = np.floor(shape.albedo(pts) * 255 + 0.5).astype(np.uint8)
     p0 = poses[0]
-    obj_pts = np.einsum("vi,ji->vj", pts, p0[:3, :3]) + p0[:3, 3] + rng_points.normal(0, cfg.object_noise_mm * 1e-3, pts.shape)
+    noise = rng_points.normal(0, cfg.object_noise_mm * 1e-3, pts.shape)
+    obj_pts = np.einsum("vi,ji->vj", pts, p0[:3, :3]) + p0[:3, 3] + noise
 
     gt = GroundTruth(
         hand_vertices=true_verts,
@@ -364,8 +369,8 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
         "mm_per_pixel_at_hand": {"max": round(float(footprint.max()), 4),
                                  "median": round(float(np.median(footprint)), 4)},
         "rig": {k: (np.round(v, 6).tolist() if isinstance(v, list) else round(v, 6)) for k, v in rig.items()},
-        "true_betas": betas.round(12).tolist(),
-        "labels": LABELS,
+        # GT distances are to the exact surface; the mesh is within this of it.
+        "object": {"name": shape.name, "mesh_tolerance_m": shape.mesh_tolerance},
     }
     capture = Capture(cameras=cameras, frames=frames, hands=tracked, object_points=obj_pts, object_colors=colors,
                       gt=gt, meta=meta)
