@@ -183,10 +183,10 @@ def nail_weights(rest_vertices: np.ndarray, rest_joints: np.ndarray, faces: np.n
 
 
 # Fixed random wave vectors (rad/m) and phases of the skin texture: 12 brightness
-# waves over wavelengths 5-40 mm and 6 slower hue waves.
+# waves over wavelengths 8-40 mm (a few pixels or more at the hand) and 6 slower hue waves.
 _SKIN_RNG = np.random.default_rng(20261213)
 _SKIN_WAVES = _SKIN_RNG.normal(size=(18, 3))
-_SKIN_WAVES *= (2 * np.pi / np.concatenate([np.geomspace(0.005, 0.04, 12), np.geomspace(0.02, 0.06, 6)]))[:, None] \
+_SKIN_WAVES *= (2 * np.pi / np.concatenate([np.geomspace(0.008, 0.04, 12), np.geomspace(0.02, 0.06, 6)]))[:, None] \
     / np.linalg.norm(_SKIN_WAVES, axis=1, keepdims=True)
 _SKIN_PHASES = _SKIN_RNG.uniform(0, 2 * np.pi, size=18)
 
@@ -194,7 +194,7 @@ _SKIN_PHASES = _SKIN_RNG.uniform(0, 2 * np.pi, size=18)
 def skin_albedo(attributes: np.ndarray) -> np.ndarray:
     """(P, 3) skin RGB from (P, 4) attributes: canonical template position (3) and nail weight (1).
 
-    The texture is a sum of fixed sinusoids (wavelengths 5-60 mm) of the
+    The texture is a sum of fixed sinusoids (wavelengths 8-60 mm) of the
     canonical position, so it moves with the skin and carries photometric
     detail everywhere; nails are lighter and pinker.
     """
@@ -203,7 +203,7 @@ def skin_albedo(attributes: np.ndarray) -> np.ndarray:
     phase = np.einsum("pi,ki->pk", p, _SKIN_WAVES) + _SKIN_PHASES  # [P, 18]
     waves = np.sin(phase.astype(np.float32)).astype(np.float64)
     bright = 1.0 + 0.05 * waves[:, :12].sum(axis=1) / np.sqrt(6.0)
-    red = 0.035 * waves[:, 12:].sum(axis=1) / np.sqrt(3.0)
+    red = 0.025 * waves[:, 12:].sum(axis=1) / np.sqrt(3.0)
     base = np.array([0.80, 0.58, 0.46])
     skin = base[None] * bright[:, None] + np.stack([red, -0.4 * red, -0.6 * red], axis=1)
     nail_rgb = np.array([0.93, 0.78, 0.76])
