@@ -106,7 +106,6 @@ def _rss_mb() -> float:
 
 def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int | None, queue) -> None:
     from dytact_core.render import _torch, rasterize
-    from dytact_core.render._cpu import rasterize_cpu
     from dytact_core.render._project import project_surfels
     from dytact_core.render import _assemble
 

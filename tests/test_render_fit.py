@@ -72,6 +72,8 @@ def test_fit_with_kernel_reaches_reference_loss():
 def test_fit_with_kernel_reaches_reference_loss_long():
     # 300 float64 steps. The two runs agree to 1e-16 for 40 steps, then the
     # summation-order difference grows about 10x every 10 steps (1e-8 at 110,
-    # 1e-2 at 150) and Adam (lr 0.01) spikes late in both runs, so the final
-    # losses differ by chance; the best losses reached agree within 10%.
-    _check(torch.float64, 300, rel_tol=1e-1, best=True)
+    # 1e-2 at 150): past that they are two different descents of the same
+    # problem, and Adam (lr 0.01) spikes late in both. So compare the best
+    # losses reached, which were 12% apart when measured; 25% allows for that
+    # spread, while a wrong gradient would stall far above (the loss falls 150x).
+    _check(torch.float64, 300, rel_tol=0.25, best=True)

@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable, RenderError
-from dytact_core.render._project import project_surfels
+from dytact_core.render._project import Projection, project_surfels
 from dytact_core.render._torch import RasterMaps, _rasterize_torch
 
 __all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS"]
@@ -171,7 +171,8 @@ def _empty_maps(C: int, H: int, W: int, colors: Tensor) -> RasterMaps:
     )
 
 
-def _assemble(maps: RasterMaps, proj, bg: Tensor, D: int) -> RenderOutput:
+def _assemble(maps: RasterMaps, proj: Projection, bg: Tensor, D: int) -> RenderOutput:
+    """Turn raw compositing maps into ``RenderOutput`` (background, alpha, normalised depth)."""
     T = maps.transmittance[..., None]  # [C, H, W, 1]
     alphas = 1.0 - T
     colors = maps.features[..., :D] + T * bg[:, None, None, :]

@@ -20,14 +20,12 @@ from dytact_core.errors import KernelUnavailable
 
 
 def gsplat_available() -> bool:
-    """True when CUDA is usable and gsplat imports."""
+    """True when CUDA is usable and gsplat is installed."""
     if not torch.cuda.is_available():
         return False
-    try:
-        import gsplat  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("gsplat") is not None
 
 
 def rasterize_gsplat(
@@ -76,5 +74,5 @@ def rasterize_gsplat(
         normals=normals,
         distortion=distortion,
         radii=radii.to(torch.int32),
-        means2d=meta["gradient_2dgs"],
+        means2d=meta.get("gradient_2dgs", meta["means2d"]),
     )
