@@ -208,6 +208,31 @@ def test_reference_tilted_surfel_depth_is_ray_plane_intersection():
     torch.testing.assert_close(out.depth_median[0, ..., 0], depth.to(torch.float64))
 
 
+def test_reference_stack_at_centre_pixel_matches_compositing_sums():
+    """Fronto surfels centred on one pixel: alpha = o there, so every per-pixel
+    output follows from the textbook sums (weights, median, pairwise distortion)."""
+    z = np.array([1.0, 1.3, 1.7, 2.2])
+    o = np.array([0.3, 0.4, 0.5, 0.6])
+    near, far = 0.5, 10.0
+    # Pixel (4, 4) has its centre at (4.5, 4.5) = the principal point.
+    K = torch.tensor([[[10.0, 0, 4.5], [0, 10.0, 4.5], [0, 0, 1]]], dtype=torch.float64)
+    means = torch.tensor(np.stack([np.zeros(4), np.zeros(4), z], 1))
+    out = rasterize(means, torch.tensor([[1.0, 0, 0, 0]] * 4, dtype=torch.float64),
+                    torch.full((4, 2), 0.05, dtype=torch.float64), torch.tensor(o),
+                    torch.tensor(z)[:, None],  # colour = depth, so colour is sum w z
+                    torch.eye(4, dtype=torch.float64)[None], K, 9, 9, near=near, far=far, backend="torch")
+    T = np.concatenate([[1.0], np.cumprod(1 - o)[:-1]])
+    w = o * T
+    m = far / (far - near) * (1 - near / z)
+    pairs = sum(w[i] * w[j] * (m[i] - m[j]) ** 2 for i in range(4) for j in range(i))
+    px = (0, 4, 4)
+    assert float(out.alphas[px]) == pytest.approx(1 - np.prod(1 - o), rel=1e-12)
+    assert float(out.colors[px]) == pytest.approx(float((w * z).sum()), rel=1e-12)
+    assert float(out.depth_expected[px]) == pytest.approx(float((w * z).sum() / w.sum()), rel=1e-12)
+    assert float(out.depth_median[px]) == pytest.approx(z[T > 0.5][-1], rel=1e-12)
+    assert float(out.distortion[px]) == pytest.approx(pairs, rel=1e-12)
+
+
 @pytest.mark.parametrize("kind", ["plain", "opaque_stack"])
 def test_reference_gradcheck(kind):
     rng = np.random.default_rng(3)
