@@ -254,6 +254,18 @@ class BagWriter:
         self._start = min(self._start, stamp_ns)
         self._end = max(self._end, stamp_ns)
 
+    def flush(self, fsync: bool = False) -> None:
+        """Close the chunk in progress and push it to the file (and the disk with ``fsync``).
+
+        What was flushed stays readable if the process dies before
+        :meth:`close`: the reader rebuilds the index by a linear scan.
+        """
+        if self.closed:
+            return
+        self._writer.flush()
+        if fsync:
+            os.fsync(self._file.fileno())
+
     def attach(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                log_time_ns: int = 0) -> None:
         """Store a file (e.g. ground truth) as an MCAP attachment."""

@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "dytact_core.synth.cli",
     "dytact_core.fit.cli",
     "dytact_nodes.bag_cli",
+    "dytact_nodes.node_cli",
 ]
 
 

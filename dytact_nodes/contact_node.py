@@ -1,0 +1,126 @@
+"""The contact node: surfels in, instant and accumulated contact out.
+
+Subscribes to ``/dytact/surfels/hand`` and ``/dytact/surfels/object``,
+pairs them by stamp (:class:`dytact_nodes.sync.Synchronizer`, exact) and,
+for every frame, finds each hand surfel's nearest object surfel
+(:class:`dytact_nodes.pipeline.ContactStage`, the same code ``dytact
+process`` runs). Publishes ``/dytact/contact/instant`` (the surfels with d
+< tau), ``/dytact/contact/accumulated`` (per template vertex; transient_local,
+so a late subscriber gets the current map) and ``/dytact/contact/markers``.
+The hand cloud's ``face_id`` field attaches contacts to the template.
+
+When ``/dytact/fit/end_of_stream`` has arrived and the frame with its stamp
+is done (or ``end_grace`` seconds later), it publishes
+``/dytact/contact/end_of_stream``.
+
+Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
+``mano_dir``, ``end_grace``.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from typing import Any, Sequence
+
+from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, SURFELS_HAND, SURFELS_OBJECT
+from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
+from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
+
+PARAMS = (
+    Param("tau", 0.004, "contact threshold in metres (> 0)", positive),
+    Param("hand_model", "procedural", "hand template the surfels are bound to", one_of("procedural", "mano")),
+    Param("mano_dir", "", "folder with MANO_*.pkl for hand_model mano"),
+    Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream",
+          at_least(0.0)),
+)
+
+
+class ContactNode(DytactNode):
+    """Surfels -> contacts. See the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("dytact_contact", PARAMS, **kwargs)
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import Header
+        from visualization_msgs.msg import MarkerArray
+
+        from .pipeline import ContactStage
+        from .sync import Synchronizer
+
+        self.stage = ContactStage(self.param("tau"), self.param("hand_model"), self.param("mano_dir") or None)
+        self.sync = Synchronizer([SURFELS_HAND, SURFELS_OBJECT], queue_size=64)
+        self.pubs = {
+            CONTACT_INSTANT: self.create_publisher(PointCloud2, CONTACT_INSTANT, topic_qos(CONTACT_INSTANT)),
+            CONTACT_ACCUMULATED: self.create_publisher(PointCloud2, CONTACT_ACCUMULATED,
+                                                       topic_qos(CONTACT_ACCUMULATED)),
+            CONTACT_MARKERS: self.create_publisher(MarkerArray, CONTACT_MARKERS, topic_qos(CONTACT_MARKERS)),
+        }
+        self.end_pub = self.create_publisher(Header, CONTACT_END_OF_STREAM, topic_qos(CONTACT_END_OF_STREAM))
+        for topic in (SURFELS_HAND, SURFELS_OBJECT):
+            self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
+                                     topic_qos(topic))
+        self.create_subscription(Header, FIT_END_OF_STREAM, self._on_end, topic_qos(FIT_END_OF_STREAM))
+        self.end_stamp: int | None = None
+        self.end_since = 0.0
+        self.done_stamp = -1
+        self._lock = threading.Lock()
+        # Contacts of a frame take a KD-tree query: off the executor, in order.
+        self._work: queue.Queue = queue.Queue()
+        self._worker = threading.Thread(target=self._run, name="dytact_contact_worker", daemon=True)
+        self._worker.start()
+        self.create_timer(0.25, self._tick)
+
+    def _on_surfels(self, topic: str, msg: Any) -> None:
+        from .convert import stamp_to_ns
+
+        with self._lock:
+            sets = self.sync.add(topic, stamp_to_ns(msg.header.stamp), msg)
+        for s in sets:
+            self._work.put((s.messages[SURFELS_HAND].payload, s.messages[SURFELS_OBJECT].payload, s.stamp_ns))
+
+    def _on_end(self, msg: Any) -> None:
+        from .convert import stamp_to_ns
+
+        self.end_stamp = stamp_to_ns(msg.stamp)
+        self.end_since = time.monotonic()
+
+    def _tick(self) -> None:
+        if self.end_stamp is None or self.finished.is_set():
+            return
+        if self.done_stamp >= self.end_stamp or time.monotonic() - self.end_since > self.param("end_grace"):
+            self._work.put("end")
+
+    def _run(self) -> None:
+        from dytact_core.errors import DytactError
+
+        from .messages import end_of_stream_msg
+
+        while True:
+            item = self._work.get()
+            if item is None:
+                return
+            if item == "end":
+                if not self.finished.is_set():
+                    self.get_logger().info(f"done: {self.stage.frames} frames")
+                    self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "contact"))
+                    self.finished.set()
+                continue
+            hand, obj, stamp = item
+            try:
+                published, contacts = self.stage.add(hand, obj, stamp)
+            except DytactError as exc:
+                self.get_logger().error(f"frame at {stamp} ns skipped: {exc}")
+                continue
+            for topic, msg, _ in published.messages:
+                self.pubs[topic].publish(msg)
+            self.done_stamp = stamp
+            self.get_logger().debug(f"frame {stamp}: " + ", ".join(f"{s} {len(c)}" for s, c in contacts.items()))
+
+    def close(self) -> None:
+        self._work.put(None)
+        self._worker.join(timeout=10.0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_node(ContactNode, argv, "DyTact contact node (parameters via --ros-args -p NAME:=VALUE).")

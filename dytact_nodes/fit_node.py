@@ -1,0 +1,253 @@
+"""The fitting node: synchronized capture topics in, per-frame surfels and per-window diagnostics out.
+
+Subscribes (CDR bytes, decoded by :class:`dytact_nodes.pipeline.FrameAssembler`,
+the same code the offline ``dytact process`` runs) to every camera's
+``image_raw``, ``camera_info``, latched ``extrinsics`` and optional
+``mask``, to ``/hand/<side>/mano`` and the latched ``/object/init_cloud``.
+Frames synchronized by stamp go to a worker thread that fits each window
+(:class:`dytact_core.stream.StreamingFitter`, warm-started from the last)
+and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object`` and
+``/dytact/object/poses`` for every frame that became final, and one ``/diagnostics`` status per window
+(loss, PSNR, surfels, seconds, dropped frames and messages).
+
+End of stream: when ``/dytact/end_of_stream`` (std_msgs/Header from the
+player) has arrived and a frame with its stamp has been synchronized, or
+``end_grace`` seconds after the signal without one (its last frame was
+dropped), or ``idle_timeout`` seconds without any input (0: never), the node
+flushes the last, partial window and publishes ``/dytact/fit/end_of_stream``
+(stamp = the last frame it published). Until every input has delivered a
+message the node logs what it waits for.
+
+Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
+``window`` (>= 1), ``stride`` (0: = window), ``device``, ``mano_dir`` (''
+: the built-in hand), ``seed``, ``threads`` (0: torch's default),
+``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
+``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off),
+``epsilon_ms`` (0: exact stamps), ``end_grace``, ``idle_timeout``. They are
+read when the first frame arrives.
+"""
+from __future__ import annotations
+
+import json
+import queue
+import threading
+import time
+from typing import Any, Callable, Sequence
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+
+from .messages import DIAGNOSTICS, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, end_of_stream_msg
+from .node_base import DytactNode, Param, at_least, one_of, run_node
+from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
+
+PARAMS = (
+    Param("preset", "cpu", "fitting preset: paper | cpu | tiny", one_of("paper", "cpu", "tiny")),
+    Param("iterations", 0, "steps per window (0: the preset's)", at_least(0)),
+    Param("window", 8, "frames per window", at_least(1)),
+    Param("stride", 0, "frames between window starts (0: equal to window)", at_least(0)),
+    Param("device", "cpu", "torch device"),
+    Param("mano_dir", "", "folder with MANO_*.pkl ('' : the built-in procedural hand)"),
+    Param("seed", 0, "random seed", at_least(0)),
+    Param("threads", 0, "torch threads (0: torch's default)", at_least(0)),
+    Param("overrides", "{}", "JSON object of further FitConfig fields, e.g. {\"density.enabled\": false}"),
+    Param("cameras", [], "camera names in order (empty: discover /capture/<cam>/image_raw)"),
+    Param("hands", [], "hand sides (empty: discover /hand/<side>/mano)"),
+    Param("masks", "auto", "use /capture/<cam>/mask: auto | on | off", one_of("auto", "on", "off")),
+    Param("epsilon_ms", 0.0, "match stamps within this many ms (0: exact)", at_least(0.0)),
+    Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal", at_least(0.0)),
+    Param("idle_timeout", 0.0, "finish after this many seconds without input (0: never)", at_least(0.0)),
+    Param("wait_log_period", 2.0, "seconds between 'waiting for' log lines", at_least(0.1)),
+)
+
+
+class FitNode(DytactNode):
+    """Capture topics -> surfels and diagnostics. See the module docstring."""
+
+    def __init__(self, on_window: Callable[[str], None] | None = None, **kwargs: Any) -> None:
+        super().__init__("dytact_fit", PARAMS, **kwargs)
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseArray
+        from sensor_msgs.msg import PointCloud2
+        from std_msgs.msg import Header
+
+        self.on_window = on_window
+        self.inputs_group = MutuallyExclusiveCallbackGroup()
+        self.pubs = {
+            SURFELS_HAND: self.create_publisher(PointCloud2, SURFELS_HAND, topic_qos(SURFELS_HAND)),
+            SURFELS_OBJECT: self.create_publisher(PointCloud2, SURFELS_OBJECT, topic_qos(SURFELS_OBJECT)),
+            OBJECT_POSES: self.create_publisher(PoseArray, OBJECT_POSES, topic_qos(OBJECT_POSES)),
+            DIAGNOSTICS: self.create_publisher(DiagnosticArray, DIAGNOSTICS, topic_qos(DIAGNOSTICS)),
+        }
+        self.end_pub = self.create_publisher(Header, FIT_END_OF_STREAM, topic_qos(FIT_END_OF_STREAM))
+        self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
+                                 callback_group=self.inputs_group)
+        self.assembler = None
+        self.stage = None
+        self.end_stamp: int | None = None
+        self.end_since = 0.0
+        self.last_input = time.monotonic()
+        self.last_frame_stamp = -1
+        self._discovered: tuple | None = None
+        self._last_wait_log = 0.0
+        self._flushing = False
+        self._work: queue.Queue = queue.Queue()
+        self._worker = threading.Thread(target=self._run, name="dytact_fit_worker", daemon=True)
+        self._worker.start()
+        self.create_timer(0.25, self._tick, callback_group=self.inputs_group)
+
+    def check_together(self, values: dict[str, Any]) -> str | None:
+        if values["stride"] > values["window"]:
+            return f"parameter 'stride' must be <= window ({values['window']}), got {values['stride']}"
+        try:
+            extra = json.loads(values["overrides"] or "{}")
+        except json.JSONDecodeError as exc:
+            return f"parameter 'overrides' is not JSON ({exc}), got {values['overrides']!r}"
+        if not isinstance(extra, dict):
+            return f"parameter 'overrides' must be a JSON object, got {values['overrides']!r}"
+        return None
+
+    # -- set-up ------------------------------------------------------------------
+    def config(self) -> Any:
+        """The FitConfig the parameters describe."""
+        from dytact_core.fit import preset
+
+        extra = json.loads(self.param("overrides") or "{}")
+        changes = dict(window=self.param("window"), stride=self.param("stride"), device=self.param("device"),
+                       seed=self.param("seed"), threads=self.param("threads"), **extra)
+        if self.param("iterations"):
+            changes["iterations"] = self.param("iterations")
+        if self.param("mano_dir"):
+            changes.update(hand_model="mano", mano_dir=self.param("mano_dir"))
+        return preset(self.param("preset"), **changes)
+
+    def _discover(self) -> Any | None:
+        """The inputs to subscribe to, from the parameters or the ROS graph once it is stable."""
+        from .pipeline import Inputs
+
+        names = [n for n, _ in self.get_topic_names_and_types()]
+        found = Inputs.from_topics(names, self.param("masks"))
+        cameras = tuple(self.param("cameras")) or found.cameras
+        sides = tuple(self.param("hands")) or found.sides
+        masks = self.param("masks") == "on" or (self.param("masks") == "auto" and found.masks)
+        if self.param("cameras") and self.param("masks") == "auto":
+            masks = all(f"/capture/{c}/mask" in names for c in cameras)
+        inputs = Inputs(cameras, sides, masks)
+        explicit = bool(self.param("cameras")) and bool(self.param("hands"))
+        if not cameras or not sides:
+            self._log_wait(["/capture/<cam>/image_raw" if not cameras else "", "/hand/<side>/mano" if not sides
+                            else ""])
+            return None
+        # Topics show up one by one: take the graph's answer once it is the same twice in a row.
+        if not explicit and inputs != self._discovered:
+            self._discovered = inputs
+            return None
+        return inputs
+
+    def _subscribe(self, inputs: Any) -> None:
+        from .pipeline import FrameAssembler, FitStage, input_type
+        from .msgdefs import message_class
+
+        cfg = self.config()
+        self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6))
+        self.stage = FitStage(cfg, on_window=self._window_done)
+        for topic in inputs.all_topics():
+            self.create_subscription(message_class(input_type(topic)), topic,
+                                     lambda data, t=topic: self._on_input(t, data), topic_qos(topic), raw=True,
+                                     callback_group=self.inputs_group)
+        self.get_logger().info(
+            f"fitting {len(inputs.cameras)} cameras {list(inputs.cameras)}, hands {list(inputs.sides)}, masks "
+            f"{'on' if inputs.masks else 'off'}; preset {cfg.preset}, {cfg.iterations} steps, window {cfg.window}, "
+            f"stride {cfg.stride or cfg.window}")
+
+    def _log_wait(self, topics: Sequence[str]) -> None:
+        topics = [t for t in topics if t]
+        now = time.monotonic()
+        if topics and now - self._last_wait_log >= self.param("wait_log_period"):
+            self._last_wait_log = now
+            self.get_logger().info(f"waiting for: {', '.join(topics)}")
+
+    # -- callbacks (executor threads; one at a time through inputs_group) ---------
+    def _on_input(self, topic: str, data: bytes) -> None:
+        from dytact_core.errors import DytactError
+
+        self.last_input = time.monotonic()
+        if self._flushing:
+            return
+        try:
+            frames = self.assembler.add(topic, data)
+        except DytactError as exc:
+            self.get_logger().error(f"dropping a message: {exc}")
+            return
+        for frame, mano in frames:
+            self.last_frame_stamp = frame.stamp_ns
+            self._work.put(("frame", frame, mano))
+
+    def _on_end(self, msg: Any) -> None:
+        from .convert import stamp_to_ns
+
+        self.end_stamp = stamp_to_ns(msg.stamp)
+        self.end_since = time.monotonic()
+        self.get_logger().info(f"end of stream at {self.end_stamp} ns")
+
+    def _tick(self) -> None:
+        if self.assembler is None:
+            inputs = self._discover()
+            if inputs is not None:
+                self._subscribe(inputs)
+            return
+        if self._flushing:
+            return
+        waiting = self.assembler.waiting_for()
+        if waiting:
+            self._log_wait(waiting)
+        now = time.monotonic()
+        ended = self.end_stamp is not None and (self.last_frame_stamp >= self.end_stamp
+                                                or now - self.end_since > self.param("end_grace"))
+        idle = self.param("idle_timeout") and self.assembler.frames_out and \
+            now - self.last_input > self.param("idle_timeout")
+        if ended or idle:
+            self._flushing = True
+            self._work.put(("finish",))
+
+    # -- worker thread -------------------------------------------------------------
+    def _window_done(self, text: str) -> None:
+        if self.on_window:
+            self.on_window(text)
+        else:
+            self.get_logger().info(text)
+
+    def _send(self, published: Any) -> None:
+        for topic, msg, _ in published.messages:
+            self.pubs[topic].publish(msg)
+
+    def _run(self) -> None:
+        from dytact_core.errors import DytactError
+
+        while True:
+            item = self._work.get()
+            if item is None:
+                return
+            try:
+                if item[0] == "frame":
+                    self._send(self.stage.add(item[1], item[2], self.assembler))
+                    continue
+                for frame, mano in self.assembler.finish():
+                    self._send(self.stage.add(frame, mano, self.assembler))
+                self._send(self.stage.finish(self.assembler))
+                self.get_logger().info(f"done: {self.stage.frames_published} frames, "
+                                       f"{self.assembler.dropped_frames} dropped")
+                self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "fit"))
+                self.finished.set()
+            except DytactError as exc:
+                self.error = str(exc)
+                self.get_logger().error(f"fitting failed: {exc}")
+                self.finished.set()
+                return
+
+    def close(self) -> None:
+        self._work.put(None)
+        self._worker.join(timeout=10.0)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    return run_node(FitNode, argv, "DyTact fitting node (parameters via --ros-args -p NAME:=VALUE).")

@@ -1,0 +1,305 @@
+"""DyTact outputs <-> ROS 2 messages: surfels, contacts, diagnostics, end of stream.
+
+The numpy side is plain arrays; ROS types appear only where a message is
+built or read (on top of :mod:`dytact_nodes.convert`'s PointCloud2 packing).
+Point fields (all little-endian, frame ``world`` unless said otherwise):
+
+``/dytact/surfels/hand`` (both hands in one cloud)
+    x y z, normal_x normal_y normal_z, scale_u scale_v, opacity (float32),
+    rgb (float32, packed 0x00RRGGBB), side (uint8: 0 left, 1 right),
+    face_id (int32: the template face the surfel is bound to)
+``/dytact/surfels/object``
+    the same minus side and face_id, plus object (uint8: object group index)
+``/dytact/object/poses`` (geometry_msgs/PoseArray)
+    the fitted pose (object -> world) of every object at the frame, by object index
+``/dytact/contact/instant``
+    x y z, normal_x normal_y normal_z (float32), distance (float32, metres),
+    value (float32, c in (0, 1]), side (uint8), face_id (int32)
+``/dytact/contact/accumulated`` (frame ``hand_canonical``: the template hand at rest)
+    x y z (float32, canonical template vertex), value (float64, sum of c over
+    frames), frames_in_contact (uint32), rgb (float32 heat of value / max value),
+    side (uint8); one row per template vertex of every hand, left first.
+    The header stamp is the last frame accumulated.
+``/diagnostics``
+    one ``DiagnosticStatus`` per fitted window, name ``dytact/fit``, values
+    below (:data:`WINDOW_KEYS`).
+``/dytact/end_of_stream``, ``/dytact/fit/end_of_stream``, ``/dytact/contact/end_of_stream``
+    ``std_msgs/Header``: the player, fitting node and contact node say they
+    are done; stamp = the last stamp they sent (ns), frame_id = who sent it.
+
+Surfel positions and normals are float32 in the model, so the clouds carry
+them exactly and contacts computed from a cloud equal those computed from
+the model.
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from dytact_core.contact import AccumulatedContact, InstantContact
+from dytact_core.errors import BagError
+
+from .convert import heat_colors, pointcloud_from_msg, pointcloud_to_msg, rgb_from_float, rgb_to_float, set_stamp
+
+SIDE_CODES = {"left": 0, "right": 1}
+SIDE_NAMES = {v: k for k, v in SIDE_CODES.items()}
+WORLD = "world"
+CANONICAL = "hand_canonical"
+SURFELS_HAND = "/dytact/surfels/hand"
+SURFELS_OBJECT = "/dytact/surfels/object"
+CONTACT_INSTANT = "/dytact/contact/instant"
+CONTACT_ACCUMULATED = "/dytact/contact/accumulated"
+CONTACT_MARKERS = "/dytact/contact/markers"
+DIAGNOSTICS = "/diagnostics"
+OBJECT_POSES = "/dytact/object/poses"
+OUTPUT_TOPICS = (SURFELS_HAND, SURFELS_OBJECT, OBJECT_POSES, CONTACT_INSTANT, CONTACT_ACCUMULATED, CONTACT_MARKERS,
+                 DIAGNOSTICS)
+WINDOW_KEYS = ("window", "start", "stop", "seconds", "iterations", "surfels", "loss", "psnr",
+               "frames", "dropped_frames", "dropped_messages")
+
+_F = "<f4"
+_SURFEL_BASE = [("x", _F), ("y", _F), ("z", _F), ("normal_x", _F), ("normal_y", _F), ("normal_z", _F),
+                ("scale_u", _F), ("scale_v", _F), ("opacity", _F), ("rgb", _F)]
+HAND_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("side", "u1"), ("face_id", "<i4")])
+OBJECT_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("object", "u1")])
+INSTANT_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("normal_x", _F), ("normal_y", _F), ("normal_z", _F),
+                          ("distance", _F), ("value", _F), ("side", "u1"), ("face_id", "<i4")])
+ACCUMULATED_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("value", "<f8"), ("frames_in_contact", "<u4"),
+                              ("rgb", _F), ("side", "u1")])
+
+
+def _require(cloud: np.ndarray, dtype: np.dtype, where: str) -> None:
+    missing = [n for n in dtype.names if n not in (cloud.dtype.names or ())]
+    if missing:
+        raise BagError(f"{where}: point cloud lacks field(s) {missing} (has {list(cloud.dtype.names or ())})")
+
+
+def _xyz(cloud: np.ndarray, prefix: str = "") -> np.ndarray:  # [N] -> [N, 3] float64
+    names = ("x", "y", "z") if not prefix else tuple(f"{prefix}_{a}" for a in "xyz")
+    return np.stack([cloud[n].astype(np.float64) for n in names], axis=1)
+
+
+def _rgb_bytes(rgb: np.ndarray) -> np.ndarray:  # [N, 3] float in [0, 1] -> [N, 3] uint8
+    return np.clip(np.rint(np.asarray(rgb, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------
+# surfels
+# ---------------------------------------------------------------------------
+def _fill_surfels(out: np.ndarray, group: Mapping[str, np.ndarray]) -> None:
+    pos, nrm = np.asarray(group["positions"]), np.asarray(group["normals"])
+    for i, a in enumerate("xyz"):
+        out[a] = pos[:, i]
+        out[f"normal_{a}"] = nrm[:, i]
+    scales = np.asarray(group["scales"])
+    out["scale_u"], out["scale_v"] = scales[:, 0], scales[:, 1]
+    out["opacity"] = np.asarray(group["opacity"]).reshape(-1)
+    out["rgb"] = rgb_to_float(_rgb_bytes(group["rgb"]))
+
+
+def surfel_clouds(surfels: Mapping[str, Mapping[str, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """One frame's surfel groups (``FrameResult.surfels``) -> (hand cloud, object cloud) structured arrays.
+
+    Groups are ``hand_<side>`` (with ``face_id``) and ``object<k>``; hands
+    go left then right, objects by index.
+    """
+    hands = sorted((g for g in surfels if g.startswith("hand_")), key=lambda g: SIDE_CODES[g[5:]])
+    objects = sorted((g for g in surfels if g.startswith("object")), key=lambda g: int(g[6:] or 0))
+    unknown = set(surfels) - set(hands) - set(objects)
+    if unknown:
+        raise BagError(f"surfels: unknown group(s) {sorted(unknown)}")
+    parts = []
+    for g in hands:
+        arr = np.zeros(len(surfels[g]["positions"]), HAND_SURFEL_DTYPE)
+        _fill_surfels(arr, surfels[g])
+        arr["side"] = SIDE_CODES[g[5:]]
+        arr["face_id"] = surfels[g]["face_id"]
+        parts.append(arr)
+    hand = np.concatenate(parts) if parts else np.zeros(0, HAND_SURFEL_DTYPE)
+    parts = []
+    for k, g in enumerate(objects):
+        arr = np.zeros(len(surfels[g]["positions"]), OBJECT_SURFEL_DTYPE)
+        _fill_surfels(arr, surfels[g])
+        arr["object"] = k
+        parts.append(arr)
+    obj = np.concatenate(parts) if parts else np.zeros(0, OBJECT_SURFEL_DTYPE)
+    return hand, obj
+
+
+def surfel_msgs(surfels: Mapping[str, Mapping[str, np.ndarray]], stamp_ns: int) -> tuple[Any, Any]:
+    """(hand, object) ``PointCloud2`` messages of one frame."""
+    hand, obj = surfel_clouds(surfels)
+    return pointcloud_to_msg(hand, stamp_ns, WORLD), pointcloud_to_msg(obj, stamp_ns, WORLD)
+
+
+def hand_surfels_from_msg(msg: Any, where: str = SURFELS_HAND) -> dict[str, dict[str, np.ndarray]]:
+    """A hand surfel cloud -> side -> {positions (N, 3), normals (N, 3), face_id (N,)} (float64, int64)."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, HAND_SURFEL_DTYPE, where)
+    unknown = sorted(set(np.unique(cloud["side"]).tolist()) - set(SIDE_NAMES))
+    if unknown:
+        raise BagError(f"{where}: field 'side' has value(s) {unknown}, expected 0 (left) or 1 (right)")
+    out = {}
+    for code, side in SIDE_NAMES.items():
+        sel = cloud[cloud["side"] == code]
+        if len(sel):
+            out[side] = {"positions": _xyz(sel), "normals": _xyz(sel, "normal"),
+                         "face_id": sel["face_id"].astype(np.int64)}
+    return out
+
+
+def object_points_from_msg(msg: Any, where: str = SURFELS_OBJECT) -> np.ndarray:  # -> [M, 3]
+    """Centres of every object surfel of an object cloud, float64."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, OBJECT_SURFEL_DTYPE, where)
+    return _xyz(cloud)
+
+
+def poses_msg(poses: np.ndarray, stamp_ns: int) -> Any:  # [K, 4, 4] object -> world
+    """``/dytact/object/poses``: one Pose per object."""
+    from geometry_msgs.msg import Pose, PoseArray
+
+    from .convert import rotation_to_quaternion
+
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4):
+        raise BagError(f"{OBJECT_POSES}: poses must be [K, 4, 4], got {poses.shape}")
+    msg = PoseArray()
+    set_stamp(msg.header.stamp, stamp_ns)
+    msg.header.frame_id = WORLD
+    for T in poses:
+        pose = Pose()
+        pose.position.x, pose.position.y, pose.position.z = (float(v) for v in T[:3, 3])
+        q = rotation_to_quaternion(T[:3, :3])
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (float(v) for v in q)
+        msg.poses.append(pose)
+    return msg
+
+
+def poses_from_msg(msg: Any) -> np.ndarray:  # -> [K, 4, 4]
+    """Inverse of :func:`poses_msg`."""
+    from .convert import quaternion_to_rotation
+
+    out = np.tile(np.eye(4), (len(msg.poses), 1, 1))
+    for k, p in enumerate(msg.poses):
+        q = np.array([p.orientation.x, p.orientation.y, p.orientation.z, p.orientation.w])
+        out[k, :3, :3] = quaternion_to_rotation(q)
+        out[k, :3, 3] = (p.position.x, p.position.y, p.position.z)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# contacts
+# ---------------------------------------------------------------------------
+def instant_cloud(contacts: Mapping[str, InstantContact]) -> np.ndarray:
+    """side -> InstantContact -> one (P,) structured array (left first)."""
+    parts = []
+    for side in sorted(contacts, key=SIDE_CODES.__getitem__):
+        c = contacts[side]
+        arr = np.zeros(len(c), INSTANT_DTYPE)
+        for i, a in enumerate("xyz"):
+            arr[a] = c.positions[:, i]
+            arr[f"normal_{a}"] = c.normals[:, i]
+        arr["distance"], arr["value"] = c.distance, c.value
+        arr["side"], arr["face_id"] = SIDE_CODES[side], c.face_id
+        parts.append(arr)
+    return np.concatenate(parts) if parts else np.zeros(0, INSTANT_DTYPE)
+
+
+def instant_msg(contacts: Mapping[str, InstantContact], stamp_ns: int) -> Any:
+    """``/dytact/contact/instant`` of one frame."""
+    return pointcloud_to_msg(instant_cloud(contacts), stamp_ns, WORLD)
+
+
+def instant_from_msg(msg: Any, where: str = CONTACT_INSTANT) -> np.ndarray:
+    """``/dytact/contact/instant`` -> (P,) structured array (:data:`INSTANT_DTYPE` fields)."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, INSTANT_DTYPE, where)
+    return cloud
+
+
+def accumulated_cloud(
+    accumulated: Mapping[str, AccumulatedContact],
+    canonical: Mapping[str, np.ndarray],  # side -> [V, 3] template vertices at rest
+) -> np.ndarray:
+    """Per template vertex of every hand: canonical position, value, frames in contact, heat colour."""
+    parts = []
+    sides = sorted(accumulated, key=SIDE_CODES.__getitem__)
+    peak = max([float(accumulated[s].per_vertex.max(initial=0.0)) for s in sides] + [0.0])
+    for side in sides:
+        acc, verts = accumulated[side], np.asarray(canonical[side])
+        if verts.shape != (acc.per_vertex.shape[0], 3):
+            raise BagError(f"accumulated contact: hand {side!r} has {acc.per_vertex.shape[0]} vertices, "
+                           f"canonical hand {verts.shape}")
+        arr = np.zeros(len(verts), ACCUMULATED_DTYPE)
+        for i, a in enumerate("xyz"):
+            arr[a] = verts[:, i]
+        arr["value"] = acc.per_vertex
+        arr["frames_in_contact"] = acc.frames_in_contact
+        heat = acc.per_vertex / peak if peak > 0 else np.zeros_like(acc.per_vertex)
+        arr["rgb"] = rgb_to_float(_rgb_bytes(heat_colors(heat)[:, :3]))
+        arr["side"] = SIDE_CODES[side]
+        parts.append(arr)
+    return np.concatenate(parts) if parts else np.zeros(0, ACCUMULATED_DTYPE)
+
+
+def accumulated_msg(accumulated: Mapping[str, AccumulatedContact], canonical: Mapping[str, np.ndarray],
+                    stamp_ns: int) -> Any:
+    """``/dytact/contact/accumulated`` (frame ``hand_canonical``)."""
+    return pointcloud_to_msg(accumulated_cloud(accumulated, canonical), stamp_ns, CANONICAL)
+
+
+def accumulated_from_msg(msg: Any, where: str = CONTACT_ACCUMULATED) -> dict[str, dict[str, np.ndarray]]:
+    """``/dytact/contact/accumulated`` -> side -> {vertices (V, 3), value (V,), frames_in_contact (V,), rgb (V, 3)}."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, ACCUMULATED_DTYPE, where)
+    out = {}
+    for code, side in SIDE_NAMES.items():
+        sel = cloud[cloud["side"] == code]
+        if len(sel):
+            out[side] = {"vertices": _xyz(sel), "value": sel["value"].astype(np.float64),
+                         "frames_in_contact": sel["frames_in_contact"].astype(np.int64),
+                         "rgb": rgb_from_float(sel["rgb"])}
+    return out
+
+
+# ---------------------------------------------------------------------------
+# diagnostics and end of stream
+# ---------------------------------------------------------------------------
+def window_values(report: Any, index: int, frames: int, dropped_frames: int, dropped_messages: int) -> dict[str, str]:
+    """One fitted window (``dytact_core.stream.WindowReport``) as diagnostic key/values (strings)."""
+    last = report.history[-1] if report.history else {}
+    values = {
+        "window": index, "start": report.start, "stop": report.stop, "seconds": f"{report.seconds:.3f}",
+        "iterations": len(report.history) and last.get("window_step", 0), "surfels": report.surfels,
+        "loss": f"{last['loss']:.6f}" if "loss" in last else "nan",
+        "psnr": f"{last['psnr']:.3f}" if "psnr" in last else "nan",
+        "frames": frames, "dropped_frames": dropped_frames, "dropped_messages": dropped_messages,
+    }
+    return {k: str(values[k]) for k in WINDOW_KEYS}
+
+
+def diagnostics_msg(values: Mapping[str, str], stamp_ns: int, message: str, level: int = 0) -> Any:
+    """A ``DiagnosticArray`` holding one ``dytact/fit`` status (level 0 OK, 1 WARN)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(level=bytes([level]), name="dytact/fit", message=message, hardware_id="dytact")
+    status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+    msg = DiagnosticArray(status=[status])
+    set_stamp(msg.header.stamp, stamp_ns)
+    return msg
+
+
+def diagnostics_values(msg: Any) -> list[dict[str, str]]:
+    """Key/values of every ``dytact/fit`` status in a DiagnosticArray."""
+    return [{kv.key: kv.value for kv in s.values} for s in msg.status if s.name == "dytact/fit"]
+
+
+def end_of_stream_msg(stamp_ns: int, sender: str) -> Any:
+    """``std_msgs/Header``: `sender` sent everything up to `stamp_ns`."""
+    from std_msgs.msg import Header
+
+    msg = Header(frame_id=sender)
+    set_stamp(msg.stamp, stamp_ns)
+    return msg

@@ -1,0 +1,174 @@
+"""What every DyTact node shares: declared, validated parameters and a clean ``main``.
+
+A node lists its parameters as :class:`Param` (name, default, check,
+description). :class:`DytactNode` declares them all in ``__init__`` and
+registers a set-parameters callback that rejects a value failing its check
+with a reason naming the parameter and the value, so a bad value fails at
+start-up (an override) or on ``set_parameters`` alike.
+
+:func:`run_node` is the body of every node's ``main``: it removes ROS
+arguments before argparse, builds the node, spins a multi-threaded executor
+until Ctrl-C, SIGTERM or the node says it is finished, and always closes
+the node (flushing its output), destroys it and shuts rclpy down.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Sequence
+
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.exceptions import ParameterUninitializedException
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+LINGER_S = 1.0  # seconds a finished node keeps serving before it exits
+
+
+@dataclass(frozen=True)
+class Param:
+    """One declared parameter: `check(value)` returns an error text or None."""
+
+    name: str
+    default: Any
+    description: str
+    check: Callable[[Any], str | None] | None = None
+
+
+def positive(v: Any) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def at_least(low: float) -> Callable[[Any], str | None]:
+    return lambda v: None if v >= low else f"must be >= {low}"
+
+
+def one_of(*choices: str) -> Callable[[Any], str | None]:
+    return lambda v: None if v in choices else f"must be one of {list(choices)}"
+
+
+class DytactNode(Node):
+    """A Node that declares `params` with their defaults and validates every change.
+
+    Subclasses pass ``context=...``/``parameter_overrides=...``/``cli_args=...``
+    through ``**kwargs``; :attr:`finished` is set when the node's job is done
+    (``main`` then exits).
+    """
+
+    def __init__(self, name: str, params: Sequence[Param], **kwargs: Any) -> None:
+        super().__init__(name, **kwargs)
+        self._params = {p.name: p for p in params}
+        self.finished = threading.Event()
+        self.error: str | None = None  # why the node gave up, if it did
+        self.add_on_set_parameters_callback(self._validate)
+        for p in params:
+            default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
+            self.declare_parameter(p.name, default, ParameterDescriptor(description=p.description))
+        self._cross_check({p.name: self.param(p.name) for p in params})
+
+    def param(self, name: str) -> Any:
+        """A parameter's value (an unset string array reads as [])."""
+        try:
+            return self.get_parameter(name).value
+        except ParameterUninitializedException:
+            return []
+
+    def _validate(self, changes: list[Parameter]) -> SetParametersResult:
+        for change in changes:
+            spec = self._params.get(change.name)
+            if spec is None or spec.check is None or change.value is None:
+                continue
+            problem = spec.check(change.value)
+            if problem:
+                reason = f"parameter {change.name!r} {problem}, got {change.value!r}"
+                self.get_logger().error(reason)
+                return SetParametersResult(successful=False, reason=reason)
+        if hasattr(self, "_params_ready"):
+            merged = {name: self.param(name) for name in self._params}
+            merged.update({c.name: c.value for c in changes})
+            reason = self.check_together(merged)
+            if reason:
+                self.get_logger().error(reason)
+                return SetParametersResult(successful=False, reason=reason)
+        return SetParametersResult(successful=True)
+
+    def _cross_check(self, values: dict[str, Any]) -> None:
+        from rclpy.exceptions import InvalidParameterValueException
+
+        reason = self.check_together(values)
+        if reason:
+            raise InvalidParameterValueException("(several)", values, reason)
+        self._params_ready = True
+
+    def check_together(self, values: dict[str, Any]) -> str | None:
+        """Checks that involve several parameters (e.g. stride <= window); None when fine."""
+        return None
+
+    def close(self) -> None:
+        """Stop worker threads and flush outputs; called once before the node is destroyed."""
+
+
+def run_node(
+    factory: Callable[..., DytactNode],
+    argv: Sequence[str] | None,
+    description: str,
+    add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    overrides: Callable[[argparse.Namespace], dict[str, Any]] | None = None,
+) -> int:
+    """Parse `argv` (ROS arguments removed first), run the node until done or interrupted, clean up.
+
+    `overrides` turns the options the user gave into parameter values; they
+    take precedence over ``--ros-args -p`` values of the same parameter.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.utilities import remove_ros_args
+
+    from dytact_core.errors import DytactError
+
+    argv = list(sys.argv if argv is None else argv)
+    parser = argparse.ArgumentParser(prog=argv[0] if argv else None, description=description)
+    if add_arguments:
+        add_arguments(parser)
+    args = parser.parse_args(remove_ros_args(argv)[1:])
+    params = overrides(args) if overrides else {}
+    rclpy.init(args=argv)
+    node = None
+    executor = None
+    code = 0
+    try:
+        node = factory(parameter_overrides=[to_parameter(k, v) for k, v in params.items()])
+        executor = MultiThreadedExecutor(num_threads=4)
+        executor.add_node(node)
+        while rclpy.ok() and not node.finished.is_set():
+            executor.spin_once(timeout_sec=0.1)
+        # Reliable delivery needs the writer alive until subscribers have acknowledged.
+        linger = time.monotonic() + LINGER_S
+        while rclpy.ok() and time.monotonic() < linger:
+            executor.spin_once(timeout_sec=0.1)
+        code = 2 if node.error else 0
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except DytactError as exc:
+        print(f"{argv[0] if argv else 'node'}: error: {exc}", file=sys.stderr)
+        code = 2
+    finally:
+        if node is not None:
+            node.close()
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code
+
+
+def to_parameter(name: str, value: Any) -> Parameter:
+    """A Parameter, with lists typed as string arrays (an empty list is otherwise a byte array)."""
+    if isinstance(value, (list, tuple)):
+        return Parameter(name, Parameter.Type.STRING_ARRAY, [str(v) for v in value])
+    return Parameter(name, value=value)

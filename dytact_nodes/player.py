@@ -1,0 +1,157 @@
+"""The player node: a bag's messages to topics, at the bag's pace.
+
+Messages go out as the stored CDR bytes (no decoding), in log-time order,
+spaced by their log times divided by ``rate``. Latched topics (extrinsics,
+the object cloud; see :mod:`dytact_nodes.qos`) are published
+transient_local. Parameters:
+
+``bag``                  the bag to play (required)
+``rate``                 playback speed factor (> 0; 1 = real time)
+``loop``                 start again at the end
+``start_offset``         seconds of the bag to skip (>= 0)
+``topics``               only these topics (default: every topic whose type is installed)
+``clock``                publish ``/clock`` (rosgraph_msgs/Clock) with each message's log time
+``wait_for_subscribers`` before playing, wait until every per-frame topic has this many subscribers
+``end_of_stream``        after the last message, publish ``/dytact/end_of_stream``
+                         (std_msgs/Header, stamp = the last log time, latched)
+
+``/tf_static`` (tf2_msgs/TFMessage) has no Python class in the wheels, so it
+is skipped with a log line. Playing runs in a worker thread so the executor
+stays free.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Sequence
+
+from .bag import BagReader, is_latched
+from .messages import end_of_stream_msg
+from .msgdefs import message_class
+from .node_base import DytactNode, Param, at_least, positive, run_node
+from .qos import END_OF_STREAM, topic_qos
+
+PARAMS = (
+    Param("bag", "", "bag to play (.mcap file or rosbag2 folder)"),
+    Param("rate", 1.0, "playback speed factor (> 0)", positive),
+    Param("loop", False, "start again at the end"),
+    Param("start_offset", 0.0, "seconds of the bag to skip", at_least(0.0)),
+    Param("topics", [], "topics to play (empty: all)"),
+    Param("clock", False, "publish /clock"),
+    Param("wait_for_subscribers", 0, "wait until every per-frame topic has this many subscribers", at_least(0)),
+    Param("end_of_stream", True, "publish /dytact/end_of_stream after the last message"),
+)
+
+
+class PlayerNode(DytactNode):
+    """Bag -> topics. See the module docstring for the parameters."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("dytact_player", PARAMS, **kwargs)
+        from dytact_core.errors import BagError
+
+        bag = self.param("bag")
+        if not bag:
+            raise BagError("player: parameter 'bag' is empty; give the bag to play")
+        self.reader = BagReader(bag)
+        wanted = set(self.param("topics")) or set(self.reader.topics)
+        unknown = sorted(wanted - set(self.reader.topics))
+        if unknown:
+            raise BagError(f"{bag}: topic(s) {unknown} are not in the bag (has {sorted(self.reader.topics)})")
+        self.publishers_: dict[str, Any] = {}
+        for topic in sorted(wanted):
+            info = self.reader.topics[topic]
+            try:
+                cls = message_class(info.type_name)
+            except BagError:
+                self.get_logger().warning(f"skipping {topic!r}: no Python class for {info.type_name!r}")
+                continue
+            self.publishers_[topic] = self.create_publisher(cls, topic, topic_qos(topic))
+        self.clock_pub = None
+        if self.param("clock"):
+            from rosgraph_msgs.msg import Clock
+
+            self.clock_pub = self.create_publisher(Clock, "/clock", 10)
+        self.end_pub = None
+        if self.param("end_of_stream"):
+            from std_msgs.msg import Header
+
+            self.end_pub = self.create_publisher(Header, END_OF_STREAM, topic_qos(END_OF_STREAM))
+        self.published = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._play, name="dytact_player", daemon=True)
+        self._thread.start()
+
+    def _wait_for_subscribers(self) -> bool:
+        want = self.param("wait_for_subscribers")
+        if not want:
+            return True
+        last_log = 0.0
+        while not self._stop.is_set():
+            short = [t for t, p in self.publishers_.items() if not is_latched(t) and p.get_subscription_count() < want]
+            if not short:
+                return True
+            if time.monotonic() - last_log > 2.0:
+                self.get_logger().info(f"waiting for {want} subscriber(s) on: {', '.join(short)}")
+                last_log = time.monotonic()
+            self._stop.wait(0.05)
+        return False
+
+    def _play(self) -> None:
+        from rosgraph_msgs.msg import Clock
+
+        from .convert import set_stamp
+
+        if not self._wait_for_subscribers():
+            return
+        rate = float(self.param("rate"))
+        start, _ = self.reader.time_range()
+        first = start + int(self.param("start_offset") * 1e9)
+        last = 0
+        while not self._stop.is_set():
+            t0, bag_t0 = time.monotonic(), None
+            for m in self.reader.messages(list(self.publishers_)):
+                if m.log_time_ns < first and not is_latched(m.topic):
+                    continue
+                if bag_t0 is None:
+                    bag_t0 = max(m.log_time_ns, first)
+                delay = (max(m.log_time_ns, first) - bag_t0) / 1e9 / rate - (time.monotonic() - t0)
+                if delay > 0 and self._stop.wait(delay):
+                    return
+                if self._stop.is_set():
+                    return
+                if self.clock_pub is not None:
+                    clock = Clock()
+                    set_stamp(clock.clock, m.log_time_ns)
+                    self.clock_pub.publish(clock)
+                self.publishers_[m.topic].publish(bytes(m.data))
+                self.published += 1
+                last = max(last, m.log_time_ns)
+            if not self.param("loop"):
+                break
+        if self.end_pub is not None and not self._stop.is_set():
+            self.end_pub.publish(end_of_stream_msg(last, "player"))
+        self.get_logger().info(f"played {self.published} messages")
+        self.finished.set()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5.0)
+        self.reader.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    def add(p):
+        p.add_argument("bag", nargs="?", help="bag to play (or -p bag:=...)")
+        p.add_argument("--rate", type=float)
+        p.add_argument("--loop", action="store_true", default=None)
+        p.add_argument("--start-offset", type=float)
+        p.add_argument("--topics", nargs="+")
+        p.add_argument("--clock", action="store_true", default=None)
+
+    def overrides(a):
+        given = {"bag": a.bag, "rate": a.rate, "loop": a.loop, "start_offset": a.start_offset, "topics": a.topics,
+                 "clock": a.clock}
+        return {k: v for k, v in given.items() if v is not None}
+
+    return run_node(PlayerNode, argv, "Play a DyTact bag to ROS 2 topics.", add, overrides)

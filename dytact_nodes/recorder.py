@@ -1,0 +1,172 @@
+"""The recorder node: chosen topics to a bag, readable whatever happens to the process.
+
+Messages are received as CDR bytes and written unchanged with
+:class:`dytact_nodes.bag.BagWriter`, at log time = the message's header
+stamp (the capture time; ``stamp`` parameter ``receive`` uses the arrival
+time instead). Every ``flush_period`` seconds the chunk in progress is
+closed and pushed to the file, so if the process is killed (even SIGKILL)
+the bag holds everything up to the last flush and
+:class:`~dytact_nodes.bag.BagReader` reads it by rebuilding the index from
+a linear scan; a clean stop writes the summary as usual.
+
+Parameters: ``out`` (the bag to write; must not exist), ``topics`` (default:
+the DyTact outputs, :data:`dytact_nodes.messages.OUTPUT_TOPICS`), ``types``
+(``pkg/msg/Type`` per topic for topics outside the contract; default: looked
+up in the ROS graph), ``flush_period``, ``stamp`` (header|receive),
+``stop_on_end`` (finish when ``/dytact/contact/end_of_stream`` has arrived,
+the last frame is recorded and ``settle`` seconds passed without a message).
+"""
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Sequence
+
+from .bag import BagWriter, is_latched
+from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, OUTPUT_TOPICS
+from .msgdefs import message_class
+from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
+from .qos import CONTACT_END_OF_STREAM, topic_qos
+
+OUTPUT_TYPES = {
+    "/dytact/surfels/hand": "sensor_msgs/msg/PointCloud2",
+    "/dytact/surfels/object": "sensor_msgs/msg/PointCloud2",
+    "/dytact/object/poses": "geometry_msgs/msg/PoseArray",
+    "/hand/left/mano": "sensor_msgs/msg/JointState",
+    "/hand/right/mano": "sensor_msgs/msg/JointState",
+    "/dytact/contact/instant": "sensor_msgs/msg/PointCloud2",
+    "/dytact/contact/accumulated": "sensor_msgs/msg/PointCloud2",
+    "/dytact/contact/markers": "visualization_msgs/msg/MarkerArray",
+    "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+}
+
+PARAMS = (
+    Param("out", "", "bag to write (.mcap file, or a folder name for a rosbag2 directory)"),
+    Param("topics", [], "topics to record (empty: the DyTact outputs)"),
+    Param("types", [], "TOPIC=pkg/msg/Type for topics outside the contract"),
+    Param("flush_period", 0.5, "seconds between flushes to the file (> 0)", positive),
+    Param("stamp", "header", "log time: header stamp or receive time", one_of("header", "receive")),
+    Param("stop_on_end", False, "finish after /dytact/contact/end_of_stream"),
+    Param("settle", 0.5, "seconds without a message before finishing at the end of stream", at_least(0.0)),
+    Param("end_grace", 5.0, "seconds after the end of stream to give up waiting for the last frame",
+          at_least(0.0)),
+)
+
+
+def _header_stamp(msg: Any) -> int | None:
+    header = getattr(msg, "header", None)
+    if header is None and getattr(msg, "markers", None):
+        header = msg.markers[-1].header
+    if header is None:
+        return None
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+class RecorderNode(DytactNode):
+    """Topics -> bag. See the module docstring."""
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__("dytact_recorder", PARAMS, **kwargs)
+        from dytact_core.errors import BagError
+
+        out = self.param("out")
+        if not out:
+            raise BagError("recorder: parameter 'out' is empty; give the bag to write")
+        self.topics = list(self.param("topics")) or list(OUTPUT_TOPICS)
+        types = dict(OUTPUT_TYPES)
+        for item in self.param("types"):
+            topic, sep, type_name = item.partition("=")
+            if not sep:
+                raise BagError(f"recorder: parameter 'types' entry {item!r} is not TOPIC=pkg/msg/Type")
+            types[topic] = type_name
+        self.types = types
+        self.writer = BagWriter(out, chunk_size=1 << 20)
+        self.count = 0
+        self.last_stamp: dict[str, int] = {}
+        self.last_message = time.monotonic()
+        self.end_stamp: int | None = None
+        self.end_since = 0.0
+        self.done = self.finished
+        self._lock = threading.Lock()
+        self._subscribed: set[str] = set()
+        self._pending = [t for t in self.topics]
+        self._subscribe_known()
+        if self.param("stop_on_end"):
+            from std_msgs.msg import Header
+
+            self.create_subscription(Header, CONTACT_END_OF_STREAM, self._on_end, topic_qos(CONTACT_END_OF_STREAM))
+        self.create_timer(self.param("flush_period"), self._flush)
+        self.create_timer(0.1, self._tick)
+
+    def _subscribe_known(self) -> None:
+        graph = {}
+        if any(t not in self.types for t in self._pending):
+            graph = {name: kinds[0] for name, kinds in self.get_topic_names_and_types() if kinds}
+        for topic in list(self._pending):
+            type_name = self.types.get(topic) or graph.get(topic)
+            if type_name is None:
+                continue
+            cls = message_class(type_name)
+            self.writer.add_topic(topic, type_name, latched=is_latched(topic))
+            self.create_subscription(cls, topic, lambda data, t=topic, c=cls: self._on_message(t, c, data),
+                                     topic_qos(topic), raw=True)
+            self._pending.remove(topic)
+            self._subscribed.add(topic)
+            self.get_logger().info(f"recording {topic} ({type_name})")
+
+    def _on_message(self, topic: str, cls: type, data: bytes) -> None:
+        from rclpy.serialization import deserialize_message
+
+        stamp = None
+        if self.param("stamp") == "header":
+            stamp = _header_stamp(deserialize_message(data, cls))
+        if stamp is None:
+            stamp = time.time_ns()
+        with self._lock:
+            if self.writer.closed:
+                return
+            self.writer.write_raw(topic, data, stamp)
+            self.count += 1
+            self.last_stamp[topic] = max(stamp, self.last_stamp.get(topic, 0))
+            self.last_message = time.monotonic()
+
+    def _on_end(self, msg: Any) -> None:
+        from .convert import stamp_to_ns
+
+        self.end_stamp = stamp_to_ns(msg.stamp)
+        self.end_since = time.monotonic()
+
+    def _flush(self) -> None:
+        with self._lock:
+            self.writer.flush()
+
+    def _tick(self) -> None:
+        if self._pending:
+            self._subscribe_known()
+        if self.end_stamp is None or self.finished.is_set():
+            return
+        now = time.monotonic()
+        frame_topics = [t for t in (CONTACT_INSTANT, CONTACT_ACCUMULATED) if t in self._subscribed]
+        have_last = all(self.last_stamp.get(t, -1) >= self.end_stamp for t in frame_topics)
+        quiet = now - max(self.last_message, self.end_since) >= self.param("settle")
+        if (have_last and quiet) or now - self.end_since > self.param("end_grace"):
+            self.close()
+            self.get_logger().info(f"recorded {self.count} messages to {self.writer.path}")
+            self.finished.set()
+
+    def close(self) -> None:
+        with self._lock:
+            self.writer.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    def add(p):
+        p.add_argument("--out", help="bag to write (or -p out:=...)")
+        p.add_argument("--topics", nargs="+")
+        p.add_argument("--stop-on-end", action="store_true", default=None)
+
+    def overrides(a):
+        given = {"out": a.out, "topics": a.topics, "stop_on_end": a.stop_on_end}
+        return {k: v for k, v in given.items() if v is not None}
+
+    return run_node(RecorderNode, argv, "Record topics to a DyTact bag.", add, overrides)
