@@ -286,6 +286,12 @@ def test_bad_config_is_rejected(field, value, match):
         generate_capture(cfg)
 
 
+def test_handover_needs_seven_frames():
+    cfg = SynthConfig(frames=6, views=1, heldout_views=0, scenario="handover")
+    with pytest.raises(ConfigError, match="field 'frames' is 6; the scenario needs at least 7"):
+        generate_capture(cfg)
+
+
 def test_cli_writes_capture_summary_and_contact_sheet(tmp_path, capsys):
     from dytact_nodes.cli import main
 

@@ -245,6 +245,9 @@ def apply_rigid(M: np.ndarray, R: np.ndarray, b: np.ndarray) -> tuple[np.ndarray
 
 APPROACH_DIST = 0.09
 RETREAT_DIST = 0.09
+# The closest an approaching or retreating hand comes before or after touching: well
+# beyond tau, so frames meant to be apart have exactly zero contact at any frame rate.
+CLEARANCE = 0.02
 
 
 def _yaw_tilt(yaw: float, tilt: float, tilt_axis: np.ndarray) -> np.ndarray:
@@ -287,8 +290,7 @@ def grasp_motion(planner: GraspPlanner, shape, T: int) -> Motion:
     def add(R, b, c, obj, touching, phase):
         frames.append((R, b, c, obj, touching, phase))
 
-    for i in range(n_app):
-        lam = APPROACH_DIST * (n_app - i) / n_app
+    for lam in np.linspace(APPROACH_DIST, CLEARANCE, n_app):
         add(g.R, g.b - lam * a, g.open_closure, rest, False, "approach")
     for j in range(n_close):
         add(g.R, g.b, _open_to(g, (j + 1) / n_close), rest, True, "close")
@@ -303,8 +305,7 @@ def grasp_motion(planner: GraspPlanner, shape, T: int) -> Motion:
     for r in range(n_rel):
         add(R_end, b_end, _open_to(g, 1 - (r + 1) / n_rel), M @ rest, True, "release")
     a_end = M[:3, :3] @ a
-    for q in range(n_ret):
-        lam = RETREAT_DIST * (q + 1) / n_ret
+    for lam in np.linspace(CLEARANCE, RETREAT_DIST, n_ret):
         add(R_end, b_end - lam * a_end, g.open_closure, M @ rest, False, "retreat")
     R, b, c, obj, touching, phase = zip(*frames)
     track = HandTrack(np.array(R), np.array(b), np.array(c), np.array(touching))
@@ -335,8 +336,7 @@ def handover_motion(planners: dict[str, GraspPlanner], shape, T: int) -> Motion:
     wait = APPROACH_DIST * aL - _WAIT_OFFSET
     left_far = (gL.R, gL.b - wait, gL.open_closure)
     n = dict(zip(names, counts))
-    for i in range(n["right approach"]):
-        lam = APPROACH_DIST * (n["right approach"] - i) / n["right approach"]
+    for lam in np.linspace(APPROACH_DIST, CLEARANCE, n["right approach"]):
         add("right approach", (gR.R, gR.b - lam * aR, gR.open_closure), left_far, rest, False, False)
     for j in range(n["right close"]):
         add("right close", (gR.R, gR.b, _open_to(gR, (j + 1) / n["right close"])), left_far, rest, True, False)
@@ -346,8 +346,7 @@ def handover_motion(planners: dict[str, GraspPlanner], shape, T: int) -> Motion:
         M = rigid_about(centre, rot, lift * tau)
         R, b = apply_rigid(M, gR.R, gR.b)
         add("carry", (R, b, gR.closure), left_far, M @ rest, True, False)
-    for i in range(n["left approach"]):
-        f = (n["left approach"] - i) / (n["left approach"] + 1)
+    for f in np.linspace(0.75, CLEARANCE / np.linalg.norm(wait), n["left approach"]):
         add("left approach", (R_R, b_R, gR.closure), (gL.R, gL.b - f * wait, gL.open_closure), held, True, False)
     for j in range(n["left close"]):
         add("left close", (R_R, b_R, gR.closure), (gL.R, gL.b, _open_to(gL, (j + 1) / n["left close"])),
@@ -359,7 +358,7 @@ def handover_motion(planners: dict[str, GraspPlanner], shape, T: int) -> Motion:
     for q in range(n["finish"]):
         tau = smoothstep((q + 1) / n["finish"])
         M = rigid_about(centre_h, _yaw_tilt(np.deg2rad(-40.0) * tau, 0.0, aL), np.array([0.0, 0.0, -0.05]) * tau)
-        lam = RETREAT_DIST * (q + 1) / n["finish"]
+        lam = CLEARANCE + (RETREAT_DIST - CLEARANCE) * q / max(n["finish"] - 1, 1)
         RL, bL = apply_rigid(M, gL.R, gL.b)
         add("finish", (R_R, b_R - lam * aR_held, gR.open_closure), (RL, bL, gL.closure), M @ held, False, True)
 
