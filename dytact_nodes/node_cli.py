@@ -66,6 +66,8 @@ def register(subparsers) -> None:
     p.add_argument("bag", type=Path, help="output bag of `dytact replay` / `dytact process`")
     p.add_argument("--format", choices=("npz", "hdf5"), default="npz")
     p.add_argument("--out", type=Path, default=None, help="output file (default: BAG with .npz / .h5)")
+    p.add_argument("--tau", type=float, default=float("nan"), help="contact threshold the bag was made with "
+                   "(stored in the export; default NaN: unknown)")
     p.add_argument("--input", type=Path, default=None,
                    help="the input bag, for hand (MANO) poses; object poses come from the object surfels")
     p.set_defaults(func=run_export)
@@ -129,8 +131,8 @@ def run_export(args: argparse.Namespace) -> int:
 
     suffix = ".npz" if args.format == "npz" else ".h5"
     out = args.out or args.bag.with_suffix(suffix)
-    arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input)
-    print(f"wrote {out}: {int(arrays['stamps_ns'].shape[0])} frames, sides {list(arrays['sides'])}")
+    arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input, tau=args.tau)
+    print(f"wrote {out}: {int(arrays['stamps_ns'].shape[0])} frames, sides {[str(s) for s in arrays['sides']]}")
     return 0
 
 

@@ -572,10 +572,12 @@ def replay(
 def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> None:
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
-    from rclpy.parameter import Parameter
+
+    from dytact_core.errors import FitError
 
     from .contact_node import ContactNode
     from .fit_node import FitNode
+    from .node_base import to_parameter
     from .player import PlayerNode
     from .recorder import RecorderNode
 
@@ -585,25 +587,31 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
     executor = None
     try:
         def overrides(p: dict) -> list:
-            return [Parameter(k, value=v) for k, v in p.items()]
+            return [to_parameter(k, v) for k, v in p.items()]
 
         # Consumers first, so the player finds its subscribers when it starts.
         recorder = RecorderNode(context=context, parameter_overrides=overrides(params["record"]))
         nodes.append(recorder)
         nodes.append(ContactNode(context=context, parameter_overrides=overrides(params["contact"])))
-        nodes.append(FitNode(context=context, parameter_overrides=overrides(params["fit"]), on_window=log))
+        fit = FitNode(context=context, parameter_overrides=overrides(params["fit"]), on_window=log)
+        nodes.append(fit)
         nodes.append(PlayerNode(context=context, parameter_overrides=overrides(params["play"])))
         executor = MultiThreadedExecutor(num_threads=4, context=context)
         for node in nodes:
             executor.add_node(node)
         deadline = time.monotonic() + timeout
         while not recorder.done.is_set():
+            if not context.ok():
+                raise KeyboardInterrupt  # Ctrl-C or SIGTERM: rclpy's handler shut the context down
             if time.monotonic() > deadline:
                 raise BagError(f"replay: no end of stream after {timeout:.0f} s "
                                f"(recorder has {recorder.count} messages)")
             executor.spin_once(timeout_sec=0.1)
+            if fit.error:
+                raise FitError(f"replay: the fitting node failed: {fit.error}")
     finally:
-        for node in reversed(nodes):
+        # The recorder first: whatever happens to the others, its bag gets its summary.
+        for node in nodes:
             node.close()
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)

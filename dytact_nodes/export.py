@@ -1,0 +1,253 @@
+"""Robot-learning export: a DyTact output bag as per-frame arrays (npz or HDF5), and a streaming iterator.
+
+``dytact export OUT.mcap --format npz|hdf5`` reads the output of ``dytact
+replay`` / ``dytact process`` (or of a recorder on a live graph) and writes
+the arrays below. T frames (one per ``/dytact/contact/instant`` message),
+per hand side s: P_s contact points over all frames, V template vertices,
+K objects. Schema version 1:
+
+==============================  ============  =====================================================
+key                             shape, dtype  meaning
+==============================  ============  =====================================================
+``version``                     () int64      1
+``tau``                         () float64    contact threshold, metres (NaN when unknown)
+``stamps_ns``                   (T,) int64    frame capture stamps, nanoseconds
+``sides``                       (S,) str      hands present ("left", "right")
+``object_poses``                (T, K, 4, 4)  fitted object -> world transforms (float64)
+``{s}/contact_offsets``         (T + 1,)      frame t's points are rows offsets[t]:offsets[t+1]
+``{s}/contact_frame``           (P_s,) int64  frame index of each contact point
+``{s}/contact_positions``       (P_s, 3)      world positions (float32)
+``{s}/contact_normals``         (P_s, 3)      unit surfel normals (float32)
+``{s}/contact_distance``        (P_s,)        distance to the object, metres (float32)
+``{s}/contact_value``           (P_s,)        contact value c = 1 - d / tau in (0, 1] (float32)
+``{s}/contact_face_id``         (P_s,) int64  template face of the contact surfel
+``{s}/vertex_contact``          (T, V)        per-frame contact per template vertex (float32)
+``{s}/accumulated``             (V,) float64  sum of vertex_contact over frames
+``{s}/frames_in_contact``       (V,) int64    frames in which the vertex had contact
+``{s}/canonical_vertices``      (V, 3)        template vertices at rest (float32)
+``{s}/mano_global_orient``      (T, 3)        tracked MANO parameters of the frame (float64),
+``{s}/mano_hand_pose``          (T, 45)       present when the bag has ``/hand/<s>/mano``
+``{s}/mano_betas``              (T, 10)       (replay and process record them)
+``{s}/mano_transl``             (T, 3)
+==============================  ============  =====================================================
+
+The HDF5 file holds the same arrays as datasets (``{s}/...`` as groups),
+with ``version`` and ``tau`` as root attributes too.
+
+    data = np.load("contacts.npz")
+    t = 5
+    a, b = data["right/contact_offsets"][t:t + 2]
+    points = data["right/contact_positions"][a:b]          # frame 5's contact points
+    touching = data["right/vertex_contact"][t] > 0         # template vertices in contact at frame 5
+
+For pipelines that stream, :func:`iter_contacts` yields one
+:class:`ContactFrame` per frame from a bag, without holding the bag in memory.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Iterator, NamedTuple
+
+import numpy as np
+
+from dytact_core.errors import BagError
+
+from .bag import BagReader
+from .messages import (
+    CONTACT_ACCUMULATED,
+    CONTACT_INSTANT,
+    OBJECT_POSES,
+    SIDE_NAMES,
+    accumulated_from_msg,
+    instant_from_msg,
+    poses_from_msg,
+)
+
+EXPORT_VERSION = 1
+_MANO = {"left": "/hand/left/mano", "right": "/hand/right/mano"}
+
+
+class ContactFrame(NamedTuple):
+    """One frame of a contact bag.
+
+    stamp_ns : capture stamp, nanoseconds
+    instant : (P,) structured array: x y z, normal_x/y/z, distance, value, side, face_id
+    accumulated : side -> {vertices (V, 3), value (V,), frames_in_contact (V,), rgb (V, 3)}, the map after
+        this frame (None if the bag has no map for it)
+    object_poses : (K, 4, 4) object -> world, or None
+    mano : side -> {global_orient, hand_pose, betas, transl}, or {} when not recorded
+    """
+
+    stamp_ns: int
+    instant: np.ndarray
+    accumulated: dict | None
+    object_poses: np.ndarray | None
+    mano: dict
+
+
+def iter_contacts(bag: str | Path) -> Iterator[ContactFrame]:
+    """Frames of a contact bag in stamp order, as each frame's last message is read.
+
+    The messages of one frame share its stamp; a frame is complete when a
+    message with a later stamp arrives (or the bag ends).
+    """
+    from .convert import joint_state_to_mano
+
+    topics = [CONTACT_INSTANT, CONTACT_ACCUMULATED, OBJECT_POSES, *_MANO.values()]
+    with BagReader(bag) as reader:
+        if CONTACT_INSTANT not in reader.topics:
+            raise BagError(f"{bag}: no {CONTACT_INSTANT!r} topic (has {sorted(reader.topics)}); "
+                           "is it an output of `dytact replay` or `dytact process`?")
+        current: dict[str, Any] = {}
+        stamp = None
+        for m in reader.decoded([t for t in topics if t in reader.topics]):
+            if stamp is not None and m.log_time_ns != stamp:
+                if CONTACT_INSTANT in current:
+                    yield _frame(stamp, current)
+                current = {}
+            stamp = m.log_time_ns
+            if m.topic in _MANO.values():
+                current.setdefault("mano", {})[m.topic.split("/")[2]] = joint_state_to_mano(m.msg, where=m.topic)
+            else:
+                current[m.topic] = m.msg
+        if stamp is not None and CONTACT_INSTANT in current:
+            yield _frame(stamp, current)
+
+
+def _frame(stamp: int, msgs: dict[str, Any]) -> ContactFrame:
+    acc = msgs.get(CONTACT_ACCUMULATED)
+    poses = msgs.get(OBJECT_POSES)
+    return ContactFrame(
+        stamp_ns=int(stamp),
+        instant=instant_from_msg(msgs[CONTACT_INSTANT]),
+        accumulated=accumulated_from_msg(acc) if acc is not None else None,
+        object_poses=poses_from_msg(poses) if poses is not None else None,
+        mano=msgs.get("mano", {}),
+    )
+
+
+def bag_arrays(bag: str | Path, tau: float = float("nan")) -> dict[str, np.ndarray]:
+    """The arrays of the schema above, from a contact bag."""
+    frames = list(iter_contacts(bag))
+    if not frames:
+        raise BagError(f"{bag}: no contact frames")
+    sides = sorted({SIDE_NAMES[int(c)] for f in frames for c in np.unique(f.instant["side"])} |
+                   {s for f in frames if f.accumulated for s in f.accumulated})
+    out: dict[str, np.ndarray] = {
+        "version": np.array(EXPORT_VERSION), "tau": np.array(float(tau)),
+        "stamps_ns": np.array([f.stamp_ns for f in frames], dtype=np.int64),
+        "sides": np.array(sides, dtype=str),
+    }
+    if all(f.object_poses is not None for f in frames):
+        out["object_poses"] = np.stack([f.object_poses for f in frames])
+    T = len(frames)
+    for side in sides:
+        code = {v: k for k, v in SIDE_NAMES.items()}[side]
+        rows = [f.instant[f.instant["side"] == code] for f in frames]
+        counts = np.array([len(r) for r in rows])
+        out[f"{side}/contact_offsets"] = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        out[f"{side}/contact_frame"] = np.repeat(np.arange(T), counts).astype(np.int64)
+        pts = np.concatenate(rows) if rows else np.zeros(0, frames[0].instant.dtype)
+        out[f"{side}/contact_positions"] = np.stack([pts[a] for a in "xyz"], axis=1).astype(np.float32)
+        out[f"{side}/contact_normals"] = np.stack([pts[f"normal_{a}"] for a in "xyz"], axis=1).astype(np.float32)
+        out[f"{side}/contact_distance"] = pts["distance"].astype(np.float32)
+        out[f"{side}/contact_value"] = pts["value"].astype(np.float32)
+        out[f"{side}/contact_face_id"] = pts["face_id"].astype(np.int64)
+        maps = [f.accumulated[side] if f.accumulated and side in f.accumulated else None for f in frames]
+        known = [m for m in maps if m is not None]
+        if known:
+            V = known[-1]["value"].shape[0]
+            totals = np.zeros((T, V))
+            running = np.zeros(V)
+            for t, m in enumerate(maps):
+                running = m["value"] if m is not None else running
+                totals[t] = running
+            # Each map is the running sum, so a frame's own contact is the step from the previous map.
+            out[f"{side}/vertex_contact"] = np.diff(totals, axis=0, prepend=0.0).astype(np.float32)
+            out[f"{side}/accumulated"] = known[-1]["value"].astype(np.float64)
+            out[f"{side}/frames_in_contact"] = known[-1]["frames_in_contact"].astype(np.int64)
+            out[f"{side}/canonical_vertices"] = known[-1]["vertices"].astype(np.float32)
+        if all(side in f.mano for f in frames):
+            for key in ("global_orient", "hand_pose", "betas", "transl"):
+                out[f"{side}/mano_{key}"] = np.stack([f.mano[side][key] for f in frames]).astype(np.float64)
+    return out
+
+
+def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Atomically write the arrays as a compressed ``.npz``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    tmp.replace(path)
+    return path
+
+
+def write_hdf5(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
+    """Write the arrays as HDF5 datasets (needs h5py: ``pip install dytact[hdf5]``)."""
+    try:
+        import h5py
+    except ImportError:
+        raise BagError("export --format hdf5 needs h5py: pip install h5py (or dytact[hdf5])") from None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    with h5py.File(tmp, "w") as f:
+        for key, value in arrays.items():
+            if value.dtype.kind == "U":
+                f.create_dataset(key, data=value.astype("S"))
+            else:
+                f.create_dataset(key, data=value, compression="gzip" if value.size > 64 else None)
+        f.attrs["version"] = EXPORT_VERSION
+        f.attrs["tau"] = float(arrays["tau"])
+    tmp.replace(path)
+    return path
+
+
+def read_hdf5(path: str | Path) -> dict[str, np.ndarray]:
+    """An HDF5 export back as the same flat dict of arrays (strings decoded)."""
+    import h5py
+
+    out: dict[str, np.ndarray] = {}
+    with h5py.File(path, "r") as f:
+        def visit(name: str, obj: Any) -> None:
+            if isinstance(obj, h5py.Dataset):
+                value = obj[()]
+                out[name] = value.astype(str) if value.dtype.kind == "S" else np.asarray(value)
+        f.visititems(visit)
+    return out
+
+
+def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: str | Path | None = None,
+               tau: float = float("nan")) -> dict[str, np.ndarray]:
+    """Export `bag` to `out` in `fmt` ("npz" or "hdf5"); returns the arrays.
+
+    `input_bag` supplies the MANO poses when the output bag did not record them.
+    """
+    if fmt not in ("npz", "hdf5"):
+        raise BagError(f"export: format must be npz or hdf5, got {fmt!r}")
+    arrays = bag_arrays(bag, tau)
+    if input_bag is not None:
+        _add_input_mano(arrays, input_bag)
+    (write_npz if fmt == "npz" else write_hdf5)(out, arrays)
+    return arrays
+
+
+def _add_input_mano(arrays: dict[str, np.ndarray], input_bag: str | Path) -> None:
+    from .convert import joint_state_to_mano
+
+    stamps = {int(s): t for t, s in enumerate(arrays["stamps_ns"])}
+    with BagReader(input_bag) as reader:
+        for side in arrays["sides"]:
+            topic = _MANO[str(side)]
+            if topic not in reader.topics or f"{side}/mano_transl" in arrays:
+                continue
+            rows: dict[int, dict] = {}
+            for m in reader.decoded([topic]):
+                if m.log_time_ns in stamps:
+                    rows[stamps[m.log_time_ns]] = joint_state_to_mano(m.msg, where=topic)
+            if len(rows) != len(stamps):
+                raise BagError(f"{input_bag}: {topic!r} has {len(rows)} of the {len(stamps)} frame stamps")
+            for key in ("global_orient", "hand_pose", "betas", "transl"):
+                arrays[f"{side}/mano_{key}"] = np.stack([rows[t][key] for t in range(len(stamps))])

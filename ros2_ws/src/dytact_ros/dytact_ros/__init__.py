@@ -1,0 +1,1 @@
+"""colcon wrapper of the DyTact nodes; the code is in the `dytact_nodes` package."""

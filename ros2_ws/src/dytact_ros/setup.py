@@ -1,0 +1,35 @@
+"""colcon (ament_python) package for the DyTact nodes.
+
+The nodes live in the `dytact` Python package (repository root); install it
+into the Python that ROS uses first (`pip install -e /path/to/dytact`), then
+`colcon build --packages-select dytact_ros` and
+`ros2 launch dytact_ros dytact.launch.py bag:=/path/to/bag.mcap out:=/tmp/out.mcap`.
+"""
+from setuptools import setup
+
+PACKAGE = "dytact_ros"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=[PACKAGE],
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/launch", ["launch/dytact.launch.py"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="DyTact maintainers",
+    maintainer_email="dytact@example.com",
+    description="DyTact ROS 2 nodes: player, fitting, contact, recorder",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "player = dytact_nodes.player:main",
+            "fit = dytact_nodes.fit_node:main",
+            "contact = dytact_nodes.contact_node:main",
+            "recorder = dytact_nodes.recorder:main",
+        ],
+    },
+)

@@ -1,0 +1,215 @@
+"""Message conversions and the pipeline stages, without DDS."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dytact_core.contact import ContactAccumulator, InstantContact, instant_contacts
+from dytact_core.errors import BagError, ConfigError
+from dytact_core.evaluate import canonical_hand
+from dytact_nodes.bag import BagReader, BagWriter
+from dytact_nodes.capture_bag import camera_topics, mano_topic
+from dytact_nodes.messages import (
+    accumulated_from_msg,
+    accumulated_msg,
+    diagnostics_msg,
+    diagnostics_values,
+    hand_surfels_from_msg,
+    instant_from_msg,
+    instant_msg,
+    object_points_from_msg,
+    poses_from_msg,
+    poses_msg,
+    surfel_msgs,
+)
+from dytact_nodes.pipeline import ContactStage, FrameAssembler, Inputs
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def _group(rng, n, hand_faces=None):
+    g = {
+        "positions": (rng.normal(size=(n, 3)) * 0.01).astype(np.float32).astype(np.float64),
+        "normals": rng.normal(size=(n, 3)),
+        "scales": rng.uniform(0.001, 0.01, size=(n, 2)),
+        "opacity": rng.uniform(size=n),
+        "rgb": rng.uniform(size=(n, 3)),
+    }
+    g["normals"] /= np.linalg.norm(g["normals"], axis=1, keepdims=True)
+    g["normals"] = g["normals"].astype(np.float32).astype(np.float64)
+    if hand_faces is not None:
+        g["face_id"] = rng.integers(0, hand_faces, size=n)
+    return g
+
+
+@pytest.fixture
+def surfels():
+    rng = np.random.default_rng(0)
+    _, faces = canonical_hand("right")
+    return {"hand_right": _group(rng, 400, len(faces)), "hand_left": _group(rng, 300, len(faces)),
+            "object0": _group(rng, 200), "object1": _group(rng, 50)}
+
+
+def test_surfel_clouds_round_trip(surfels):
+    hand, obj = surfel_msgs(surfels, 5)
+    back = hand_surfels_from_msg(hand)
+    for side in ("left", "right"):
+        src = surfels[f"hand_{side}"]
+        # float32-exact inputs survive the float32 cloud bit for bit.
+        np.testing.assert_array_equal(back[side]["positions"], src["positions"])
+        np.testing.assert_array_equal(back[side]["normals"], src["normals"])
+        np.testing.assert_array_equal(back[side]["face_id"], src["face_id"])
+    pts = object_points_from_msg(obj)
+    np.testing.assert_array_equal(pts, np.concatenate([surfels["object0"]["positions"],
+                                                       surfels["object1"]["positions"]]))
+
+
+def test_surfel_cloud_errors(surfels):
+    with pytest.raises(BagError, match=r"unknown group\(s\) \['cloth'\]"):
+        surfel_msgs({**surfels, "cloth": surfels["object0"]}, 0)
+    _, obj = surfel_msgs(surfels, 0)
+    with pytest.raises(BagError, match=r"lacks field\(s\) \['side', 'face_id'\]"):
+        hand_surfels_from_msg(obj)
+
+
+def test_contact_stage_matches_direct_computation(surfels):
+    """The contact node's contacts from clouds equal instant_contacts on the model's arrays."""
+    rng = np.random.default_rng(1)
+    stage = ContactStage(tau=0.004)
+    verts, faces = canonical_hand("right")
+    acc = {s: ContactAccumulator(faces, len(verts), s) for s in ("left", "right")}
+    objects = np.concatenate([surfels["object0"]["positions"], surfels["object1"]["positions"]])
+    for frame in range(3):
+        moved = {k: dict(v, positions=(v["positions"] + rng.normal(scale=0.002, size=v["positions"].shape))
+                         .astype(np.float32).astype(np.float64)) for k, v in surfels.items()}
+        hand, obj = surfel_msgs(moved, 100 + frame)
+        published, contacts = stage.add(hand, obj, 100 + frame)
+        objects = np.concatenate([moved["object0"]["positions"], moved["object1"]["positions"]])
+        for side in ("left", "right"):
+            g = moved[f"hand_{side}"]
+            want, values = instant_contacts(g["positions"], g["normals"], g["face_id"], objects, side, 100 + frame)
+            acc[side].add(g["face_id"], values)
+            np.testing.assert_array_equal(contacts[side].distance, want.distance)
+            np.testing.assert_array_equal(contacts[side].surfel_index, want.surfel_index)
+        assert [t for t, _, _ in published.messages] == ["/dytact/contact/instant", "/dytact/contact/accumulated",
+                                                         "/dytact/contact/markers"]
+    assert sum(len(c) for c in contacts.values()) > 0
+    for side in ("left", "right"):
+        np.testing.assert_array_equal(stage.accumulated[side].per_vertex, acc[side].result().per_vertex)
+    maps = accumulated_from_msg(published.messages[1][1])
+    np.testing.assert_array_equal(maps["right"]["value"], acc["right"].result().per_vertex)
+    np.testing.assert_allclose(maps["right"]["vertices"], verts, atol=1e-6)  # float32 canonical positions
+    cloud = instant_from_msg(published.messages[0][1])
+    assert len(cloud) == sum(len(c) for c in contacts.values())
+
+
+def test_instant_and_poses_round_trip():
+    c = InstantContact(positions=np.array([[0.1, 0.2, 0.3]]), normals=np.array([[0.0, 0.0, 1.0]]),
+                       distance=np.array([0.001]), value=np.array([0.75]), side="left",
+                       face_id=np.array([7]), stamp_ns=3)
+    cloud = instant_from_msg(instant_msg({"left": c}, 3))
+    assert cloud["side"].tolist() == [0] and cloud["face_id"].tolist() == [7]
+    np.testing.assert_allclose(cloud["value"], 0.75)
+    angle = 0.3
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    np.testing.assert_allclose(poses_from_msg(poses_msg(T[None], 9)), T[None], atol=1e-12)
+    with pytest.raises(BagError, match=r"poses must be \[K, 4, 4\]"):
+        poses_msg(T, 9)
+
+
+def test_accumulated_checks_vertex_count():
+    from dytact_core.contact import AccumulatedContact
+
+    acc = AccumulatedContact("right", np.zeros(2), np.zeros(5), np.zeros(5, dtype=np.int64), 1)
+    with pytest.raises(BagError, match=r"hand 'right' has 5 vertices"):
+        accumulated_msg({"right": acc}, {"right": np.zeros((4, 3))}, 0)
+
+
+def test_diagnostics_round_trip():
+    msg = diagnostics_msg({"window": "1", "dropped_frames": "2"}, 5, "window 1")
+    assert diagnostics_values(msg) == [{"window": "1", "dropped_frames": "2"}]
+
+
+def test_contact_stage_rejects_bad_tau():
+    with pytest.raises(ConfigError, match=r"tau must be positive, got 0"):
+        ContactStage(tau=0)
+
+
+# -- frames ----------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_capture():
+    from dytact_core.synth import SynthConfig, generate_capture
+
+    return generate_capture(SynthConfig(views=2, heldout_views=0, frames=5, width=32, height=32, seed=3))
+
+
+def _bag(tmp_path, capture, skip=()):
+    """The capture as a bag, minus the (topic, frame) messages in `skip`."""
+    from dytact_nodes.capture_bag import write_capture
+
+    full = tmp_path / "full.mcap"
+    with BagWriter(full) as w:
+        write_capture(w, capture)
+    stamps = {int(s): j for j, s in enumerate(capture.stamps_ns)}
+    out = tmp_path / "cut.mcap"
+    with BagReader(full) as r, BagWriter(out) as w:
+        for t, info in r.topics.items():
+            w.add_topic(t, info.type_name, qos=info.qos)
+        for m in r.messages():
+            if (m.topic, stamps.get(m.log_time_ns)) not in skip:
+                w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+    return out
+
+
+def _assemble(bag):
+    with BagReader(bag) as r:
+        inputs = Inputs.from_topics(r.topics)
+        a = FrameAssembler(inputs)
+        frames = []
+        for m in r.messages(inputs.all_topics()):
+            frames += a.add(m.topic, m.data)
+        frames += a.finish()
+    return a, frames
+
+
+def test_assembler_rebuilds_the_frames(tmp_path, tiny_capture):
+    a, frames = _assemble(_bag(tmp_path, tiny_capture))
+    assert [f.stamp_ns for f, _ in frames] == [int(s) for s in tiny_capture.stamps_ns]
+    for (f, mano), j in zip(frames, range(tiny_capture.num_frames)):
+        for c in range(tiny_capture.num_cameras):
+            np.testing.assert_array_equal(f.images[c], tiny_capture.frames[j].images[c])
+        np.testing.assert_array_equal(mano["right"]["transl"], tiny_capture.hands["right"].transl[j])
+    assert a.dropped_frames == 0 and a.waiting_for() == []
+    for got, want in zip(a.cameras, tiny_capture.cameras):
+        np.testing.assert_allclose(got.R, want.R, atol=1e-9)
+
+
+@pytest.mark.parametrize("missing", [[1], [1, 2], [4], [0, 4]])
+def test_assembler_counts_dropped_frames(tmp_path, tiny_capture, missing):
+    skip = {(camera_topics("cam1")["image_raw"], j) for j in missing}
+    a, frames = _assemble(_bag(tmp_path, tiny_capture, skip))
+    kept = [int(s) for j, s in enumerate(tiny_capture.stamps_ns) if j not in missing]
+    assert [f.stamp_ns for f, _ in frames] == kept
+    assert a.dropped_frames == len(missing)
+    assert a.dropped_messages > 0
+
+
+def test_assembler_waits_for_calibration(tmp_path, tiny_capture):
+    bag = _bag(tmp_path, tiny_capture, {(camera_topics("cam0")["extrinsics"], 0)})
+    a, frames = _assemble(bag)
+    assert frames == [] and a.waiting_for() == [camera_topics("cam0")["extrinsics"]]
+
+
+def test_inputs_from_topics():
+    topics = ["/capture/cam10/image_raw", "/capture/cam2/image_raw", "/capture/cam2/mask", mano_topic("left")]
+    inputs = Inputs.from_topics(topics)
+    assert inputs.cameras == ("cam2", "cam10") and inputs.sides == ("left",) and not inputs.masks
+    assert Inputs.from_topics(topics, "on").masks
+    with pytest.raises(ConfigError, match=r"masks must be auto\|on\|off, got 'yes'"):
+        Inputs.from_topics(topics, "yes")
+    with pytest.raises(ConfigError, match=r"no cameras"):
+        FrameAssembler(Inputs((), ("left",), False))
+    with pytest.raises(ConfigError, match=r"no tracked hand"):
+        FrameAssembler(Inputs(("cam0",), (), False))
