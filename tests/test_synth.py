@@ -256,11 +256,11 @@ def _tree_hash(root: Path) -> str:
 
 
 def test_same_seed_gives_identical_bytes(tmp_path):
-    cfg = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="mug", seed=3)
+    cfg = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="box", seed=3)
     save_capture(generate_capture(cfg), tmp_path / "a")
     save_capture(generate_capture(cfg), tmp_path / "b")
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
-    other = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="mug", seed=4)
+    other = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="box", seed=4)
     save_capture(generate_capture(other), tmp_path / "c")
     assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
     back = load_capture(tmp_path / "a")

@@ -118,11 +118,10 @@ class GraspPlanner:
         world = np.stack([f, a, np.cross(f, a)], 1)
         return world @ canon.T
 
-    def plan(self, object_pose: np.ndarray, approach: np.ndarray, forward: np.ndarray,
-             aim: np.ndarray | None = None) -> Grasp:
-        """Grasp the object at `object_pose` coming along `approach` (world, hand -> object).
+    def plan(self, object_pose: np.ndarray, approach: np.ndarray, forward: np.ndarray) -> Grasp:
+        """Grasp the object at `object_pose` (4, 4) coming along `approach` (3,) (world, hand -> object).
 
-        aim : world point the palm centre heads for (default: the object centre).
+        The palm centre heads for the object centre; `forward` (3,) orients the fingers.
         """
         approach = np.asarray(approach, dtype=np.float64)
         approach = approach / np.linalg.norm(approach)
@@ -130,8 +129,7 @@ class GraspPlanner:
         # Palm centre: the middle of the four MCP joints, on the palm surface.
         mcp = self.rest_joints[[1, 4, 7, 10]].mean(axis=0)
         palm_centre = 0.5 * (mcp + self.rest_joints[0])
-        target = object_pose[:3, 3] if aim is None else np.asarray(aim, dtype=np.float64)
-        b0 = target - R @ palm_centre
+        b0 = object_pose[:3, 3] - R @ palm_centre
         open_c = np.full(5, OPEN_CLOSURE)
 
         # Moving the hand rigidly translates its true surface, so one evaluation serves the whole search.
@@ -207,6 +205,8 @@ class HandTrack:
 
 @dataclass
 class Motion:
+    """A scenario over T frames: hand tracks by side, object-to-world poses and phase names."""
+
     hands: dict[str, HandTrack]
     object_poses: np.ndarray  # [T, 4, 4]
     phases: list[str]
