@@ -1,0 +1,156 @@
+"""`replay` (nodes over DDS on loopback) and `process` (no DDS) give the same contacts."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dytact_core.fit import preset
+from dytact_nodes.bag import BagReader, BagWriter
+from dytact_nodes.capture_bag import camera_topics
+from dytact_nodes.demo import synthetic_bag
+from dytact_nodes.messages import (
+    CONTACT_ACCUMULATED,
+    CONTACT_INSTANT,
+    CONTACT_MARKERS,
+    OUTPUT_TOPICS,
+    accumulated_from_msg,
+    diagnostics_values,
+    instant_from_msg,
+)
+from dytact_nodes.pipeline import process, replay
+
+pytestmark = pytest.mark.ros
+TIMEOUT = 240.0  # seconds: a replay that has not ended by then has hung
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "tiny.mcap"
+    return synthetic_bag(path, views=2, heldout_views=0, frames=5, width=32, height=32, seed=3)
+
+
+def _config():
+    # Windows (0,3) (2,5): two fits, frames 0-1 final after the first, 2-4 at the end of stream.
+    return preset("tiny", iterations=2, window=3, stride=2, threads=1)
+
+
+def cut_bag(src, dst, drop=(), frames=None):
+    """Copy a bag, leaving out the (topic, frame index) messages in `drop` and frames from `frames` on."""
+    with BagReader(src) as r:
+        stamps = sorted({m.log_time_ns for m in r.messages([t for t in r.topics if t.endswith("/image_raw")])})
+        index = {s: j for j, s in enumerate(stamps)}
+        with BagWriter(dst) as w:
+            for t, info in r.topics.items():
+                w.add_topic(t, info.type_name, qos=info.qos)
+            for m in r.messages():
+                j = index.get(m.log_time_ns, 0)
+                if (m.topic, j) in drop or (frames is not None and j >= frames):
+                    continue
+                w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+    return dst
+
+
+def _contacts(path):
+    """Per frame: stamp and instant cloud; the last accumulated map; message counts per topic."""
+    frames, last = [], None
+    with BagReader(path) as r:
+        counts = {t: i.count for t, i in r.topics.items()}
+        for m in r.decoded([CONTACT_INSTANT, CONTACT_ACCUMULATED]):
+            if m.topic == CONTACT_INSTANT:
+                frames.append((m.log_time_ns, instant_from_msg(m.msg)))
+            else:
+                last = accumulated_from_msg(m.msg)
+    return frames, last, counts
+
+
+def _input_stamps(bag):
+    with BagReader(bag) as r:
+        return sorted({m.log_time_ns for m in r.messages([camera_topics("cam0")["image_raw"]])})
+
+
+def assert_same_contacts(a, b, atol=1e-3):
+    fa, la, ca = _contacts(a)
+    fb, lb, cb = _contacts(b)
+    assert ca == cb  # every output topic, same number of messages
+    assert [s for s, _ in fa] == [s for s, _ in fb]
+    for (_, x), (_, y) in zip(fa, fb):
+        assert len(x) == len(y)
+        np.testing.assert_array_equal(x["face_id"], y["face_id"])
+    assert set(la) == set(lb)
+    for side in la:
+        np.testing.assert_allclose(la[side]["value"], lb[side]["value"], rtol=0, atol=atol)
+    return fa, la
+
+
+def test_replay_matches_process(tmp_path, tiny_bag, ros_domain):
+    offline = process(tiny_bag, tmp_path / "process.mcap", _config(), log=lambda s: None)
+    lines = []
+    live = replay(tiny_bag, tmp_path / "replay.mcap", _config(), rate=2.0, timeout=TIMEOUT, log=lines.append)
+    frames, last = assert_same_contacts(tmp_path / "process.mcap", tmp_path / "replay.mcap")
+    # Every frame came through, with its capture stamp, on every contact topic.
+    stamps = _input_stamps(tiny_bag)
+    assert [s for s, _ in frames] == stamps == live.stamps_ns == offline.stamps_ns
+    _, _, counts = _contacts(tmp_path / "replay.mcap")
+    assert counts[CONTACT_INSTANT] == counts[CONTACT_ACCUMULATED] == counts[CONTACT_MARKERS] == len(stamps)
+    assert set(OUTPUT_TOPICS) <= set(counts)
+    assert last["right"]["value"].shape == (last["right"]["vertices"].shape[0],)
+    # A progress line per window.
+    assert sum(line.startswith("window ") for line in lines) == len(live.windows) == 2
+
+
+def test_dropped_camera_frames_are_counted(tmp_path, tiny_bag, ros_domain):
+    """cam1 loses frame 2: diagnostics count it, the other frames still get contacts."""
+    bag = cut_bag(tiny_bag, tmp_path / "drop.mcap", drop={(camera_topics("cam1")["image_raw"], 2)})
+    out = tmp_path / "out.mcap"
+    summary = replay(bag, out, _config(), rate=2.0, timeout=TIMEOUT, log=lambda s: None)
+    stamps = _input_stamps(tiny_bag)
+    assert summary.stamps_ns == stamps[:2] + stamps[3:]
+    assert summary.dropped_frames == 1
+    with BagReader(out) as r:
+        windows = [v for m in r.decoded(["/diagnostics"]) for v in diagnostics_values(m.msg)]
+    assert int(windows[-1]["dropped_frames"]) == 1 and int(windows[-1]["dropped_messages"]) >= 1
+    frames, last, _ = _contacts(out)
+    assert len(frames) == 4 and last["right"]["frames_in_contact"].max() <= 4
+
+
+def test_process_refuses_to_overwrite(tmp_path, tiny_bag):
+    from dytact_core.errors import BagError
+
+    (tmp_path / "x.mcap").write_bytes(b"")
+    with pytest.raises(BagError, match=r"output exists already"):
+        process(tiny_bag, tmp_path / "x.mcap", _config())
+
+
+def test_process_needs_the_contract_inputs(tmp_path, tiny_bag):
+    from dytact_core.errors import BagError
+
+    bag = tmp_path / "no_cloud.mcap"
+    with BagReader(tiny_bag) as r, BagWriter(bag) as w:
+        for m in r.messages():
+            if m.topic != "/object/init_cloud":
+                if m.topic not in w._topics:
+                    w.add_topic(m.topic, m.type_name)
+                w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+    with pytest.raises(BagError, match=r"missing input topic\(s\) \['/object/init_cloud'\]"):
+        process(bag, tmp_path / "out.mcap", _config())
+
+
+@pytest.mark.slow
+def test_replay_processes_matches_process(tmp_path, tiny_bag, ros_domain):
+    process(tiny_bag, tmp_path / "process.mcap", _config(), log=lambda s: None)
+    replay(tiny_bag, tmp_path / "replay.mcap", _config(), processes=True, timeout=TIMEOUT, log=lambda s: None)
+    assert_same_contacts(tmp_path / "process.mcap", tmp_path / "replay.mcap")
+
+
+@pytest.mark.slow
+def test_sample_bag_replay_matches_process(tmp_path, ros_domain):
+    """The committed sample bag (first 6 frames), through the nodes and offline."""
+    from dytact_nodes.demo import SAMPLE
+
+    bag = cut_bag(SAMPLE, tmp_path / "sample6.mcap", frames=6)
+    cfg = preset("tiny", iterations=3, window=4, stride=2, threads=2, image_scale=0.5,
+                 **{"density.enabled": False})
+    process(bag, tmp_path / "process.mcap", cfg, log=lambda s: None)
+    replay(bag, tmp_path / "replay.mcap", cfg, timeout=600, log=lambda s: None)
+    frames, _ = assert_same_contacts(tmp_path / "process.mcap", tmp_path / "replay.mcap")
+    assert len(frames) == 6
