@@ -179,7 +179,13 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
     - "paper": the paper's architecture and schedules (3000 steps per window,
       8 x 256 refinement MLP); meant for a GPU.
     - "cpu": sized for a 2-core CPU: a 4 x 64 refinement MLP with the paper's
-      encodings, fewer steps, densification compressed into them.
+      encodings, fewer steps, densification compressed into them, 3 surfels
+      per face (the procedural hand has 2336 faces against MANO's 1538, so
+      this is the paper's surfel density per hand: 7k against 7.7k), and
+      one torch thread: the numba kernel is the parallel part, and torch's
+      thread pool spends more time waking threads for the many small
+      tensor ops than it saves (7x slower per step with 2 threads on a
+      loaded 2-core machine, bench/fit_step.py).
     - "tiny": seconds-long fits for tests and smoke runs.
     """
     if name == "paper":
@@ -188,6 +194,8 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
         cfg = FitConfig(
             preset="cpu",
             iterations=400,
+            surfels_per_face=3,
+            threads=1,
             refine=RefineConfig.preset("cpu"),
             cameras_per_step=4,
             density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
@@ -197,6 +205,7 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
         cfg = FitConfig(
             preset="tiny",
             iterations=30,
+            threads=1,
             surfels_per_face=1,
             refine=RefineConfig.preset("cpu"),
             object_surfels=300,

@@ -1,0 +1,50 @@
+"""Seconds per fitting step on a default-resolution capture, and what sets them.
+
+Times single optimisation steps (median of --steps, after a warm-up that
+compiles the kernel) for torch intra-op thread counts side by side, with
+the "cpu" preset at the benchmark's resolution (one pixel <= 1.4 mm at the hand).
+
+    .venv/bin/python bench/fit_step.py [--steps 8] [--cameras 2] [--threads 1 2]
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+from dytact_core.fit import fit_window, init_state, preset
+from dytact_core.fit.window import FitData
+from dytact_core.synth import SynthConfig, generate_capture
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--cameras", type=int, default=2, help="cameras rendered per step")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    args = p.parse_args()
+    capture = generate_capture(SynthConfig(frames=5, views=8, heldout_views=0, width=None, height=None))
+    w = capture.cameras[0].width
+    print(f"capture: {capture.num_frames} frames, {capture.num_cameras} views at {w}x{w}; "
+          f"{args.cameras} cameras per step")
+    rows = []
+    for threads in args.threads:
+        cfg = preset("cpu", iterations=10**6, cameras_per_step=args.cameras, threads=threads)
+        state = init_state(capture, cfg)
+        data = FitData.from_capture(capture, cfg)
+        fit_window(capture, (0, capture.num_frames), state, data=data, progress=False, stop_after=2)
+        times = []
+        for _ in range(args.steps):
+            t0 = time.perf_counter()
+            fit_window(capture, (0, capture.num_frames), state, data=data, progress=False, stop_after=1)
+            times.append(time.perf_counter() - t0)
+        rows.append((threads, statistics.median(times), state.model.num_surfels()))
+    base = rows[0][1]
+    print("| torch threads | s/step (median) | vs first | surfels |")
+    print("|---|---|---|---|")
+    for threads, sec, n in rows:
+        print(f"| {threads} | {sec:.3f} | {sec / base:.2f}x | {n} |")
+
+
+if __name__ == "__main__":
+    main()
