@@ -553,7 +553,9 @@ def replay(
         inputs = bag_inputs(reader)
     tau = config.tau if tau is None else tau
     params = {
-        "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1},
+        # The fitting node takes every input; the recorder also takes the MANO topics.
+        "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
+                 "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
         "fit": fit_parameters(config, inputs),
         "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
         "record": {"out": str(out), "stop_on_end": True,

@@ -12,6 +12,7 @@ transient_local. Parameters:
 ``topics``               only these topics (default: every topic whose type is installed)
 ``clock``                publish ``/clock`` (rosgraph_msgs/Clock) with each message's log time
 ``wait_for_subscribers`` before playing, wait until every per-frame topic has this many subscribers
+``subscribers``          ``TOPIC=N`` entries: a different count for some topics
 ``end_of_stream``        after the last message, publish ``/dytact/end_of_stream``
                          (std_msgs/Header, stamp = the last log time, latched)
 
@@ -39,6 +40,7 @@ PARAMS = (
     Param("topics", [], "topics to play (empty: all)"),
     Param("clock", False, "publish /clock"),
     Param("wait_for_subscribers", 0, "wait until every per-frame topic has this many subscribers", at_least(0)),
+    Param("subscribers", [], "TOPIC=N: wait for N subscribers on TOPIC (overrides wait_for_subscribers)"),
     Param("end_of_stream", True, "publish /dytact/end_of_stream after the last message"),
 )
 
@@ -78,21 +80,32 @@ class PlayerNode(DytactNode):
 
             self.end_pub = self.create_publisher(Header, END_OF_STREAM, topic_qos(END_OF_STREAM))
         self.published = 0
+        self._want = self._wanted_subscribers()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="dytact_player", daemon=True)
         self._thread.start()
 
+    def _wanted_subscribers(self) -> dict[str, int]:
+        from dytact_core.errors import BagError
+
+        want = {t: self.param("wait_for_subscribers") for t in self.publishers_ if not is_latched(t)}
+        for item in self.param("subscribers"):
+            topic, sep, count = item.partition("=")
+            if not sep or not count.isdigit():
+                raise BagError(f"player: parameter 'subscribers' entry {item!r} is not TOPIC=N")
+            if topic in want:
+                want[topic] = int(count)
+        return {t: n for t, n in want.items() if n}
+
     def _wait_for_subscribers(self) -> bool:
-        want = self.param("wait_for_subscribers")
-        if not want:
-            return True
+        want = self._want
         last_log = 0.0
         while not self._stop.is_set():
-            short = [t for t, p in self.publishers_.items() if not is_latched(t) and p.get_subscription_count() < want]
+            short = [f"{t} ({n})" for t, n in want.items() if self.publishers_[t].get_subscription_count() < n]
             if not short:
                 return True
             if time.monotonic() - last_log > 2.0:
-                self.get_logger().info(f"waiting for {want} subscriber(s) on: {', '.join(short)}")
+                self.get_logger().info(f"waiting for subscribers on: {', '.join(short)}")
                 last_log = time.monotonic()
             self._stop.wait(0.05)
         return False

@@ -1,7 +1,7 @@
 """The recorder node: chosen topics to a bag, readable whatever happens to the process.
 
-Messages are received as CDR bytes and written unchanged with
-:class:`dytact_nodes.bag.BagWriter`, at log time = the message's header
+Messages are received as CDR bytes and written in canonical form (exact
+size, zeroed padding, as :meth:`dytact_nodes.bag.BagWriter.write` does) at log time = the message's header
 stamp (the capture time; ``stamp`` parameter ``receive`` uses the arrival
 time instead). Every ``flush_period`` seconds the chunk in progress is
 closed and pushed to the file, so if the process is killed (even SIGKILL)
@@ -24,7 +24,7 @@ from typing import Any, Sequence
 
 from .bag import BagWriter, is_latched
 from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, OUTPUT_TOPICS
-from .msgdefs import message_class
+from .msgdefs import canonical_cdr, message_class
 from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, topic_qos
 
@@ -117,9 +117,10 @@ class RecorderNode(DytactNode):
     def _on_message(self, topic: str, cls: type, data: bytes) -> None:
         from rclpy.serialization import deserialize_message
 
-        stamp = None
-        if self.param("stamp") == "header":
-            stamp = _header_stamp(deserialize_message(data, cls))
+        msg = deserialize_message(data, cls)
+        # DDS bytes may be over-long with uninitialized padding; store the canonical CDR (as BagWriter.write).
+        data = canonical_cdr(msg, data)
+        stamp = _header_stamp(msg) if self.param("stamp") == "header" else None
         if stamp is None:
             stamp = time.time_ns()
         with self._lock:

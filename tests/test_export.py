@@ -1,0 +1,94 @@
+"""`dytact export`: per-frame arrays from a contact bag, and the streaming iterator."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dytact_core.errors import BagError
+from dytact_core.fit import preset
+from dytact_nodes.bag import BagReader
+from dytact_nodes.demo import synthetic_bag
+from dytact_nodes.export import bag_arrays, export_bag, iter_contacts, read_hdf5
+from dytact_nodes.messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, accumulated_from_msg, instant_from_msg
+from dytact_nodes.pipeline import process
+
+
+@pytest.fixture(scope="module")
+def contact_bag(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=3)
+    out = d / "out.mcap"
+    process(bag, out, preset("tiny", iterations=2, window=2, threads=1), log=lambda s: None)
+    return bag, out
+
+
+def _reference(out):
+    """Straight from the messages: per frame the instant cloud, and the accumulated maps."""
+    instants, maps = [], []
+    with BagReader(out) as r:
+        for m in r.decoded([CONTACT_INSTANT, CONTACT_ACCUMULATED]):
+            (instants if m.topic == CONTACT_INSTANT else maps).append(
+                instant_from_msg(m.msg) if m.topic == CONTACT_INSTANT else accumulated_from_msg(m.msg))
+    return instants, maps
+
+
+def test_arrays_follow_the_messages(contact_bag):
+    bag, out = contact_bag
+    a = bag_arrays(out)
+    instants, maps = _reference(out)
+    T = len(instants)
+    assert a["stamps_ns"].shape == (T,) and list(a["sides"]) == ["right"]
+    offsets = a["right/contact_offsets"]
+    assert offsets[0] == 0 and offsets[-1] == len(a["right/contact_value"])
+    for t in range(T):
+        rows = slice(offsets[t], offsets[t + 1])
+        np.testing.assert_array_equal(a["right/contact_positions"][rows, 0], instants[t]["x"])
+        np.testing.assert_array_equal(a["right/contact_face_id"][rows], instants[t]["face_id"])
+        assert np.all(a["right/contact_frame"][rows] == t)
+    # Per-frame vertex contact: the steps of the running sum, which add back up to the final map.
+    np.testing.assert_allclose(a["right/vertex_contact"].sum(axis=0), maps[-1]["right"]["value"], atol=1e-5)
+    np.testing.assert_allclose(a["right/vertex_contact"][1], maps[1]["right"]["value"] - maps[0]["right"]["value"],
+                               atol=1e-6)
+    assert a["object_poses"].shape == (T, 1, 4, 4)
+    np.testing.assert_allclose(a["object_poses"][:, 0, 3], [[0, 0, 0, 1]] * T)
+    with BagReader(bag) as r:
+        from dytact_nodes.convert import joint_state_to_mano
+
+        transl = np.stack([joint_state_to_mano(m.msg)["transl"] for m in r.decoded(["/hand/right/mano"])])
+    np.testing.assert_array_equal(a["right/mano_transl"], transl)
+
+
+@pytest.mark.parametrize("fmt", ["npz", "hdf5"])
+def test_export_round_trip(tmp_path, contact_bag, fmt):
+    _, out = contact_bag
+    path = tmp_path / f"x.{fmt}"
+    arrays = export_bag(out, path, fmt=fmt, tau=0.004)
+    if fmt == "npz":
+        with np.load(path) as f:
+            back = {k: f[k] for k in f.files}
+    else:
+        back = read_hdf5(path)
+    assert set(back) == set(arrays)
+    for key, value in arrays.items():
+        np.testing.assert_array_equal(back[key], value, err_msg=key)
+    assert float(back["tau"]) == 0.004
+
+
+def test_iterator_streams_frames(contact_bag):
+    _, out = contact_bag
+    frames = list(iter_contacts(out))
+    instants, maps = _reference(out)
+    assert len(frames) == len(instants)
+    assert [f.stamp_ns for f in frames] == sorted(f.stamp_ns for f in frames)
+    for f, inst, acc in zip(frames, instants, maps):
+        np.testing.assert_array_equal(f.instant, inst)
+        np.testing.assert_array_equal(f.accumulated["right"]["value"], acc["right"]["value"])
+        assert f.object_poses.shape == (1, 4, 4) and "right" in f.mano
+
+
+def test_export_errors(tmp_path, contact_bag):
+    bag, out = contact_bag
+    with pytest.raises(BagError, match=r"no '/dytact/contact/instant' topic"):
+        bag_arrays(bag)
+    with pytest.raises(BagError, match=r"format must be npz or hdf5, got 'csv'"):
+        export_bag(out, tmp_path / "x.csv", fmt="csv")

@@ -1,0 +1,211 @@
+"""The nodes with real rclpy on loopback: parameters, missing topics, separate processes, stops and kills."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dytact_nodes.bag import BagReader
+from dytact_nodes.demo import synthetic_bag
+from dytact_nodes.messages import CONTACT_INSTANT
+from dytact_nodes.pipeline import node_command
+
+pytestmark = pytest.mark.ros
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def tiny_bag(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bags") / "tiny.mcap"
+    return synthetic_bag(path, views=2, heldout_views=0, frames=5, width=32, height=32, seed=3)
+
+
+def _start(cmd, log: Path) -> subprocess.Popen:
+    return subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
+
+
+def _wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.2)
+
+
+def _stop(proc: subprocess.Popen, sig=signal.SIGINT, timeout: float = 30.0) -> int:
+    if proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        return proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=10)
+        raise AssertionError(f"{proc.args[:6]} did not stop within {timeout:.0f} s") from None
+
+
+# -- parameters ------------------------------------------------------------------------
+@pytest.fixture
+def context(ros_domain):
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.shutdown(context=ctx)
+
+
+@pytest.mark.parametrize("module, cls, name, value, reason", [
+    ("fit_node", "FitNode", "window", 0, r"'window' must be >= 1, got 0"),
+    ("fit_node", "FitNode", "preset", "huge", r"'preset' must be one of \['paper', 'cpu', 'tiny'\]"),
+    ("contact_node", "ContactNode", "tau", -0.001, r"'tau' must be > 0, got -0.001"),
+    ("player", "PlayerNode", "rate", 0.0, r"'rate' must be > 0, got 0.0"),
+    ("recorder", "RecorderNode", "flush_period", 0.0, r"'flush_period' must be > 0"),
+])
+def test_out_of_range_parameter_is_refused_at_start(context, module, cls, name, value, reason):
+    import importlib
+
+    from rclpy.exceptions import InvalidParameterValueException
+    from rclpy.parameter import Parameter
+
+    node_cls = getattr(importlib.import_module(f"dytact_nodes.{module}"), cls)
+    with pytest.raises(InvalidParameterValueException, match=reason):
+        node_cls(context=context, parameter_overrides=[Parameter(name, value=value)])
+
+
+def test_out_of_range_parameter_is_refused_at_run_time(context):
+    from rclpy.parameter import Parameter
+
+    from dytact_nodes.fit_node import FitNode
+
+    node = FitNode(context=context)
+    try:
+        bad = node.set_parameters([Parameter("stride", value=20)])[0]
+        assert not bad.successful and "'stride' must be <= window (8), got 20" in bad.reason
+        bad = node.set_parameters([Parameter("iterations", value=-5)])[0]
+        assert not bad.successful and "'iterations' must be >= 0" in bad.reason
+        assert node.param("iterations") == 0 and node.param("stride") == 0
+        good = node.set_parameters([Parameter("window", value=4), Parameter("stride", value=2)])
+        assert all(r.successful for r in good) and node.config().window == 4 and node.config().stride == 2
+    finally:
+        node.close()
+        node.destroy_node()
+
+
+# -- a node waits for what is missing and says so ------------------------------------------
+def test_fit_node_says_what_it_waits_for(tmp_path, ros_domain):
+    log = tmp_path / "fit.log"
+    proc = _start(node_command("fit", {"cameras": ["cam0"], "hands": ["right"], "wait_log_period": 0.2}), log)
+    try:
+        _wait_for(lambda: b"waiting for:" in log.read_bytes(), 90, "the 'waiting for' line")
+    finally:
+        code = _stop(proc)
+    text = log.read_text()
+    line = next(x for x in text.splitlines() if "waiting for:" in x)
+    for topic in ("/capture/cam0/camera_info", "/capture/cam0/image_raw", "/capture/cam0/extrinsics",
+                  "/hand/right/mano", "/object/init_cloud"):
+        assert topic in line
+    assert code == 0, text  # Ctrl-C is a clean exit
+
+
+def test_fit_node_discovery_says_what_it_waits_for(tmp_path, ros_domain):
+    log = tmp_path / "fit.log"
+    proc = _start(node_command("fit", {"wait_log_period": 0.2}), log)
+    try:
+        _wait_for(lambda: b"waiting for:" in log.read_bytes(), 90, "the 'waiting for' line")
+    finally:
+        code = _stop(proc, signal.SIGTERM)
+    assert "/capture/<cam>/image_raw, /hand/<side>/mano" in log.read_text()
+    assert code == 0
+
+
+# -- separate processes ----------------------------------------------------------------
+def test_player_and_recorder_in_separate_processes(tmp_path, tiny_bag, ros_domain):
+    """Every message the player sends reaches the recorder in another process, byte for byte."""
+    topics = ["/hand/right/mano", "/capture/cam0/camera_info", "/capture/cam1/extrinsics"]
+    types = ["/hand/right/mano=sensor_msgs/msg/JointState", "/capture/cam0/camera_info=sensor_msgs/msg/CameraInfo",
+             "/capture/cam1/extrinsics=geometry_msgs/msg/TransformStamped"]
+    out = tmp_path / "rec.mcap"
+    rec = _start(node_command("record", {"out": str(out), "topics": topics, "types": types}), tmp_path / "rec.log")
+    play = _start(node_command("play", {"bag": str(tiny_bag), "topics": topics, "wait_for_subscribers": 1,
+                                        "rate": 5.0}), tmp_path / "play.log")
+    try:
+        assert play.wait(timeout=120) == 0, (tmp_path / "play.log").read_text()
+        time.sleep(1.0)
+    finally:
+        _stop(play)
+        code = _stop(rec)
+    assert code == 0, (tmp_path / "rec.log").read_text()
+    with BagReader(tiny_bag) as src, BagReader(out, strict=True) as got:
+        for t in topics:
+            want = [(m.log_time_ns, bytes(m.data)) for m in src.messages([t])]
+            have = [(m.log_time_ns, bytes(m.data)) for m in got.messages([t])]
+            assert have == want, t
+        assert "transient_local" in got.topics["/capture/cam1/extrinsics"].qos
+
+
+def test_recorder_bag_survives_sigkill(tmp_path, tiny_bag, ros_domain):
+    out = tmp_path / "rec.mcap"
+    rec = _start(node_command("record", {"out": str(out), "topics": ["/hand/right/mano"],
+                                         "types": ["/hand/right/mano=sensor_msgs/msg/JointState"],
+                                         "flush_period": 0.2}), tmp_path / "rec.log")
+    play = _start(node_command("play", {"bag": str(tiny_bag), "topics": ["/hand/right/mano"], "loop": True,
+                                        "wait_for_subscribers": 1}), tmp_path / "play.log")
+
+    def recorded() -> int:
+        try:
+            with BagReader(out) as r:
+                return sum(1 for _ in r.messages())
+        except Exception:
+            return 0
+
+    try:
+        _wait_for(lambda: recorded() >= 8, 90, "8 recorded messages")
+        rec.send_signal(signal.SIGKILL)
+        rec.wait(timeout=10)
+    finally:
+        _stop(play)
+        if rec.poll() is None:
+            rec.kill()
+    from sensor_msgs.msg import JointState
+
+    with BagReader(out) as r:  # no summary, no footer: the index is rebuilt by a linear scan
+        msgs = list(r.decoded())
+    assert len(msgs) >= 8
+    assert all(isinstance(m.msg, JointState) and len(m.msg.position) == 61 for m in msgs)
+
+
+def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag, ros_domain):
+    """Ctrl-C while the second window fits: the output bag is complete up to there and has its summary."""
+    out = tmp_path / "out.mcap"
+    cmd = [sys.executable, "-m", "dytact_nodes.cli", "replay", str(tiny_bag), "--out", str(out), "--preset", "tiny",
+           "--iterations", "400", "--window", "2", "--threads", "1", "--timeout", "300"]
+    log = tmp_path / "replay.log"
+    proc = _start(cmd, log)
+
+    def instants() -> int:
+        if not out.exists():
+            return 0
+        try:
+            with BagReader(out) as r:
+                return sum(1 for _ in r.messages([CONTACT_INSTANT]))
+        except Exception:
+            return 0
+
+    try:
+        # 400 steps per window: the first window's frames arrive long before the run could end.
+        _wait_for(lambda: instants() >= 2 or proc.poll() is not None, 240, "the first window's contacts")
+        assert proc.poll() is None, log.read_text()
+    finally:
+        code = _stop(proc, timeout=60)
+    assert code == 130, log.read_text()
+    with BagReader(out, strict=True) as r:
+        stamps = [m.log_time_ns for m in r.messages([CONTACT_INSTANT])]
+        assert r.skipped == {} or not r.skipped
+    assert 2 <= len(stamps) < 5 and stamps == sorted(stamps)
+    assert np.all(np.diff(stamps) > 0)

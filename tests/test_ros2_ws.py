@@ -1,0 +1,67 @@
+"""The colcon package: a valid package.xml (format 3), entry points that import, a launch file that parses."""
+from __future__ import annotations
+
+import ast
+import importlib
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+PKG = Path(__file__).resolve().parent.parent / "ros2_ws" / "src" / "dytact_ros"
+
+
+def _setup_call() -> ast.Call:
+    tree = ast.parse((PKG / "setup.py").read_text())
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup"]
+    assert len(calls) == 1
+    return calls[0]
+
+
+def _setup_kwargs() -> dict:
+    names = {}
+    tree = ast.parse((PKG / "setup.py").read_text())
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and isinstance(node.value, ast.Constant):
+            names[node.targets[0].id] = node.value.value
+    out = {}
+    for kw in _setup_call().keywords:
+        if kw.arg in ("name", "version", "entry_points"):
+            out[kw.arg] = names[kw.value.id] if isinstance(kw.value, ast.Name) else ast.literal_eval(kw.value)
+    return out
+
+
+def test_package_xml_is_format_3_with_the_required_tags():
+    root = ET.parse(PKG / "package.xml").getroot()
+    assert root.tag == "package" and root.get("format") == "3"
+    for tag in ("name", "version", "description", "maintainer", "license"):
+        el = root.find(tag)
+        assert el is not None and (el.text or "").strip(), tag
+    assert root.find("maintainer").get("email")
+    assert root.find("name").text == "dytact_ros" == _setup_kwargs()["name"]
+    assert root.find("version").text == _setup_kwargs()["version"]
+    assert root.find("export/build_type").text == "ament_python"
+    deps = {d.text for d in root.iter("exec_depend")}
+    assert {"rclpy", "sensor_msgs", "diagnostic_msgs", "visualization_msgs", "launch_ros"} <= deps
+    assert (PKG / "resource" / "dytact_ros").is_file() and (PKG / "setup.cfg").is_file()
+
+
+@pytest.mark.parametrize("spec", _setup_kwargs()["entry_points"]["console_scripts"])
+def test_entry_point_imports(spec):
+    name, target = (s.strip() for s in spec.split("="))
+    module, func = target.split(":")
+    assert callable(getattr(importlib.import_module(module), func)), spec
+
+
+def test_entry_points_cover_every_node():
+    scripts = {s.split("=")[0].strip() for s in _setup_kwargs()["entry_points"]["console_scripts"]}
+    assert scripts == {"player", "fit", "contact", "recorder"}
+
+
+def test_launch_file_parses_and_starts_every_node():
+    text = (PKG / "launch" / "dytact.launch.py").read_text()
+    tree = ast.parse(text)
+    assert any(isinstance(n, ast.FunctionDef) and n.name == "generate_launch_description" for n in tree.body)
+    executables = {kw.value.value for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "")
+                   == "Node" for kw in n.keywords if kw.arg == "executable"}
+    assert executables == {"player", "fit", "contact", "recorder"}
