@@ -15,6 +15,7 @@ same calls, so a stream and an offline run give the same contacts.
 """
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Mapping
@@ -25,7 +26,7 @@ import torch
 from dytact_core.cameras import Camera
 from dytact_core.capture import MANO_FIELDS, Capture, Frame, ManoSequence
 from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact
-from dytact_core.errors import CaptureError, ConfigError
+from dytact_core.errors import CaptureError, ConfigError, FitError
 from dytact_core.fit import FitConfig, FitState, fit_window, init_state
 from dytact_core.fit.window import FitData
 from dytact_core.pipeline import model_contacts
@@ -99,6 +100,7 @@ class StreamingFitter:
         self.last_stop = 0  # end of the last fitted window
         self.accumulators: dict[str, ContactAccumulator] = {}
         self.reports: list[WindowReport] = []
+        self._cancelled = threading.Event()
 
     # -- input -----------------------------------------------------------------
     def add_frame(self, frame: Frame, mano: Mapping[str, Mapping[str, np.ndarray]]) -> list[FrameResult]:
@@ -140,6 +142,10 @@ class StreamingFitter:
             self._fit(self.next_start, total)
         return self._emit(total)
 
+    def cancel(self) -> None:
+        """Stop a fit in progress (from another thread) within `log_every` steps: it raises FitError."""
+        self._cancelled.set()
+
     # -- results ---------------------------------------------------------------
     @property
     def accumulated(self) -> dict[str, AccumulatedContact]:
@@ -164,7 +170,14 @@ class StreamingFitter:
         data = FitData.from_capture(capture, self.config)
         t0 = time.perf_counter()
         before = len(self.state.history)
-        self.state = fit_window(capture, (start, stop), self.state, data=data, progress=self.progress)
+        # In slices of log_every steps (a resumed window continues exactly), so that cancel() is heard.
+        while True:
+            if self._cancelled.is_set():
+                raise FitError(f"{self.source}: fit of frames {start}-{stop - 1} cancelled")
+            self.state = fit_window(capture, (start, stop), self.state, data=data, progress=self.progress,
+                                    stop_after=self.config.log_every)
+            if self.state.window == (start, stop) and self.state.window_step >= self.config.iterations:
+                break
         self.reports.append(WindowReport(start, stop, time.perf_counter() - t0, self.state.model.num_surfels(),
                                          self.state.history[before:]))
         self.last_stop = stop

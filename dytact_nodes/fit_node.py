@@ -90,6 +90,7 @@ class FitNode(DytactNode):
         self._discovered: tuple | None = None
         self._last_wait_log = 0.0
         self._flushing = False
+        self._closing = False
         self._work: queue.Queue = queue.Queue()
         self._worker = threading.Thread(target=self._run, name="dytact_fit_worker", daemon=True)
         self._worker.start()
@@ -239,14 +240,19 @@ class FitNode(DytactNode):
                 self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "fit"))
                 self.finished.set()
             except DytactError as exc:
+                if self._closing:
+                    return
                 self.error = str(exc)
                 self.get_logger().error(f"fitting failed: {exc}")
                 self.finished.set()
                 return
 
     def close(self) -> None:
+        self._closing = True
+        if self.stage is not None:
+            self.stage.cancel()
         self._work.put(None)
-        self._worker.join(timeout=10.0)
+        self._worker.join(timeout=30.0)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

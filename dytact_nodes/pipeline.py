@@ -283,6 +283,11 @@ class FitStage:
             return Published()
         return self._publish(self.fitter.finish(), assembler)
 
+    def cancel(self) -> None:
+        """Stop a fit in progress (from another thread): the fitting call raises FitError."""
+        if self.fitter is not None:
+            self.fitter.cancel()
+
     def _publish(self, results: list, assembler: FrameAssembler) -> Published:
         import torch
 

@@ -213,3 +213,25 @@ def test_inputs_from_topics():
         FrameAssembler(Inputs((), ("left",), False))
     with pytest.raises(ConfigError, match=r"no tracked hand"):
         FrameAssembler(Inputs(("cam0",), (), False))
+
+
+def test_streaming_fit_can_be_cancelled(tiny_capture):
+    """What the fitting node calls on shutdown: the fit stops at the next slice of steps."""
+    import threading
+
+    from dytact_core.capture import MANO_FIELDS
+    from dytact_core.errors import FitError
+    from dytact_core.fit import preset
+    from dytact_core.stream import StreamingFitter
+
+    cap = tiny_capture
+    fitter = StreamingFitter(cap.cameras, cap.object_points, cap.object_colors,
+                             preset("tiny", iterations=10_000, window=2, threads=1))
+    mano = [{s: {k: getattr(m, k)[j] for k in MANO_FIELDS} for s, m in cap.hands.items()} for j in range(2)]
+    fitter.add_frame(cap.frames[0], mano[0])
+    timer = threading.Timer(1.0, fitter.cancel)
+    timer.start()
+    with pytest.raises(FitError, match=r"fit of frames 0-1 cancelled"):
+        fitter.add_frame(cap.frames[1], mano[1])
+    timer.join()
+    assert fitter.state.window_step < 10_000  # stopped long before the window was done

@@ -184,7 +184,7 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
     """Ctrl-C while the second window fits: the output bag is complete up to there and has its summary."""
     out = tmp_path / "out.mcap"
     cmd = [sys.executable, "-m", "dytact_nodes.cli", "replay", str(tiny_bag), "--out", str(out), "--preset", "tiny",
-           "--iterations", "400", "--window", "2", "--threads", "1", "--timeout", "300"]
+           "--iterations", "30", "--window", "2", "--threads", "1", "--timeout", "300"]
     log = tmp_path / "replay.log"
     proc = _start(cmd, log)
 
@@ -198,7 +198,7 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
             return 0
 
     try:
-        # 400 steps per window: the first window's frames arrive long before the run could end.
+        # Windows of 2 frames, 30 steps each: the stop lands while the second window fits.
         _wait_for(lambda: instants() >= 2 or proc.poll() is not None, 240, "the first window's contacts")
         assert proc.poll() is None, log.read_text()
     finally:
