@@ -148,7 +148,37 @@ class DyTactModel(nn.Module):
                 num_frames=config.window or T, center=(lo + hi) / 2, extent=float((hi - lo).max() / 2) + 1e-3,
                 config=config.refine,
             )
-        return cls(hands, models, verts, objects, refine, source=capture.source)
+        model = cls(hands, models, verts, objects, refine, source=capture.source)
+        model.init_colors_from_images(capture)
+        return model
+
+    @torch.no_grad()
+    def init_colors_from_images(self, capture: Capture, frame: int = 0) -> None:
+        """Start every hand surfel (and object surfels without colours) at the
+        median colour of the pixels it projects to in the views where it lands
+        on the foreground, so photometric gradients act on geometry from step one.
+        """
+        groups = [(h.params, self.hand_world(s, frame, refine=False)[0]) for s, h in self.hands.items()]
+        if capture.object_colors is None:
+            groups += [(o.params, o.world(frame)[0]) for o in self.objects]
+        f = capture.frames[frame]
+        for params, means in groups:
+            pts = means.double().numpy()
+            samples = np.full((len(capture.cameras), len(pts), 3), np.nan)
+            for c, cam in enumerate(capture.cameras):
+                uv, z = cam.project(pts)
+                ok = (z > 0) & np.all(np.isfinite(uv), axis=1)
+                ij = np.floor(np.nan_to_num(uv)).astype(np.int64)
+                ok &= (ij[:, 0] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height)
+                if f.masks is not None:
+                    ok[ok] &= f.masks[c][ij[ok, 1], ij[ok, 0]] > 127
+                samples[c, ok] = f.images[c][ij[ok, 1], ij[ok, 0]] / 255.0
+            seen = ~np.all(np.isnan(samples[..., 0]), axis=0)
+            if not seen.any():
+                continue
+            rgb = np.clip(np.nanmedian(samples[:, seen], axis=0), 0.02, 0.98)
+            logits = torch.from_numpy(np.log(rgb / (1 - rgb))).to(params["colors"])
+            params["colors"].data[torch.from_numpy(seen)] = logits
 
     def extend_frames(self, capture: Capture) -> int:
         """Grow to `capture.num_frames` frames (a stream delivered more); returns frames added.
