@@ -216,8 +216,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--iterations", type=int, default=None)
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--views", type=int, default=8)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     args = p.parse_args(argv)
-    cfg = preset(args.preset, **({"iterations": args.iterations} if args.iterations else {}))
+    from dytact_core.fit.cli import parse_overrides
+
+    overrides = parse_overrides(args.set)
+    if args.iterations:
+        overrides["iterations"] = args.iterations
+    cfg = preset(args.preset, **overrides)
     run_benchmark(args.out, cfg, default_cases(args.frames, args.views),
                   log=lambda s: print(s, flush=True, file=sys.stdout))
     return 0

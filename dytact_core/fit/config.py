@@ -193,11 +193,11 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
     elif name == "cpu":
         cfg = FitConfig(
             preset="cpu",
-            iterations=400,
+            iterations=300,
             surfels_per_face=3,
             threads=1,
             refine=RefineConfig.preset("cpu"),
-            cameras_per_step=4,
+            cameras_per_step=2,
             density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
                                   reset_every=10**9),
         )
