@@ -11,9 +11,9 @@
    ``demo_out/contacts.mcap``, ``demo_out/heatmap.png`` (ground truth top,
    DyTact bottom) and ``demo_out/summary.json``.
 
-The configuration (:data:`DEMO_CONFIG`) is sized to finish in a few
-minutes on two CPU cores: the tiny preset at half resolution, two windows
-of 8 frames, no densification.
+The configuration (:data:`DEMO_CONFIG`) is sized to finish well within
+five minutes on two CPU cores: the "cpu" preset at full resolution, two
+windows of 8 frames, 100 steps each.
 """
 from __future__ import annotations
 
@@ -28,8 +28,7 @@ SAMPLE = Path(__file__).resolve().parent.parent / "bags" / "sample.mcap"
 # The sample bag's synthesis (bags/make_sample_bags.py), for when the file is missing.
 SAMPLE_SYNTH = dict(views=8, heldout_views=2, frames=16, width=192, height=192, object="sphere",
                     scenario="grasp", seed=0)
-DEMO_CONFIG = dict(iterations=12, window=8, stride=8, image_scale=0.5, threads=2,
-                   **{"density.enabled": False})
+DEMO_CONFIG = dict(iterations=100, window=8, stride=8)
 
 
 def synthetic_bag(path: str | Path, **synth) -> Path:
@@ -81,7 +80,7 @@ def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool
     out = out_dir / "contacts.mcap"
     if out.exists():
         out.unlink()
-    config = preset("tiny", **DEMO_CONFIG)
+    config = preset("cpu", **DEMO_CONFIG)
     run_fn = process if offline else replay
     summary = run_fn(bag, out, config)
 

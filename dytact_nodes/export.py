@@ -51,6 +51,7 @@ from typing import Any, Iterator, NamedTuple
 import numpy as np
 
 from dytact_core.errors import BagError
+from dytact_core.export import save_contacts
 
 from .bag import BagReader
 from .messages import (
@@ -174,14 +175,8 @@ def bag_arrays(bag: str | Path, tau: float = float("nan")) -> dict[str, np.ndarr
 
 
 def write_npz(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
-    """Atomically write the arrays as a compressed ``.npz``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        np.savez_compressed(fh, **arrays)
-    tmp.replace(path)
-    return path
+    """Atomically write the arrays as a compressed ``.npz`` (the core's contacts writer)."""
+    return save_contacts(path, arrays)
 
 
 def write_hdf5(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
