@@ -19,7 +19,7 @@ $(VENV)/.created:
 
 # torch first and pinned: the CPU build; anything unpinned pulls a CUDA build.
 $(VENV)/.torch: $(VENV)/.created
-	$(PIP) install torch==2.13.0 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) install torch==2.13.0 numpy 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import torch" && touch $@
 
 $(VENV)/.installed: $(VENV)/.torch pyproject.toml
