@@ -121,3 +121,42 @@ def test_end_to_end_tiny_capture_gives_contacts(tiny_capture):
     assert acc.per_vertex.max() > 0
     history = result.state.history
     assert history[-1]["psnr"] > history[0]["psnr"]
+
+
+def _rigid(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q, rng.normal(size=3) * 0.02
+
+
+def test_object_pose_follows_the_holding_hand(tiny_capture):
+    from dytact_core.fit.window import init_object_pose
+
+    state = init_state(tiny_capture, preset("tiny"))
+    model, obj = state.model, state.model.objects[0]
+    surfels = obj.world(0)[0].detach()
+    V = model.hand_vertices("right", 0).shape[0]
+    R, t = _rigid(0)
+    with torch.no_grad():
+        verts = model.vertices_right
+        verts[0] = surfels[torch.arange(V) % surfels.shape[0]]  # a hand lying on the object
+        verts[1] = verts[0] @ torch.from_numpy(R).float().T + torch.from_numpy(t).float()
+    init_object_pose(model, obj, 1, follow_distance=0.01)
+    expected = np.eye(4)
+    expected[:3, :3], expected[:3, 3] = R, t  # frame 0's pose is the identity
+    np.testing.assert_allclose(obj.pose_matrix(1).detach().numpy(), expected, atol=1e-5)
+
+
+def test_object_pose_is_copied_when_no_hand_is_near(tiny_capture):
+    from dytact_core.fit.window import init_object_pose
+
+    state = init_state(tiny_capture, preset("tiny"))
+    model, obj = state.model, state.model.objects[0]
+    with torch.no_grad():
+        model.vertices_right[0] += 1.0  # a metre away
+        obj.pose_trans[0] = torch.tensor([0.01, 0.0, 0.0])
+    init_object_pose(model, obj, 1, follow_distance=0.01)
+    torch.testing.assert_close(obj.pose_matrix(1), obj.pose_matrix(0))

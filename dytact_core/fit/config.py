@@ -68,6 +68,8 @@ class FitConfig:
     surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
     refine : the time-dependent refinement MLP; use_refine=False is the ablation
     object_surfels : how many object init points to keep (random subset), 0 = all
+    object_follow_distance : a new frame's object pose follows the rigid motion of
+        the tracked hand vertices within this distance (metres) of the object; 0 = copy
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
     tau : contact threshold (metres, MANUS: 4 mm)
@@ -90,6 +92,7 @@ class FitConfig:
     use_refine: bool = True
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
+    object_follow_distance: float = 0.01
     cameras_per_step: int = 0
     image_scale: float = 1.0
     tau: float = 0.004

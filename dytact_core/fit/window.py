@@ -18,6 +18,7 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from dytact_core.capture import Capture
@@ -35,7 +36,7 @@ from dytact_core.losses import (
     visible_from_radii,
 )
 from dytact_core.render import rasterize
-from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultStrategy, slice_info
+from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultStrategy, matrix_to_quat, slice_info
 
 CHECKPOINT_VERSION = 1
 
@@ -288,7 +289,8 @@ def _rebuild_pose_optimizers(state: FitState) -> None:
 
 
 def _begin_window(state: FitState, start: int, stop: int) -> None:
-    """Start a new window: frames never fitted take the previous frame's object pose."""
+    """Start a new window: frames never fitted take the previous frame's object pose,
+    moved with the hand that holds the object (see `init_object_pose`)."""
     refine = state.model.refine
     if refine is not None and stop - start > refine.num_frames:
         raise ConfigError(f"fit_window: window [{start}, {stop}) is longer than the {refine.num_frames} frames "
@@ -296,7 +298,7 @@ def _begin_window(state: FitState, start: int, stop: int) -> None:
     state.model.window_start = start
     for j in range(max(start, state.fitted_until, 1), stop):
         for obj in state.model.objects:
-            obj.init_pose_from_previous(j)
+            init_object_pose(state.model, obj, j, state.config.object_follow_distance)
     state.fitted_until = max(state.fitted_until, stop)
     state.window = (start, stop)
     state.window_step = 0
@@ -305,6 +307,52 @@ def _begin_window(state: FitState, start: int, stop: int) -> None:
         if name.endswith("_pose"):
             for opt in opts.values():
                 opt.state.clear()
+
+
+@torch.no_grad()
+def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float) -> None:
+    """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
+    carried along by the tracked hand that holds it.
+
+    Within a window no frame has been fitted yet, so a plain copy would put
+    every frame at the first one's pose, and photometric gradients cannot
+    pull an object back across centimetres. An object held by a hand moves
+    rigidly with it: when tracked hand vertices lie within `follow_distance`
+    of the object's surfels in the previous frame, the rigid motion of those
+    vertices between the two frames (Kabsch) is applied to the pose. With no
+    hand that close, or follow_distance = 0, the pose is copied.
+    """
+    obj.init_pose_from_previous(frame)
+    if follow_distance <= 0:
+        return
+    surfels = obj.world(frame - 1)[0].double().numpy()
+    tree = cKDTree(surfels)
+    best = None
+    for side in model.sides:
+        prev = model.hand_vertices(side, frame - 1).double().numpy()
+        dist, _ = tree.query(prev)
+        near = dist < follow_distance
+        if near.sum() >= 3 and (best is None or near.sum() > best[0].sum()):
+            best = (near, prev, model.hand_vertices(side, frame).double().numpy())
+    if best is None:
+        return
+    near, prev, cur = best
+    R, t = _kabsch(prev[near], cur[near])
+    pose = obj.pose_matrix(frame - 1).double().numpy()
+    moved = np.eye(4)
+    moved[:3, :3] = R @ pose[:3, :3]
+    moved[:3, 3] = R @ pose[:3, 3] + t
+    obj.pose_quats[frame] = matrix_to_quat(torch.from_numpy(moved[:3, :3])).to(obj.pose_quats)
+    obj.pose_trans[frame] = torch.from_numpy(moved[:3, 3]).to(obj.pose_trans)
+
+
+def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation R and translation t minimising |R a + t - b| over point pairs (P, 3)."""
+    ca, cb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ca).T @ (b - cb))
+    d = np.sign(np.linalg.det(vt.T @ u.T))
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    return R, cb - R @ ca
 
 
 def _frozen_poses(model: DyTactModel, start: int, stop: int) -> list[tuple[Tensor, Tensor, Tensor]]:
