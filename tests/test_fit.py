@@ -160,3 +160,20 @@ def test_object_pose_is_copied_when_no_hand_is_near(tiny_capture):
         obj.pose_trans[0] = torch.tensor([0.01, 0.0, 0.0])
     init_object_pose(model, obj, 1, follow_distance=0.01)
     torch.testing.assert_close(obj.pose_matrix(1), obj.pose_matrix(0))
+
+
+def test_object_pose_is_copied_when_the_hand_only_touches_one_side(tiny_capture):
+    from dytact_core.fit.window import init_object_pose
+
+    state = init_state(tiny_capture, preset("tiny"))
+    model, obj = state.model, state.model.objects[0]
+    surfels = obj.world(0)[0].detach()
+    one_side = surfels[surfels[:, 0] > surfels[:, 0].mean() + 0.5 * surfels[:, 0].std()]
+    V = model.hand_vertices("right", 0).shape[0]
+    R, t = _rigid(1)
+    with torch.no_grad():
+        verts = model.vertices_right
+        verts[0] = one_side[torch.arange(V) % one_side.shape[0]]
+        verts[1] = verts[0] @ torch.from_numpy(R).float().T + torch.from_numpy(t).float()
+    init_object_pose(model, obj, 1, follow_distance=0.01)
+    torch.testing.assert_close(obj.pose_matrix(1), obj.pose_matrix(0))

@@ -312,32 +312,45 @@ def _begin_window(state: FitState, start: int, stop: int) -> None:
 @torch.no_grad()
 def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float) -> None:
     """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
-    carried along by the tracked hand that holds it.
+    carried along by a tracked hand that holds it.
 
     Within a window no frame has been fitted yet, so a plain copy would put
     every frame at the first one's pose, and photometric gradients cannot
-    pull an object back across centimetres. An object held by a hand moves
-    rigidly with it: when tracked hand vertices lie within `follow_distance`
-    of the object's surfels in the previous frame, the rigid motion of those
-    vertices between the two frames (Kabsch) is applied to the pose. With no
-    hand that close, or follow_distance = 0, the pose is copied.
+    pull an object back across centimetres (a handover moves it by many).
+    An object held by a hand moves rigidly with it, so the pose follows the
+    rigid motion (Kabsch) of the hand vertices within `follow_distance` of
+    the object's surfels in the previous frame, but only when that hand
+    holds it: those vertices surround the object (their mean direction from
+    its centre is short) and move rigidly (Kabsch residual below
+    `follow_distance` / 3). A hand that only touches, or opens to release,
+    leaves the pose copied; so does follow_distance = 0.
     """
     obj.init_pose_from_previous(frame)
     if follow_distance <= 0:
         return
     surfels = obj.world(frame - 1)[0].double().numpy()
+    centre = surfels.mean(0)
     tree = cKDTree(surfels)
     best = None
     for side in model.sides:
         prev = model.hand_vertices(side, frame - 1).double().numpy()
-        dist, _ = tree.query(prev)
-        near = dist < follow_distance
-        if near.sum() >= 3 and (best is None or near.sum() > best[0].sum()):
-            best = (near, prev, model.hand_vertices(side, frame).double().numpy())
+        cur = model.hand_vertices(side, frame).double().numpy()
+        near = tree.query(prev)[0] < follow_distance
+        if near.sum() < 3:
+            continue
+        dirs = prev[near] - centre
+        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True).clip(1e-12)
+        if np.linalg.norm(dirs.mean(0)) > 0.5:  # all on one side: a touch, not a grasp
+            continue
+        R, t = _kabsch(prev[near], cur[near])
+        residual = np.sqrt(np.mean(np.sum((prev[near] @ R.T + t - cur[near]) ** 2, axis=1)))
+        if residual > follow_distance / 3:  # the fingers move on their own: opening or closing
+            continue
+        if best is None or near.sum() > best[0]:
+            best = (near.sum(), R, t)
     if best is None:
         return
-    near, prev, cur = best
-    R, t = _kabsch(prev[near], cur[near])
+    _, R, t = best
     pose = obj.pose_matrix(frame - 1).double().numpy()
     moved = np.eye(4)
     moved[:3, :3] = R @ pose[:3, :3]
