@@ -112,6 +112,7 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print) -> dict[s
     base = mano_baseline(capture, config.hand_model, config.mano_dir)
     m = contact_metrics(base, capture, hand_model=config.hand_model, mano_dir=config.mano_dir)
     rows["MANO baseline"] = _row(m)
+    log(f"[{case.name}] MANO baseline: F1 {rows['MANO baseline']['F1']:.3f}")
     slug = case.name.replace(" ", "_")
     for name, cfg in ablations(config).items():
         t0 = time.perf_counter()
