@@ -168,7 +168,7 @@ def test_object_pose_is_copied_when_the_hand_only_touches_one_side(tiny_capture)
     state = init_state(tiny_capture, preset("tiny"))
     model, obj = state.model, state.model.objects[0]
     surfels = obj.world(0)[0].detach()
-    one_side = surfels[surfels[:, 0] > surfels[:, 0].mean() + 0.5 * surfels[:, 0].std()]
+    one_side = surfels[surfels[:, 0] > surfels[:, 0].mean() + 1.5 * surfels[:, 0].std()]  # a small cap
     V = model.hand_vertices("right", 0).shape[0]
     R, t = _rigid(1)
     with torch.no_grad():

@@ -320,8 +320,9 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     An object held by a hand moves rigidly with it, so the pose follows the
     rigid motion (Kabsch) of the hand vertices within `follow_distance` of
     the object's surfels in the previous frame, but only when that hand
-    holds it: those vertices surround the object (their mean direction from
-    its centre is short) and move rigidly (Kabsch residual below
+    holds it: those vertices are not all on one side of the object (the mean
+    of their unit directions from its centre is below 0.9; a box held from
+    above measures 0.72-0.79, a fingertip touch close to 1) and move rigidly (Kabsch residual below
     `follow_distance` / 3). A hand that only touches, or opens to release,
     leaves the pose copied; so does follow_distance = 0.
     """
@@ -340,7 +341,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
             continue
         dirs = prev[near] - centre
         dirs /= np.linalg.norm(dirs, axis=1, keepdims=True).clip(1e-12)
-        if np.linalg.norm(dirs.mean(0)) > 0.5:  # all on one side: a touch, not a grasp
+        if np.linalg.norm(dirs.mean(0)) > 0.9:  # all on one side: a touch, not a grasp
             continue
         R, t = _kabsch(prev[near], cur[near])
         residual = np.sqrt(np.mean(np.sum((prev[near] @ R.T + t - cur[near]) ** 2, axis=1)))
