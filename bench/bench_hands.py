@@ -7,21 +7,12 @@ process on the same exported model.
 """
 from __future__ import annotations
 
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import torch
 
-
-def _median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from timing import median_seconds
 
 
 def main() -> None:
@@ -30,7 +21,7 @@ def main() -> None:
     # One thread: on a shared 2-core machine, thread contention dominates otherwise.
     torch.set_num_threads(1)
 
-    build = _median_seconds(lambda: procedural._right_hand.__wrapped__(), 3)
+    build = median_seconds(lambda: procedural._right_hand.__wrapped__(), 3)
     print(f"procedural build (uncached, right hand): median {build * 1e3:.0f} ms over 3")
 
     model = load_hand_model()
@@ -49,9 +40,9 @@ def main() -> None:
             betas = torch.randn(batch, 10)
             transl = torch.zeros(batch, 3)
             with torch.no_grad():
-                ours = _median_seconds(lambda: model(orient, pose, betas, transl), 50)
+                ours = median_seconds(lambda: model(orient, pose, betas, transl), 50)
                 theirs = (
-                    _median_seconds(lambda: ref(global_orient=orient, hand_pose=pose, betas=betas, transl=transl), 50)
+                    median_seconds(lambda: ref(global_orient=orient, hand_pose=pose, betas=betas, transl=transl), 50)
                     if ref
                     else float("nan")
                 )
@@ -59,7 +50,7 @@ def main() -> None:
             def step():
                 model(orient, pose, betas, transl).vertices.sum().backward()
 
-            both = _median_seconds(step, 20)
+            both = median_seconds(step, 20)
             print(f"{batch:>6} {ours * 1e3:>12.2f} {theirs * 1e3:>13.2f} {theirs / ours:>6.2f} {both * 1e3:>16.2f}")
 
 

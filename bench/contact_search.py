@@ -9,21 +9,12 @@ to 20k object surfels). Run:
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 
 from dytact_core.contact import nearest_bruteforce, nearest_kdtree
 
-
-def _median_seconds(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+from timing import median_seconds
 
 
 def main() -> None:
@@ -35,8 +26,8 @@ def main() -> None:
     for n, m in ((2_000, 2_000), (8_000, 5_000), (16_000, 20_000)):
         hand = rng.normal(size=(n, 3)) * 0.04
         obj = rng.normal(size=(m, 3)) * 0.04 + 0.02
-        kd = _median_seconds(lambda: nearest_kdtree(hand, obj), args.repeats)
-        brute = _median_seconds(lambda: nearest_bruteforce(hand, obj), args.repeats)
+        kd = median_seconds(lambda: nearest_kdtree(hand, obj), args.repeats)
+        brute = median_seconds(lambda: nearest_bruteforce(hand, obj), args.repeats)
         if not np.array_equal(nearest_kdtree(hand, obj)[1], nearest_bruteforce(hand, obj)[1]):
             raise SystemExit(f"N={n}, M={m}: the KD-tree and brute-force indices differ")
         print(f"{n:>8} {m:>9} {kd * 1e3:>10.2f} {brute * 1e3:>9.2f} {brute / kd:>9.1f}")
