@@ -1,7 +1,6 @@
 """Capture format: exact save/load round trip, deterministic bytes, validation errors."""
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -23,6 +22,8 @@ from dytact_core.capture import (
     write_png,
 )
 from dytact_core.errors import CaptureError
+
+from folder_hash import tree_hash
 
 T, C, W, H, V = 3, 2, 12, 10, 7
 
@@ -95,15 +96,6 @@ def _assert_same(a: Capture, b: Capture) -> None:
     assert ga.tau == gb.tau
 
 
-def _tree_hash(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
 def test_round_trip_is_exact(tmp_path):
     cap = make_capture()
     save_capture(cap, tmp_path / "c")
@@ -114,9 +106,9 @@ def test_round_trip_is_exact(tmp_path):
 def test_same_capture_gives_identical_bytes(tmp_path):
     save_capture(make_capture(), tmp_path / "a")
     save_capture(make_capture(), tmp_path / "b")
-    assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
+    assert tree_hash(tmp_path / "a") == tree_hash(tmp_path / "b")
     save_capture(make_capture(seed=1), tmp_path / "c")
-    assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
+    assert tree_hash(tmp_path / "a") != tree_hash(tmp_path / "c")
 
 
 def test_gt_contact_is_derived_from_distance():

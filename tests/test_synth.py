@@ -1,9 +1,7 @@
 """Synthetic captures: ground truth checked independently, plausibility, determinism, CLI."""
 from __future__ import annotations
 
-import hashlib
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,6 +14,8 @@ from dytact_core.errors import ConfigError
 from dytact_core.synth import SynthConfig, generate_capture
 from dytact_core.synth.generate import plan_scene
 from dytact_core.synth.shapes import make_object
+
+from folder_hash import tree_hash
 
 SMALL = dict(views=3, heldout_views=1, width=48, height=40)
 
@@ -246,23 +246,14 @@ def test_masks_and_images_show_the_scene():
     assert len(cap.gt.heldout_images) == cap.num_frames
 
 
-def _tree_hash(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file():
-            h.update(str(p.relative_to(root)).encode())
-            h.update(p.read_bytes())
-    return h.hexdigest()
-
-
 def test_same_seed_gives_identical_bytes(tmp_path):
     cfg = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="box", seed=3)
     save_capture(generate_capture(cfg), tmp_path / "a")
     save_capture(generate_capture(cfg), tmp_path / "b")
-    assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
+    assert tree_hash(tmp_path / "a") == tree_hash(tmp_path / "b")
     other = SynthConfig(frames=5, views=2, heldout_views=1, width=32, height=32, object="box", seed=4)
     save_capture(generate_capture(other), tmp_path / "c")
-    assert _tree_hash(tmp_path / "a") != _tree_hash(tmp_path / "c")
+    assert tree_hash(tmp_path / "a") != tree_hash(tmp_path / "c")
     back = load_capture(tmp_path / "a")
     np.testing.assert_array_equal(back.gt.distance["right"], generate_capture(cfg).gt.distance["right"])
 
