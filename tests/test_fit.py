@@ -55,8 +55,10 @@ def test_windows_cover_every_frame():
         windows(10, 4, 5)
 
 
-def test_resumed_fit_continues_exactly(tiny_capture, tmp_path):
-    cfg = preset("tiny", iterations=8, threads=1, window=3, **{"density.refine_start_iter": 2, "density.refine_every": 3})
+@pytest.mark.parametrize("pose_refine", [False, True])
+def test_resumed_fit_continues_exactly(tiny_capture, tmp_path, pose_refine):
+    cfg = preset("tiny", iterations=8, threads=1, window=3, hand_pose_refine=pose_refine,
+                 **{"density.refine_start_iter": 2, "density.refine_every": 3})
     data = FitData.from_capture(tiny_capture, cfg)
     straight = fit_window(tiny_capture, (0, 3), init_state(tiny_capture, cfg), data=data, progress=False)
 
@@ -135,7 +137,7 @@ def _rigid(seed: int) -> tuple[np.ndarray, np.ndarray]:
 def test_object_pose_follows_the_holding_hand(tiny_capture):
     from dytact_core.fit.window import init_object_pose
 
-    state = init_state(tiny_capture, preset("tiny"))
+    state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
     surfels = obj.world(0)[0].detach()
     V = model.hand_vertices("right", 0).shape[0]
@@ -153,7 +155,7 @@ def test_object_pose_follows_the_holding_hand(tiny_capture):
 def test_object_pose_is_copied_when_no_hand_is_near(tiny_capture):
     from dytact_core.fit.window import init_object_pose
 
-    state = init_state(tiny_capture, preset("tiny"))
+    state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
     with torch.no_grad():
         model.vertices_right[0] += 1.0  # a metre away
@@ -162,10 +164,43 @@ def test_object_pose_is_copied_when_no_hand_is_near(tiny_capture):
     torch.testing.assert_close(obj.pose_matrix(1), obj.pose_matrix(0))
 
 
+@pytest.mark.parametrize("truth", ["stays", "carried"])
+def test_training_images_choose_between_copy_and_follow(tiny_capture, truth):
+    """A hand lying all around the object moves rigidly: the hold test alone would
+    carry the object along. Images of the object left behind keep it copied;
+    images of it carried pick the follow pose."""
+    from dytact_core.fit.window import _image_error, init_object_pose, render_views
+
+    cfg = preset("tiny", hand_pose_refine=False)  # the hand's vertices are set below
+    state = init_state(tiny_capture, cfg)
+    model, obj = state.model, state.model.objects[0]
+    data = FitData.from_capture(tiny_capture, cfg)
+    surfels = obj.world(0)[0].detach()
+    V = model.hand_vertices("right", 0).shape[0]
+    R, t = _rigid(2)
+    carried = np.eye(4)
+    carried[:3, :3], carried[:3, 3] = R, t
+    with torch.no_grad():
+        verts = model.vertices_right
+        verts[0] = surfels[torch.arange(V) % surfels.shape[0]]
+        verts[1] = verts[0] @ torch.from_numpy(R).float().T + torch.from_numpy(t).float()
+        if truth == "carried":
+            init_object_pose(model, obj, 1, follow_distance=0.01)  # no images: the hold test follows
+        else:
+            obj.init_pose_from_previous(1)
+        expected = obj.pose_matrix(1).detach().clone()
+        data.images[1] = render_views(model, 1, data.viewmats, data.Ks, data.width, data.height)
+        obj.pose_trans[1] += 0.05  # whatever frame 1 held before is overwritten
+    init_object_pose(model, obj, 1, 0.01, score=_image_error(model, data, 1, cfg))
+    torch.testing.assert_close(obj.pose_matrix(1), expected, atol=1e-5, rtol=0)
+    if truth == "carried":
+        np.testing.assert_allclose(expected.numpy(), carried, atol=1e-5)
+
+
 def test_object_pose_is_copied_when_the_hand_only_touches_one_side(tiny_capture):
     from dytact_core.fit.window import init_object_pose
 
-    state = init_state(tiny_capture, preset("tiny"))
+    state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
     surfels = obj.world(0)[0].detach()
     one_side = surfels[surfels[:, 0] > surfels[:, 0].mean() + 1.5 * surfels[:, 0].std()]  # a small cap
@@ -177,3 +212,41 @@ def test_object_pose_is_copied_when_the_hand_only_touches_one_side(tiny_capture)
         verts[1] = verts[0] @ torch.from_numpy(R).float().T + torch.from_numpy(t).float()
     init_object_pose(model, obj, 1, follow_distance=0.01)
     torch.testing.assert_close(obj.pose_matrix(1), obj.pose_matrix(0))
+
+
+def test_hand_pose_correction_poses_the_hand_through_lbs(tiny_capture):
+    """Zero corrections give exactly the tracked meshes; a correction gives the hand
+    model posed at the tracked parameters plus it."""
+    from dytact_core.hands import load_hand_model
+
+    state = init_state(tiny_capture, preset("tiny", hand_pose_refine=True))
+    model = state.model
+    for j in range(tiny_capture.num_frames):
+        torch.testing.assert_close(model.hand_vertices("right", j), model.vertices_right[j], atol=0, rtol=0)
+    rng = np.random.default_rng(4)
+    d_rot, d_t = rng.normal(scale=0.05, size=48), rng.normal(scale=0.003, size=3)
+    with torch.no_grad():
+        model.pose_delta["right"][2] = torch.from_numpy(d_rot).float()
+        model.transl_delta["right"][2] = torch.from_numpy(d_t).float()
+    mano = tiny_capture.hands["right"]
+    hand = load_hand_model("right")
+    ref = hand(torch.tensor(mano.global_orient[2:3] + d_rot[:3]).float(), torch.tensor(mano.hand_pose[2:3] + d_rot[3:]).float(),
+               torch.tensor(mano.betas[2:3]).float(), torch.tensor(mano.transl[2:3] + d_t).float()).vertices[0]
+    torch.testing.assert_close(model.hand_vertices("right", 2), ref, atol=1e-6, rtol=0)
+    assert (model.hand_vertices("right", 2) - model.vertices_right[2]).norm(dim=1).mean() > 1e-3
+
+
+def test_window_fit_moves_its_hand_corrections_and_freezes_the_rest(tiny_capture):
+    cfg = preset("tiny", iterations=12, hand_pose_refine=True)
+    state = init_state(tiny_capture, cfg)
+    data = FitData.from_capture(tiny_capture, cfg)
+    fit_window(tiny_capture, (0, 2), state, data=data, progress=False)
+    first = state.model.pose_delta["right"].detach().clone()
+    assert first[:2].abs().sum() > 0, "photometric gradients never reached the pose correction"
+    assert torch.all(first[2:] == 0)
+    fit_window(tiny_capture, (2, 4), state, data=data, progress=False)
+    after = state.model.pose_delta["right"].detach()
+    torch.testing.assert_close(after[:2], first[:2], atol=0, rtol=0)  # finished frames stay put
+    # New frames start from the last finished frame's correction, then move on their own.
+    assert not torch.equal(after[2], first[1]) and not torch.equal(after[3], first[1])
+    assert torch.all(after[4:] == 0)

@@ -33,8 +33,9 @@ def _stream(capture, cfg):
     return fitter, results + tail, arrivals
 
 
-def test_stream_matches_offline(capture):
-    cfg = preset("tiny", iterations=6, window=3, stride=2, threads=1)
+@pytest.mark.parametrize("pose_refine", [False, True])
+def test_stream_matches_offline(capture, pose_refine):
+    cfg = preset("tiny", iterations=6, window=3, stride=2, threads=1, hand_pose_refine=pose_refine)
     offline = estimate_contacts(capture, cfg, progress=False)
     fitter, results, arrivals = _stream(capture, cfg)
     # Windows (0,3) (2,5) (4,6): frames become final when the next window starts.

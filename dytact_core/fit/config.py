@@ -31,6 +31,8 @@ class LearningRates:
     colors: float = 2.5e-3
     pose_quats: float = 1e-3
     pose_trans: float = 2e-4
+    hand_pose: float = 2e-3
+    hand_transl: float = 2e-4
     refine: float = 1e-4
 
 
@@ -67,6 +69,9 @@ class FitConfig:
         (None: $DYTACT_MANO_DIR)
     surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
     refine : the time-dependent refinement MLP; use_refine=False is the ablation
+    hand_pose_refine : learn a per-frame correction of each hand's tracked pose
+        (axis-angle of every joint, translation), posed through LBS; the paper
+        keeps the tracked MANO fixed (False)
     object_surfels : how many object init points to keep (random subset), 0 = all
     object_follow_distance : a new frame's object pose follows the rigid motion of
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
@@ -90,6 +95,7 @@ class FitConfig:
     surfels_per_face: int = 5
     position_var: float = 0.5
     use_refine: bool = True
+    hand_pose_refine: bool = False
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01

@@ -1,7 +1,9 @@
 """The DyTact scene model: hand surfel groups, the refinement MLP, object surfels.
 
 One hand group per tracked side, bound to that side's hand mesh posed by the
-tracked MANO parameters (fixed inputs, as in the paper); one refinement MLP
+tracked MANO parameters (fixed inputs, as in the paper, or with a learnable
+per-frame correction of the pose and translation, `FitConfig.hand_pose_refine`,
+posed through the hand model's LBS each time a frame is asked for); one refinement MLP
 shared by both hands (its input includes the surfel position, so it tells
 them apart); one object group per object with a learnable pose per frame.
 
@@ -65,6 +67,12 @@ class Scene(NamedTuple):
         return surfel_normals(self.quats)
 
 
+def mano_tensor(mano) -> Tensor:  # [T, 3 + P + 10 + 3] float32
+    """A sequence's MANO parameters as one row per frame: global_orient, hand_pose, betas, transl."""
+    return torch.cat([torch.as_tensor(np.asarray(getattr(mano, k)), dtype=torch.float32)
+                      for k in ("global_orient", "hand_pose", "betas", "transl")], dim=1)
+
+
 def posed_vertices(model: HandModel, mano, where: str) -> Tensor:  # [T, V, 3]
     """The hand mesh at every frame's tracked MANO parameters (no gradient).
 
@@ -97,6 +105,7 @@ class DyTactModel(nn.Module):
         objects: list[ObjectSurfels],
         refine: RefinementMLP | None,
         source: str = "capture",
+        mano: dict[str, Tensor] | None = None,  # side -> [T, 3 + P + 10 + 3] tracked parameters
     ) -> None:
         super().__init__()
         self.source = source
@@ -105,6 +114,16 @@ class DyTactModel(nn.Module):
         self.hand_models = dict(hand_models)  # not trained, not saved: rebuilt from the config
         for side, v in vertices.items():
             self.register_buffer(f"vertices_{side}", v)
+        # Per-frame corrections of the tracked pose: rotations (global_orient and
+        # hand_pose, axis-angle added to the tracked values) and translation.
+        self.pose_delta: nn.ParameterDict | None = None
+        self.transl_delta: nn.ParameterDict | None = None
+        if mano is not None:
+            for side, m in mano.items():
+                self.register_buffer(f"mano_{side}", m)
+            self.pose_delta = nn.ParameterDict(
+                {s: nn.Parameter(torch.zeros(m.shape[0], m.shape[1] - 13)) for s, m in mano.items()})
+            self.transl_delta = nn.ParameterDict({s: nn.Parameter(torch.zeros(m.shape[0], 3)) for s, m in mano.items()})
         self.objects = nn.ModuleList(objects)
         self.refine = refine
 
@@ -115,7 +134,7 @@ class DyTactModel(nn.Module):
             raise CaptureError(f"{capture.source}: field 'hands' is empty; DyTact needs at least one tracked hand")
         gen = torch.Generator().manual_seed(config.seed)
         T = capture.num_frames
-        hands, models, verts = {}, {}, {}
+        hands, models, verts, mano = {}, {}, {}, {}
         for side in SIDES:
             if side not in capture.hands:
                 continue
@@ -130,6 +149,7 @@ class DyTactModel(nn.Module):
                 position_var=config.position_var, side=side, generator=gen,
             )
             models[side], verts[side] = model, v
+            mano[side] = mano_tensor(capture.hands[side])
         points = np.asarray(capture.object_points, dtype=np.float64)
         colors = capture.object_colors
         if config.object_surfels and points.shape[0] > config.object_surfels:
@@ -148,7 +168,8 @@ class DyTactModel(nn.Module):
                 num_frames=config.window or T, center=(lo + hi) / 2, extent=float((hi - lo).max() / 2) + 1e-3,
                 config=config.refine,
             )
-        model = cls(hands, models, verts, objects, refine, source=capture.source)
+        model = cls(hands, models, verts, objects, refine, source=capture.source,
+                    mano=mano if config.hand_pose_refine else None)
         model.init_colors_from_images(capture)
         return model
 
@@ -198,6 +219,12 @@ class DyTactModel(nn.Module):
             mano = capture.hands[side].subset(range(old, new))
             v = posed_vertices(self.hand_models[side], mano, capture.source).to(self.hand_vertices(side, 0))
             setattr(self, f"vertices_{side}", torch.cat([getattr(self, f"vertices_{side}"), v]))
+            if self.pose_delta is not None:
+                m = getattr(self, f"mano_{side}")
+                setattr(self, f"mano_{side}", torch.cat([m, mano_tensor(mano).to(m)]))
+                for deltas in (self.pose_delta, self.transl_delta):
+                    d = deltas[side]
+                    deltas[side] = nn.Parameter(torch.cat([d.detach(), d.new_zeros(new - old, d.shape[1])]))
         for obj in self.objects:
             obj.extend_frames(new)
         return new - old
@@ -212,11 +239,38 @@ class DyTactModel(nn.Module):
         return int(self.objects[0].num_frames)
 
     def hand_vertices(self, side: str, frame: int) -> Tensor:  # [V, 3]
-        return getattr(self, f"vertices_{side}")[frame]
+        """The hand mesh at `frame`: tracked, or tracked plus this frame's learnt correction."""
+        if self.pose_delta is None:
+            return getattr(self, f"vertices_{side}")[frame]
+        m = getattr(self, f"mano_{side}")[frame]
+        d, dt = self.pose_delta[side][frame], self.transl_delta[side][frame]
+        P = d.shape[0] - 3
+        out = self.hand_models[side](
+            (m[:3] + d[:3])[None], (m[3:3 + P] + d[3:])[None], m[3 + P:13 + P][None], (m[13 + P:] + dt)[None])
+        return out.vertices[0]
 
-    def hand_world(self, side: str, frame: int, refine: bool = True) -> tuple[Tensor, Tensor, Tensor]:
-        """World means [N, 3], quats [N, 4], scales [N, 2] of one hand at `frame`."""
-        means, quats, scales = self.hands[side].world(self.hand_vertices(side, frame))
+    def frame_parameters(self) -> list[Tensor]:
+        """Every parameter with one row per frame (object poses, hand pose corrections)."""
+        out = [t for o in self.objects for t in (o.pose_quats, o.pose_trans)]
+        if self.pose_delta is not None:
+            out += [d[s] for s in self.sides for d in (self.pose_delta, self.transl_delta)]
+        return out
+
+    @torch.no_grad()
+    def init_hand_pose_from_previous(self, frame: int) -> None:
+        """A new frame starts with the previous frame's correction (the tracker's bias persists)."""
+        if self.pose_delta is not None and frame > 0:
+            for s in self.sides:
+                for d in (self.pose_delta, self.transl_delta):
+                    d[s][frame] = d[s][frame - 1]
+
+    def hand_world(self, side: str, frame: int, refine: bool = True,
+                   vertices: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """World means [N, 3], quats [N, 4], scales [N, 2] of one hand at `frame`
+        (`vertices`: its mesh there, when already posed)."""
+        if vertices is None:
+            vertices = self.hand_vertices(side, frame)
+        means, quats, scales = self.hands[side].world(vertices)
         if refine and self.refine is not None:
             local = frame - self.window_start
             if not 0 <= local < self.refine.num_frames:
@@ -236,11 +290,12 @@ class DyTactModel(nn.Module):
         face_scales: dict[str, Tensor] = {}
         start = 0
         for side, hand in self.hands.items():
-            m, q, s = self.hand_world(side, frame)
+            verts = self.hand_vertices(side, frame)
+            m, q, s = self.hand_world(side, frame, vertices=verts)
             parts.append((m, q, s, hand.opacities(), hand.colors()))
             name = f"hand_{side}"
             groups.append(Group(name, "hand", start, start + m.shape[0]))
-            face_scales[name] = face_frames(self.hand_vertices(side, frame), hand.faces)[2].detach()
+            face_scales[name] = face_frames(verts.detach(), hand.faces)[2]
             start += m.shape[0]
         for i, obj in enumerate(self.objects):
             m, q, s = obj.world(frame)

@@ -13,7 +13,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import cv2
 import numpy as np
@@ -149,9 +149,18 @@ def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[st
             "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
             "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
         }
+    opts.update(_hand_pose_optimizers(model, config))
     if model.refine is not None:
         opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
     return opts
+
+
+def _hand_pose_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[str, torch.optim.Optimizer]]:
+    if model.pose_delta is None:
+        return {}
+    return {f"hand_{s}_pose": {"pose_delta": _adam([model.pose_delta[s]], config.lr.hand_pose),
+                               "transl_delta": _adam([model.transl_delta[s]], config.lr.hand_transl)}
+            for s in model.sides}
 
 
 def build_strategies(model: DyTactModel, config: FitConfig) -> dict[str, Any]:
@@ -249,7 +258,7 @@ def fit_window(
     if data.images.shape[0] != capture.num_frames:
         raise FitError(f"fit_window: data holds {data.images.shape[0]} frames, the capture {capture.num_frames}")
     if state.window != (start, stop) or state.window_step >= cfg.iterations:
-        _begin_window(state, start, stop)
+        _begin_window(state, start, stop, data)
     _set_threads(cfg)
     model = state.model
     frozen = _frozen_poses(model, start, stop)
@@ -286,19 +295,24 @@ def _rebuild_pose_optimizers(state: FitState) -> None:
             "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
             "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
         }
+    state.optimizers.update(_hand_pose_optimizers(state.model, state.config))
 
 
-def _begin_window(state: FitState, start: int, stop: int) -> None:
+def _begin_window(state: FitState, start: int, stop: int, data: FitData | None = None) -> None:
     """Start a new window: frames never fitted take the previous frame's object pose,
-    moved with the hand that holds the object (see `init_object_pose`)."""
+    moved with the hand that holds the object (see `init_object_pose`); with `data`,
+    the training images pick between those candidates."""
     refine = state.model.refine
     if refine is not None and stop - start > refine.num_frames:
         raise ConfigError(f"fit_window: window [{start}, {stop}) is longer than the {refine.num_frames} frames "
                           "the model was built for (FitConfig.window)")
     state.model.window_start = start
+    cfg = state.config
     for j in range(max(start, state.fitted_until, 1), stop):
+        state.model.init_hand_pose_from_previous(j)
+        score = None if data is None else _image_error(state.model, data, j, cfg)
         for obj in state.model.objects:
-            init_object_pose(state.model, obj, j, state.config.object_follow_distance)
+            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score)
     state.fitted_until = max(state.fitted_until, stop)
     state.window = (start, stop)
     state.window_step = 0
@@ -309,22 +323,38 @@ def _begin_window(state: FitState, start: int, stop: int) -> None:
                 opt.state.clear()
 
 
+def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfig) -> Callable[[], float]:
+    """Mean absolute colour error of the model's render at `frame` over every training view."""
+    def score() -> float:
+        with torch.no_grad():
+            render = render_views(model, frame, data.viewmats, data.Ks, data.width, data.height,
+                                  config.background, config.backend)
+            return float((render - data.images[frame].to(render)).abs().mean())
+    return score
+
+
 @torch.no_grad()
-def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float) -> None:
+def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float,
+                     score: Callable[[], float] | None = None) -> None:
     """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
     carried along by a tracked hand that holds it.
 
     Within a window no frame has been fitted yet, so a plain copy would put
     every frame at the first one's pose, and photometric gradients cannot
     pull an object back across centimetres (a handover moves it by many).
-    An object held by a hand moves rigidly with it, so the pose follows the
-    rigid motion (Kabsch) of the hand vertices within `follow_distance` of
-    the object's surfels in the previous frame, but only when that hand
-    holds it: those vertices are not all on one side of the object (the mean
-    of their unit directions from its centre is below 0.9; a box held from
-    above measures 0.72-0.79, a fingertip touch close to 1) and move rigidly (Kabsch residual below
-    `follow_distance` / 3). A hand that only touches, or opens to release,
-    leaves the pose copied; so does follow_distance = 0.
+    An object held by a hand moves rigidly with it, so a candidate pose
+    follows the rigid motion (Kabsch) of the hand vertices within
+    `follow_distance` of the object's surfels in the previous frame.
+
+    With `score` (the model's image error at `frame`, see `_image_error`), the
+    candidates are the copied pose and one per hand with vertices that near,
+    and the one the training images favour wins: that tells a grasp from a
+    touch, and a hand that lets go and moves away from one that carries the
+    object off. Without images, a hand counts as holding when its near
+    vertices are not all on one side of the object (the mean of their unit
+    directions from its centre is below 0.9; a box held from above measures
+    0.72-0.79, a fingertip touch close to 1) and move rigidly (Kabsch
+    residual below `follow_distance` / 3). follow_distance = 0 always copies.
     """
     obj.init_pose_from_previous(frame)
     if follow_distance <= 0:
@@ -332,32 +362,40 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     surfels = obj.world(frame - 1)[0].double().numpy()
     centre = surfels.mean(0)
     tree = cKDTree(surfels)
-    best = None
+    candidates = []
     for side in model.sides:
         prev = model.hand_vertices(side, frame - 1).double().numpy()
         cur = model.hand_vertices(side, frame).double().numpy()
         near = tree.query(prev)[0] < follow_distance
         if near.sum() < 3:
             continue
-        dirs = prev[near] - centre
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True).clip(1e-12)
-        if np.linalg.norm(dirs.mean(0)) > 0.9:  # all on one side: a touch, not a grasp
-            continue
         R, t = _kabsch(prev[near], cur[near])
-        residual = np.sqrt(np.mean(np.sum((prev[near] @ R.T + t - cur[near]) ** 2, axis=1)))
-        if residual > follow_distance / 3:  # the fingers move on their own: opening or closing
-            continue
-        if best is None or near.sum() > best[0]:
-            best = (near.sum(), R, t)
-    if best is None:
+        if score is None:
+            dirs = prev[near] - centre
+            dirs /= np.linalg.norm(dirs, axis=1, keepdims=True).clip(1e-12)
+            if np.linalg.norm(dirs.mean(0)) > 0.9:  # all on one side: a touch, not a grasp
+                continue
+            residual = np.sqrt(np.mean(np.sum((prev[near] @ R.T + t - cur[near]) ** 2, axis=1)))
+            if residual > follow_distance / 3:  # the fingers move on their own: opening or closing
+                continue
+        candidates.append((int(near.sum()), R, t))
+    if not candidates:
         return
-    _, R, t = best
     pose = obj.pose_matrix(frame - 1).double().numpy()
-    moved = np.eye(4)
-    moved[:3, :3] = R @ pose[:3, :3]
-    moved[:3, 3] = R @ pose[:3, 3] + t
-    obj.pose_quats[frame] = matrix_to_quat(torch.from_numpy(moved[:3, :3])).to(obj.pose_quats)
-    obj.pose_trans[frame] = torch.from_numpy(moved[:3, 3]).to(obj.pose_trans)
+    copied = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
+    moved_poses = []
+    for _, R, t in sorted(candidates, key=lambda c: -c[0]):
+        q = matrix_to_quat(torch.from_numpy(R @ pose[:3, :3])).to(obj.pose_quats)
+        moved_poses.append((q, torch.from_numpy(R @ pose[:3, 3] + t).to(obj.pose_trans)))
+    if score is None:
+        best = moved_poses[0]  # the hand with the most vertices at the object
+    else:
+        errors = []
+        for q, t in [copied] + moved_poses:
+            obj.pose_quats[frame], obj.pose_trans[frame] = q, t
+            errors.append(score())
+        best = ([copied] + moved_poses)[int(np.argmin(errors))]
+    obj.pose_quats[frame], obj.pose_trans[frame] = best
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -370,18 +408,16 @@ def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _frozen_poses(model: DyTactModel, start: int, stop: int) -> list[tuple[Tensor, Tensor, Tensor]]:
-    """Copies of the poses outside the window, which Adam's momentum must not move."""
+    """Copies of the per-frame parameters outside the window, which Adam's momentum must not move."""
     outside = torch.ones(model.num_frames, dtype=torch.bool)
     outside[start:stop] = False
-    return [(outside, o.pose_quats.detach()[outside].clone(), o.pose_trans.detach()[outside].clone())
-            for o in model.objects]
+    return [(p, outside, p.detach()[outside].clone()) for p in model.frame_parameters()]
 
 
 @torch.no_grad()
 def _restore_poses(model: DyTactModel, frozen) -> None:
-    for obj, (outside, q, t) in zip(model.objects, frozen):
-        obj.pose_quats[outside] = q
-        obj.pose_trans[outside] = t
+    for p, outside, saved in frozen:
+        p[outside] = saved
 
 
 def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
