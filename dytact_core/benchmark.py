@@ -182,6 +182,47 @@ def run_benchmark(out: Path, config: FitConfig | None = None, cases: list[BenchC
     return results
 
 
+# The issue's targets for the default configuration on this machine.
+TARGET_F1_RATIO, TARGET_F1, TARGET_PSNR = 1.3, 0.6, 30.0
+TARGET_SURFELS, TARGET_MB, TARGET_MINUTES = 20_000, 13.0, 30.0
+
+
+def targets(results: dict, seconds: float) -> list[str]:
+    """Markdown lines: each target, the measured value per capture, met or not."""
+    full = {case: rows["DyTact full"] for case, rows in results.items()}
+    base = {case: rows["MANO baseline"] for case, rows in results.items()}
+
+    def line(name: str, values: dict[str, str], ok: bool) -> str:
+        measured = "; ".join(f"{case} {v}" for case, v in values.items())
+        return f"| {name} | {measured} | {'met' if ok else 'not met'} |"
+
+    ratio = {c: full[c]["F1"] / base[c]["F1"] if base[c]["F1"] else float("inf") for c in full}
+    out = ["## Targets", "", "| target (DyTact full) | measured | |", "|---|---|---|",
+           line(f"F1 >= {TARGET_F1_RATIO}x the MANO baseline", {c: f"{r:.2f}x" for c, r in ratio.items()},
+                all(r >= TARGET_F1_RATIO for r in ratio.values())),
+           line(f"F1 >= {TARGET_F1}", {c: f"{r['F1']:.3f}" for c, r in full.items()},
+                all(r["F1"] >= TARGET_F1 for r in full.values())),
+           line(f"held-out PSNR >= {TARGET_PSNR:.0f} dB", {c: f"{r['PSNR']:.1f} dB" for c, r in full.items()},
+                all(r["PSNR"] >= TARGET_PSNR for r in full.values())),
+           line(f"<= {TARGET_SURFELS} surfels (every row)",
+                {c: str(max(rows[n]["surfels"] for n in ROWS[1:])) for c, rows in results.items()},
+                all(rows[n]["surfels"] <= TARGET_SURFELS for rows in results.values() for n in ROWS[1:])),
+           line(f"<= {TARGET_MB:.0f} MB (every row)",
+                {c: f"{max(rows[n]['MB'] for n in ROWS[1:]):.2f} MB" for c, rows in results.items()},
+                all(rows[n]["MB"] <= TARGET_MB for rows in results.values() for n in ROWS[1:])),
+           f"| whole benchmark <= {TARGET_MINUTES:.0f} min | {seconds / 60:.1f} min | "
+           f"{'met' if seconds <= TARGET_MINUTES * 60 else 'not met'} |"]
+    return out
+
+
+def rewrite_report(out: Path) -> None:
+    """Write `out/report.md` again from `out/results.json` (no fitting)."""
+    saved = json.loads((out / "results.json").read_text())
+    config = FitConfig.from_dict(saved["config"])
+    results = saved["results"]
+    (out / "report.md").write_text(_report(results, config, saved["seconds"], table(results), out))
+
+
 def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path) -> str:
     lines = [
         "# DyTact contact benchmark", "",
@@ -198,6 +239,7 @@ def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Pa
               "Contact metrics follow the MANUS protocol: accumulated maps clipped to [0, 1], rendered on the "
               "canonical hand from 8 cameras around it, binarised at 0.5; per-vertex metrics need no "
               "rendering. PSNR/SSIM are on held-out cameras, background masked to black.", ""]
+    lines += targets(results, seconds) + [""]
     for case, rows in results.items():
         slug = rows["_meta"]["slug"]
         lines.append(f"## {case}")
@@ -218,7 +260,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=12)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite OUT/report.md from OUT/results.json without fitting")
     args = p.parse_args(argv)
+    if args.report_only:
+        if not (args.out / "results.json").is_file():
+            print(f"{args.out / 'results.json'}: no results to report (run the benchmark first)", file=sys.stderr)
+            return 2
+        rewrite_report(args.out)
+        print(f"wrote {args.out / 'report.md'}")
+        return 0
     from dytact_core.fit.cli import parse_overrides
 
     overrides = parse_overrides(args.set)
