@@ -210,19 +210,11 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
             density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
                                   reset_every=10**9),
         )
-    elif name == "tiny":
-        cfg = FitConfig(
-            preset="tiny",
-            iterations=30,
-            threads=1,
-            surfels_per_face=1,
-            refine=RefineConfig.preset("cpu"),
-            object_surfels=300,
-            cameras_per_step=2,
-            density=DensityConfig(refine_start_iter=10, refine_stop_iter=10**9, refine_every=10,
-                                  reset_every=10**9),
-            log_every=5,
-        )
+    elif name == "tiny":  # the cpu preset, shrunk
+        cfg = apply_overrides(preset("cpu"), {
+            "preset": "tiny", "iterations": 30, "surfels_per_face": 1, "object_surfels": 300, "log_every": 5,
+            "density.refine_start_iter": 10, "density.refine_every": 10,
+        })
     else:
         raise ConfigError(f"preset: unknown preset {name!r}, expected one of {PRESETS}")
     return apply_overrides(cfg, overrides) if overrides else cfg

@@ -11,7 +11,7 @@ import math
 import random
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -144,34 +144,31 @@ def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[st
             "scales": getattr(lr, f"{kind}_scales"), "opacities": lr.opacities, "colors": lr.colors,
         }
         opts[name] = {k: _adam([p], rates[k]) for k, p in params.items() if p.requires_grad}
-    for i, obj in enumerate(model.objects):
-        opts[f"object{i}_pose"] = {
-            "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
-            "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
-        }
-    opts.update(_hand_pose_optimizers(model, config))
+    opts.update(_pose_optimizers(model, config))
     if model.refine is not None:
         opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
     return opts
 
 
-def _hand_pose_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[str, torch.optim.Optimizer]]:
-    if model.pose_delta is None:
-        return {}
-    return {f"hand_{s}_pose": {"pose_delta": _adam([model.pose_delta[s]], config.lr.hand_pose),
-                               "transl_delta": _adam([model.transl_delta[s]], config.lr.hand_transl)}
-            for s in model.sides}
+def _pose_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[str, torch.optim.Optimizer]]:
+    """Adams for the per-frame tensors (object poses, hand pose corrections); names end in "_pose"."""
+    lr = config.lr
+    opts = {f"object{i}_pose": {"pose_quats": _adam([o.pose_quats], lr.pose_quats),
+                                "pose_trans": _adam([o.pose_trans], lr.pose_trans)}
+            for i, o in enumerate(model.objects)}
+    if model.pose_delta is not None:
+        opts.update({f"hand_{s}_pose": {"pose_delta": _adam([model.pose_delta[s]], lr.hand_pose),
+                                        "transl_delta": _adam([model.transl_delta[s]], lr.hand_transl)}
+                     for s in model.sides})
+    return opts
 
 
 def build_strategies(model: DyTactModel, config: FitConfig) -> dict[str, Any]:
     """Binding-inheritance control for hands, regular control for objects, each
     wrapped in the contact-guided strategy (inactive when the ablation turns it off)."""
     d = config.density
-    common = dict(
-        enabled=d.enabled, grow_grad2d=d.grow_grad2d, grow_scale3d=d.grow_scale3d, prune_opa=d.prune_opa,
-        reset_opacity=d.reset_opacity, refine_start_iter=d.refine_start_iter, refine_stop_iter=d.refine_stop_iter,
-        refine_every=d.refine_every, reset_every=d.reset_every,
-    )
+    # Every DensityConfig field but the contact-guided ones is a strategy field of the same name.
+    common = {k: v for k, v in asdict(d).items() if not k.startswith("contact_")}
     out = {}
     for name in model.group_params():
         base = BindingStrategy(**common) if name.startswith("hand") else DefaultStrategy(**common)
@@ -289,13 +286,7 @@ def fit_window(
 
 
 def _rebuild_pose_optimizers(state: FitState) -> None:
-    lr = state.config.lr
-    for i, obj in enumerate(state.model.objects):
-        state.optimizers[f"object{i}_pose"] = {
-            "pose_quats": _adam([obj.pose_quats], lr.pose_quats),
-            "pose_trans": _adam([obj.pose_trans], lr.pose_trans),
-        }
-    state.optimizers.update(_hand_pose_optimizers(state.model, state.config))
+    state.optimizers.update(_pose_optimizers(state.model, state.config))
 
 
 def _begin_window(state: FitState, start: int, stop: int, data: FitData | None = None) -> None:
@@ -324,7 +315,8 @@ def _begin_window(state: FitState, start: int, stop: int, data: FitData | None =
 
 
 def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfig) -> Callable[[], float]:
-    """Mean absolute colour error of the model's render at `frame` over every training view."""
+    """A callable: the mean absolute colour error of the model's render at `frame`,
+    as it stands when called, over every training view."""
     def score() -> float:
         with torch.no_grad():
             render = render_views(model, frame, data.viewmats, data.Ks, data.width, data.height,
