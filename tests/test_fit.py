@@ -1,6 +1,9 @@
 """Window fitter: configuration, resume-exactness, warm start and the fast end-to-end case."""
 from __future__ import annotations
 
+import os
+import pickle
+
 import numpy as np
 import pytest
 import torch
@@ -91,6 +94,16 @@ def test_warm_start_keeps_previous_window_poses(tiny_capture):
     assert state.fitted_until == 4 and state.step == 8
 
 
+class _RunsCode:
+    """A pickle payload that calls os.system when a full unpickler loads it."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
 def test_checkpoint_errors(tiny_capture, tmp_path):
     with pytest.raises(FitError, match=r"missing.pt: checkpoint does not exist"):
         load_checkpoint(tmp_path / "missing.pt", tiny_capture)
@@ -98,6 +111,40 @@ def test_checkpoint_errors(tiny_capture, tmp_path):
     bad.write_bytes(b"not a checkpoint")
     with pytest.raises(FitError, match=r"bad.pt: not a readable checkpoint"):
         load_checkpoint(bad, tiny_capture)
+    # A pickle torch's restricted unpickler cannot parse is unreadable, not run.
+    marker = tmp_path / "marker"
+    framed = tmp_path / "framed.pt"
+    framed.write_bytes(pickle.dumps({"config": _RunsCode(marker)}, protocol=4))
+    with pytest.raises(FitError, match=r"framed.pt: not a readable checkpoint \(UnpicklingError"):
+        load_checkpoint(framed, tiny_capture)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("writer", ["torch", "pickle"])
+def test_checkpoint_that_runs_code_is_refused(tiny_capture, tmp_path, writer):
+    marker = tmp_path / "marker"
+    evil = tmp_path / "checkpoint.pt"
+    payload = {"version": 2, "config": _RunsCode(marker)}
+    if writer == "torch":
+        torch.save(payload, evil)
+    else:
+        evil.write_bytes(pickle.dumps(payload, protocol=2))
+    with pytest.raises(FitError, match=r"checkpoint.pt: refused: the checkpoint holds something other than "
+                                       r"tensors and plain values \(.*GLOBAL posix.system.*\); "
+                                       r"loading it could run code"):
+        load_checkpoint(evil, tiny_capture)
+    assert not marker.exists()
+
+
+def test_checkpoint_missing_fields_and_old_version(tiny_capture, tmp_path):
+    partial = tmp_path / "partial.pt"
+    torch.save({"version": 2, "config": {}}, partial)
+    with pytest.raises(FitError, match=r"partial.pt: checkpoint lacks field\(s\) \['model', "):
+        load_checkpoint(partial, tiny_capture)
+    old = tmp_path / "old.pt"
+    torch.save({"version": 1}, old)
+    with pytest.raises(FitError, match=r"old.pt: field 'version' is 1, expected 2"):
+        load_checkpoint(old, tiny_capture)
 
 
 def test_fit_window_rejects_bad_range(tiny_capture):

@@ -8,9 +8,11 @@ be checkpointed at any step and resumed to continue exactly where it stopped.
 from __future__ import annotations
 
 import math
+import pickle
 import random
 import sys
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -38,7 +40,8 @@ from dytact_core.losses import (
 from dytact_core.render import rasterize
 from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultStrategy, matrix_to_quat, slice_info
 
-CHECKPOINT_VERSION = 1
+# 2: numpy's RNG state is stored as a tensor, so checkpoints load with weights_only.
+CHECKPOINT_VERSION = 2
 
 
 # -- the fitting data: images as tensors, cameras as matrices -------------------------
@@ -532,7 +535,12 @@ def render_views(
 def save_checkpoint(state: FitState, path: str | Path) -> Path:
     """Write everything needed to resume: parameters, optimiser and strategy
     state, RNG states, the configuration and the counters. Written to a
-    temporary file first, so an interrupted save never leaves a torn file."""
+    temporary file first, so an interrupted save never leaves a torn file.
+
+    The payload holds only tensors and plain Python values (dicts, lists,
+    tuples, numbers, strings), so :func:`load_checkpoint` can read it with
+    torch's restricted unpickler.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {
@@ -543,7 +551,7 @@ def save_checkpoint(state: FitState, path: str | Path) -> Path:
         "strategy_states": state.strategy_states,
         "generator": state.generator.get_state(),
         "torch_rng": torch.get_rng_state(),
-        "numpy_rng": np.random.get_state(),
+        "numpy_rng": _numpy_rng_to_plain(np.random.get_state()),
         "python_rng": random.getstate(),
         "counters": {"step": state.step, "window": state.window, "window_step": state.window_step,
                      "window_start": state.model.window_start,
@@ -562,12 +570,27 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     if not path.is_file():
         raise FitError(f"{path}: checkpoint does not exist")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=False)
+        with warnings.catch_warnings():
+            # torch warns about the pickle protocol of files it did not write; the
+            # refusal below already says what is wrong with such a file.
+            warnings.filterwarnings("ignore", message="Detected pickle protocol")
+            # weights_only: a checkpoint may come from anywhere, and a full
+            # unpickler runs whatever callable the file names.
+            payload = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        refused = _refused_global(exc)
+        if refused is None:
+            raise FitError(f"{path}: not a readable checkpoint (UnpicklingError: {exc})") from None
+        raise FitError(f"{path}: refused: the checkpoint holds something other than tensors and plain values "
+                       f"({refused}); loading it could run code") from None
     except Exception as exc:  # torch raises many types for a corrupt file
         raise FitError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
     if not isinstance(payload, dict) or payload.get("version") != CHECKPOINT_VERSION:
         raise FitError(f"{path}: field 'version' is {payload.get('version') if isinstance(payload, dict) else None!r}, "
                        f"expected {CHECKPOINT_VERSION}")
+    missing = [k for k in _CHECKPOINT_FIELDS if k not in payload]
+    if missing:
+        raise FitError(f"{path}: checkpoint lacks field(s) {missing}")
     config = FitConfig.from_dict(payload["config"])
     sd = payload["model"]
     saved_frames = int(sd["objects.0.pose_quats"].shape[0])
@@ -593,7 +616,7 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     state.strategy_states = payload["strategy_states"]
     state.generator.set_state(payload["generator"])
     torch.set_rng_state(payload["torch_rng"])
-    np.random.set_state(payload["numpy_rng"])
+    np.random.set_state(_numpy_rng_from_plain(payload["numpy_rng"]))
     random.setstate(payload["python_rng"])
     c = payload["counters"]
     state.step, state.window_step, state.fitted_until = c["step"], c["window_step"], c["fitted_until"]
@@ -602,6 +625,33 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     state.fit_seconds = c["fit_seconds"]
     state.history = payload["history"]
     return state
+
+
+_CHECKPOINT_FIELDS = ("config", "model", "optimizers", "strategy_states", "generator", "torch_rng",
+                      "numpy_rng", "python_rng", "counters", "history")
+
+
+def _numpy_rng_to_plain(state: tuple) -> tuple:
+    """numpy's legacy RNG state with its key array as a tensor (the restricted
+    unpickler refuses numpy arrays)."""
+    name, keys, pos, has_gauss, cached = state
+    return name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached)
+
+
+def _numpy_rng_from_plain(state: tuple) -> tuple:
+    """Inverse of :func:`_numpy_rng_to_plain`."""
+    name, keys, pos, has_gauss, cached = state
+    return name, keys.numpy().astype(np.uint32), pos, has_gauss, cached
+
+
+def _refused_global(exc: Exception) -> str | None:
+    """The line of torch's refusal that names the class or callable the file
+    asked for (without its advice to retry with the unsafe loader), or None
+    when the file is merely not a pickle torch can read."""
+    for line in str(exc).splitlines():
+        if "GLOBAL" in line:
+            return line.strip()
+    return None
 
 
 def _param_prefix(model: DyTactModel, group: str) -> str:
