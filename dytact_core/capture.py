@@ -32,6 +32,7 @@ import numpy as np
 
 from dytact_core.cameras import Camera, load_cameras, save_cameras
 from dytact_core.errors import CalibrationError, CaptureError
+from dytact_core.paths import check_component
 
 FORMAT_NAME = "dytact-capture"
 FORMAT_VERSION = 1
@@ -306,6 +307,9 @@ class Capture:
         names = self.camera_names
         if len(set(names)) != len(names):
             raise CaptureError(f"{src}/cameras.json: field 'name' has duplicates: {names}")
+        # Camera names become folder names when the capture is saved.
+        for i, name in enumerate(names):
+            check_component(name, f"{src}/cameras.json", f"cameras[{i}].name", CaptureError)
         C = len(self.cameras)
         for t, fr in enumerate(self.frames):
             if len(fr.images) != C:
@@ -383,6 +387,8 @@ def _validate_gt(gt: GroundTruth, T: int, src: str) -> None:
         finite(f"{side}_hand_faces", gt.hand_faces[side], (None, 3))
         finite(f"{side}_distance", gt.distance[side], (T, V))
         gt.mano[side].validate(T, where)
+    for i, cam in enumerate(gt.heldout_cameras):
+        check_component(cam.name, f"{src}/gt/heldout_cameras.json", f"cameras[{i}].name", CaptureError)
     if gt.heldout_images and len(gt.heldout_images) != T:
         raise CaptureError(f"{where}: field 'heldout_images' has {len(gt.heldout_images)} frames, expected {T}")
     for t, imgs in enumerate(gt.heldout_images):
@@ -619,10 +625,14 @@ def _read_header(root: Path) -> dict:
 
 
 def _load_cameras(path: Path) -> list[Camera]:
+    """The cameras of `path`, their names checked before any becomes a folder name."""
     try:
-        return load_cameras(path)
+        cameras = load_cameras(path)
     except CalibrationError as exc:
         raise CaptureError(str(exc)) from None
+    for i, cam in enumerate(cameras):
+        check_component(cam.name, str(path), f"cameras[{i}].name", CaptureError)
+    return cameras
 
 
 def _mano_from(arrays: dict[str, np.ndarray], side: str, prefix: str, path: Path) -> ManoSequence:

@@ -41,6 +41,7 @@ import numpy as np
 
 from dytact_core.cameras import Camera
 from dytact_core.errors import BagError, DytactError
+from dytact_core.paths import check_component, check_relative
 
 from .bag import BagReader, BagWriter
 from .convert import (
@@ -272,6 +273,9 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     names = sorted((m.group(1) for t in topics if (m := _IMAGE.match(t))), key=_natural)
     if not names:
         raise BagError(f"{where}: no /capture/<cam>/image_raw topics (have {sorted(topics)})")
+    for name in names:
+        # A camera name becomes the folder of its images in a capture.
+        check_component(name, f"{where}: topic {camera_topics(name)['image_raw']!r}", "camera name", BagError)
     if sorted(record.get("camera_names", [])) == sorted(names):
         names = list(record["camera_names"])
     for name in names:
@@ -379,6 +383,9 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     except DytactError as exc:
         raise BagError(f"{where}: topics do not form a valid capture: {exc}") from None
     gt_files = {k: v for k, v in reader.attachments().items() if k == "gt.npz" or k.startswith("gt/")}
+    for name in gt_files:
+        # Each name becomes a path under the output folder: checked here, before anything is written.
+        check_relative(name, f"{where}: attachment", "name", BagError)
     skipped.update(reader.skipped)
     return BagCapture(capture, gt_files, skipped)
 
@@ -437,8 +444,12 @@ def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int 
         save_capture(result.capture, scratch)
         for name, data in result.gt_files.items():
             target = scratch / name
-            target.parent.mkdir(parents=True, exist_ok=True)
-            target.write_bytes(data)
+            try:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                target.write_bytes(data)
+            except (FileExistsError, NotADirectoryError, IsADirectoryError):
+                raise BagError(f"{bag}: attachment {name!r} is both a file and a folder among the "
+                               f"attachments {sorted(result.gt_files)}") from None
         header_path = scratch / "capture.json"
         header = json.loads(header_path.read_text())
         header["has_gt"] = True

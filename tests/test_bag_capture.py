@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -99,10 +100,12 @@ def test_other_readers_see_the_capture(source):
 
 # -- broken bags ---------------------------------------------------------------------
 
-def rewrite(src: Path, dst: Path, edit, metadata=None, register_all: bool = False) -> Path:
+def rewrite(src: Path, dst: Path, edit, metadata=None, register_all: bool = False,
+            attachments: dict[str, bytes] | None = None) -> Path:
     """Copy a bag message by message; edit(topic, msg, stamp) returns [(topic, msg, stamp)] (msg may be raw bytes).
 
-    ``metadata`` replaces the copied metadata records; ``register_all`` keeps topics whose messages were dropped.
+    ``metadata`` replaces the copied metadata records; ``register_all`` keeps topics whose messages were dropped;
+    ``attachments`` are added after the copied ones.
     """
     with BagReader(src) as reader, BagWriter(dst) as writer:
         types = {t: i.type_name for t, i in reader.topics.items()}
@@ -130,7 +133,7 @@ def rewrite(src: Path, dst: Path, edit, metadata=None, register_all: bool = Fals
         for name, meta in records.items():
             if name != "rosbag2":
                 writer.add_metadata(name, meta)
-        for name, data in reader.attachments().items():
+        for name, data in {**reader.attachments(), **(attachments or {})}.items():
             writer.attach(name, data)
     return dst
 
@@ -221,6 +224,34 @@ def test_capture_record_that_is_not_json(tmp_path, source):
     bad = rewrite(source[1], tmp_path / "bad.mcap", keep, metadata={"dytact/capture": {"meta": "{oops"}})
     with pytest.raises(BagError, match=r"metadata 'dytact/capture' is not JSON"):
         bag_to_capture_dir(bad, tmp_path / "out")
+
+
+@pytest.mark.parametrize("name", ["gt/../../../escaped.sh", "gt//escaped.sh", "gt/heldout\\..\\escaped.sh",
+                                  "gt/./escaped.sh", "gt/"])
+def test_attachment_names_that_would_leave_the_output_are_refused(tmp_path, source, name):
+    bag = rewrite(source[1], tmp_path / "evil.mcap", keep, attachments={name: b"#!/bin/sh\n"})
+    with pytest.raises(BagError, match=rf"evil.mcap: attachment: field 'name' is {re.escape(repr(name))}, "
+                                       r"expected a relative path"):
+        bag_to_capture_dir(bag, tmp_path / "out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["evil.mcap"]
+
+
+def test_attachment_that_is_both_file_and_folder(tmp_path, source):
+    bag = rewrite(source[1], tmp_path / "clash.mcap", keep, attachments={"gt/x": b"1", "gt/x/y": b"2"})
+    with pytest.raises(BagError, match=r"clash.mcap: attachment 'gt/x/y' is both a file and a folder"):
+        bag_to_capture_dir(bag, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
+def test_camera_name_from_a_topic_must_be_a_plain_name(tmp_path, source):
+    def edit(topic, msg, stamp):
+        return [(topic.replace("/capture/cam1/", "/capture/../"), msg, stamp)]
+
+    bag = rewrite(source[1], tmp_path / "dots.mcap", edit)
+    with pytest.raises(BagError, match=r"dots.mcap: topic '/capture/\.\./image_raw': field 'camera name' is "
+                                       r"'\.\.', expected a plain name"):
+        bag_to_capture_dir(bag, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
 
 
 def test_camera_names_must_be_topic_tokens(tmp_path):

@@ -1,7 +1,9 @@
 """Capture format: exact save/load round trip, deterministic bytes, validation errors."""
 from __future__ import annotations
 
+import dataclasses
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -312,6 +314,33 @@ def test_camera_names_disagree(tmp_path):
     (root / "capture.json").write_text(json.dumps(header))
     with pytest.raises(CaptureError, match=r"field 'camera_names' is \['x', 'y'\], but cameras.json has"):
         load_capture(root)
+
+
+@pytest.mark.parametrize("name", ["../../other/images/cam0", "..", ".", "", "/etc", "a\\b", "sub/cam0"])
+@pytest.mark.parametrize("which", ["cameras.json", "gt/heldout_cameras.json"])
+def test_camera_names_that_would_leave_the_capture_are_refused(tmp_path, name, which):
+    root = _saved(tmp_path)
+    # A real folder the escaping name would reach, so a missing check shows as a successful read.
+    outside = tmp_path / "other" / "images" / "cam0"
+    outside.mkdir(parents=True)
+    data = json.loads((root / which).read_text())
+    data["cameras"][0]["name"] = name
+    (root / which).write_text(json.dumps(data))
+    if which == "cameras.json":
+        header = json.loads((root / "capture.json").read_text())
+        header["camera_names"][0] = name
+        (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=rf"{which}: field 'cameras\[0\]\.name' is {re.escape(repr(name))}, "
+                                           r"expected a plain name"):
+        load_capture(root)
+
+
+def test_in_memory_camera_name_with_a_separator_is_refused(tmp_path):
+    cap = make_capture()
+    cap.cameras[1] = dataclasses.replace(cap.cameras[1], name="../cam1")
+    with pytest.raises(CaptureError, match=r"cameras.json: field 'cameras\[1\]\.name' is '\.\./cam1'"):
+        save_capture(cap, tmp_path / "cap")
+    assert not (tmp_path / "cap").exists()
 
 
 def test_bad_calibration_becomes_capture_error(tmp_path):
