@@ -3,10 +3,21 @@
 Files DyTact reads (captures, bags, checkpoints) may come from anywhere, so
 a name read from one (a camera name, an attachment name) is checked before
 it is joined to a folder: it can only name something inside that folder.
+
+Outputs (bags, capture folders, fit folders, exports) are never replaced
+unless asked, and then atomically: :func:`atomic_output` has the writer fill
+a temporary sibling, which is renamed into place only once it is complete.
 """
 from __future__ import annotations
 
-from dytact_core.errors import DytactError
+import os
+import shutil
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+from dytact_core.errors import ConfigError, DytactError
 
 
 def check_component(name: object, where: str, field: str, error: type[DytactError]) -> str:
@@ -47,3 +58,64 @@ def check_relative(name: object, where: str, field: str, error: type[DytactError
             raise error(f"{where}: field {field!r} is {name!r}, expected a relative path of plain names "
                         f"(part {part!r} is not: no '\\', '..' or empty part)") from None
     return name
+
+
+def refuse_existing(path: str | Path, overwrite: bool) -> None:
+    """Raise :class:`ConfigError` if `path` exists and `overwrite` is false.
+
+    An empty folder holds nothing to lose, so it does not count as existing.
+    """
+    path = Path(path)
+    if overwrite or not (path.exists() or path.is_symlink()):
+        return
+    if path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+        return
+    raise ConfigError(f"{path}: output exists already, not overwriting (--overwrite replaces it)")
+
+
+@contextmanager
+def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
+    """Write an output (file or folder) whole or not at all.
+
+    Yields a path with the same name as `path` inside a fresh temporary
+    sibling folder; the caller writes the complete output there. When the
+    block ends without an error, that output takes the place of `path`;
+    on any error (or an interrupt) it is removed and `path` is untouched.
+    So `path` is always the old result, the new one, or (for a moment, when
+    a folder replaces another) absent, never a mix of both.
+
+    Raises
+    ------
+    ConfigError
+        `path` exists and `overwrite` is false (see :func:`refuse_existing`),
+        or nothing can be written beside it; both before anything is written.
+    """
+    path = Path(path)
+    refuse_existing(path, overwrite)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot write the output there ({exc.strerror or exc})") from None
+    try:
+        new = staging / path.name
+        yield new
+        _swap_in(new, path, staging)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _swap_in(new: Path, path: Path, staging: Path) -> None:
+    """Rename `new` onto `path`, moving an old folder (or a file a folder replaces) aside first."""
+    if not (path.exists() or path.is_symlink()) or (new.is_file() and path.is_file()):
+        os.replace(new, path)
+        return
+    # rename() cannot put a folder in the place of a non-empty folder or of a
+    # file: move the old one into the staging folder (removed afterwards) first.
+    old = staging / (path.name + ".old")
+    os.replace(path, old)
+    try:
+        os.replace(new, path)
+    except OSError:
+        os.replace(old, path)
+        raise

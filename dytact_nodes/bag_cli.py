@@ -26,6 +26,7 @@ def register(sub: Any) -> None:
     p.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd")
     p.add_argument("--chunk-size", type=int, default=4 << 20, help="bytes per chunk (default 4 MiB)")
     p.add_argument("--no-tf-static", action="store_true", help="do not add /tf_static")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists (atomically)")
     p.set_defaults(func=_from_capture)
 
     p = bsub.add_parser("to-capture", help="write the capture in a bag as a capture folder")
@@ -35,6 +36,7 @@ def register(sub: Any) -> None:
                    help="match frames within this many ms (default 0: exact stamps)")
     p.add_argument("--skip-bad", action="store_true",
                    help="skip messages that break the topic contract instead of failing")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists (atomically)")
     p.set_defaults(func=_to_capture)
 
     p = bsub.add_parser("info", help="topics, types, counts, duration and QoS of a bag")
@@ -50,7 +52,7 @@ def _from_capture(args: argparse.Namespace) -> int:
     if args.chunk_size <= 0:
         raise ConfigError(f"--chunk-size {args.chunk_size} must be positive")
     out = capture_dir_to_bag(args.capture_dir, args.out, tf_static=not args.no_tf_static,
-                             compression=args.compression, chunk_size=args.chunk_size)
+                             compression=args.compression, chunk_size=args.chunk_size, overwrite=args.overwrite)
     print(f"wrote {out}")
     return 0
 
@@ -63,7 +65,7 @@ def _to_capture(args: argparse.Namespace) -> int:
     if args.epsilon_ms < 0:
         raise ConfigError(f"--epsilon-ms {args.epsilon_ms} must be >= 0")
     result = bag_to_capture_dir(args.bag, args.out_dir, epsilon_ns=int(round(args.epsilon_ms * 1e6)),
-                                skip_bad=args.skip_bad)
+                                skip_bad=args.skip_bad, overwrite=args.overwrite)
     cap = result.capture
     print(f"wrote {args.out_dir}: {cap.num_frames} frames, {cap.num_cameras} cameras, hands "
           f"{sorted(cap.hands)}, ground truth {'yes' if cap.gt is not None else 'no'}")

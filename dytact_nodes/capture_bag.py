@@ -30,8 +30,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import shutil
-import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +39,7 @@ import numpy as np
 
 from dytact_core.cameras import Camera
 from dytact_core.errors import BagError, DytactError
-from dytact_core.paths import check_component, check_relative
+from dytact_core.paths import atomic_output, check_component, check_relative
 
 from .bag import BagReader, BagWriter
 from .convert import (
@@ -187,27 +185,31 @@ def ground_truth_files(capture_dir: Path) -> dict[str, Path]:
 
 
 def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: bool = True,
-                       compression: str = "zstd", chunk_size: int = 4 << 20) -> Path:
+                       compression: str = "zstd", chunk_size: int = 4 << 20, overwrite: bool = False) -> Path:
     """Convert a capture folder (``dytact_core.capture`` format) into a bag; returns the bag path.
 
-    The ground-truth files travel as attachments, unchanged.
+    The ground-truth files travel as attachments, unchanged. An existing
+    `out` is refused unless `overwrite`; the bag is written beside it and
+    renamed into place when complete (:func:`dytact_core.paths.atomic_output`).
     """
     from dytact_core.capture import load_capture
 
     capture_dir = Path(capture_dir)
+    out = Path(out)
     capture = load_capture(capture_dir, load_gt=False)
     header = json.loads((capture_dir / "capture.json").read_text())
     gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
     first = int(capture.frames[0].stamp_ns)
-    writer = BagWriter(out, compression=compression, chunk_size=chunk_size)
-    try:
-        write_capture(writer, capture, tf_static=tf_static)
-        for name, path in gt_files.items():
-            media = {".npz": "application/x-npz", ".json": "application/json", ".png": "image/png"}
-            writer.attach(name, path.read_bytes(), media.get(path.suffix, "application/octet-stream"), first)
-    finally:
-        writer.close()
-    return writer.dir_path or writer.path
+    with atomic_output(out, overwrite) as staged:
+        writer = BagWriter(staged, compression=compression, chunk_size=chunk_size)
+        try:
+            write_capture(writer, capture, tf_static=tf_static)
+            for name, path in gt_files.items():
+                media = {".npz": "application/x-npz", ".json": "application/json", ".png": "image/png"}
+                writer.attach(name, path.read_bytes(), media.get(path.suffix, "application/octet-stream"), first)
+        finally:
+            writer.close()
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -421,44 +423,51 @@ def _exact_calibration(cam: Camera, record: dict[str, Any], where: str) -> Camer
 
 
 def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int = 0,
-                       skip_bad: bool = False) -> BagCapture:
+                       skip_bad: bool = False, overwrite: bool = False) -> BagCapture:
     """Write the capture in ``bag`` as a capture folder (ground truth included when attached).
+
+    An existing `out_dir` is refused unless `overwrite`. The folder is
+    written and checked beside `out_dir`, then renamed into place, so a bad
+    bag leaves `out_dir` untouched and an old capture is never mixed with
+    the new one (:func:`dytact_core.paths.atomic_output`).
 
     Raises
     ------
     BagError
         See :func:`read_capture`; also when the attached ground truth does
         not fit the frames read.
+    ConfigError
+        `out_dir` exists (and not `overwrite`), or cannot be written.
     """
     from dytact_core.capture import load_capture, save_capture
 
     out_dir = Path(out_dir)
-    with BagReader(bag) as reader:
-        result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
-    if not result.gt_files:
-        save_capture(result.capture, out_dir)
-        return result
-    # Ground truth is checked in a scratch folder first, so a bad bag leaves out_dir untouched.
-    with tempfile.TemporaryDirectory(dir=out_dir.parent if out_dir.parent.exists() else None) as tmp:
-        scratch = Path(tmp) / "capture"
-        save_capture(result.capture, scratch)
-        for name, data in result.gt_files.items():
-            target = scratch / name
+    with atomic_output(out_dir, overwrite) as staged:
+        with BagReader(bag) as reader:
+            result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
+        save_capture(result.capture, staged)
+        if result.gt_files:
+            _write_ground_truth(bag, result, staged)
             try:
-                target.parent.mkdir(parents=True, exist_ok=True)
-                target.write_bytes(data)
-            except (FileExistsError, NotADirectoryError, IsADirectoryError):
-                raise BagError(f"{bag}: attachment {name!r} is both a file and a folder among the "
-                               f"attachments {sorted(result.gt_files)}") from None
-        header_path = scratch / "capture.json"
-        header = json.loads(header_path.read_text())
-        header["has_gt"] = True
-        # Same layout as dytact_core.capture.save_capture, so the folder round-trips byte for byte.
-        header_path.write_text(json.dumps(header, indent=1, sort_keys=True))
-        try:
-            result.capture = load_capture(scratch)
-        except DytactError as exc:
-            raise BagError(f"{bag}: attached ground truth does not fit the capture ({exc})") from None
-        shutil.copytree(scratch, out_dir, dirs_exist_ok=True)
+                result.capture = load_capture(staged)
+            except DytactError as exc:
+                raise BagError(f"{bag}: attached ground truth does not fit the capture ({exc})") from None
     result.capture.source = str(out_dir)
     return result
+
+
+def _write_ground_truth(bag: str | Path, result: BagCapture, root: Path) -> None:
+    """Write the attached ground-truth files (names checked by :func:`read_capture`) under `root`."""
+    for name, data in result.gt_files.items():
+        target = root / name
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+            target.write_bytes(data)
+        except (FileExistsError, NotADirectoryError, IsADirectoryError):
+            raise BagError(f"{bag}: attachment {name!r} is both a file and a folder among the "
+                           f"attachments {sorted(result.gt_files)}") from None
+    header_path = root / "capture.json"
+    header = json.loads(header_path.read_text())
+    header["has_gt"] = True
+    # Same layout as dytact_core.capture.save_capture, so the folder round-trips byte for byte.
+    header_path.write_text(json.dumps(header, indent=1, sort_keys=True))

@@ -52,6 +52,7 @@ import numpy as np
 
 from dytact_core.errors import BagError
 from dytact_core.export import save_contacts
+from dytact_core.paths import atomic_output, refuse_existing
 
 from .bag import BagReader
 from .messages import (
@@ -215,17 +216,21 @@ def read_hdf5(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: str | Path | None = None,
-               tau: float = float("nan")) -> dict[str, np.ndarray]:
+               tau: float = float("nan"), overwrite: bool = False) -> dict[str, np.ndarray]:
     """Export `bag` to `out` in `fmt` ("npz" or "hdf5"); returns the arrays.
 
-    `input_bag` supplies the MANO poses when the output bag did not record them.
+    `input_bag` supplies the MANO poses when the output bag did not record
+    them. An existing `out` is refused unless `overwrite`; the file is
+    written beside it and renamed into place (:func:`dytact_core.paths.atomic_output`).
     """
     if fmt not in ("npz", "hdf5"):
         raise BagError(f"export: format must be npz or hdf5, got {fmt!r}")
+    refuse_existing(out, overwrite)  # before reading the bag, which takes a while
     arrays = bag_arrays(bag, tau)
     if input_bag is not None:
         _add_input_mano(arrays, input_bag)
-    (write_npz if fmt == "npz" else write_hdf5)(out, arrays)
+    with atomic_output(out, overwrite) as staged:
+        (write_npz if fmt == "npz" else write_hdf5)(staged, arrays)
     return arrays
 
 

@@ -70,6 +70,7 @@ def register(subparsers) -> None:
                    "(stored in the export; default NaN: unknown)")
     p.add_argument("--input", type=Path, default=None,
                    help="the input bag, for hand (MANO) poses; object poses come from the object surfels")
+    p.add_argument("--overwrite", action="store_true", help="replace the output file if it exists (atomically)")
     p.set_defaults(func=run_export)
 
     p = subparsers.add_parser(
@@ -131,7 +132,8 @@ def run_export(args: argparse.Namespace) -> int:
 
     suffix = ".npz" if args.format == "npz" else ".h5"
     out = args.out or args.bag.with_suffix(suffix)
-    arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input, tau=args.tau)
+    arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input, tau=args.tau,
+                        overwrite=args.overwrite)
     print(f"wrote {out}: {int(arrays['stamps_ns'].shape[0])} frames, sides {[str(s) for s in arrays['sides']]}")
     return 0
 

@@ -92,3 +92,19 @@ def test_export_errors(tmp_path, contact_bag):
         bag_arrays(bag)
     with pytest.raises(BagError, match=r"format must be npz or hdf5, got 'csv'"):
         export_bag(out, tmp_path / "x.csv", fmt="csv")
+
+
+def test_export_refuses_an_existing_file_unless_overwrite(tmp_path, contact_bag, monkeypatch, capsys):
+    from dytact_nodes import cli
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_nodes.node_cli"])
+    _, out = contact_bag
+    target = tmp_path / "existing.npz"
+    target.write_bytes(b"keep me")
+    assert cli.main(["export", str(out), "--out", str(target)]) == 2
+    assert f"dytact export: error: {target}: output exists already, not overwriting" in capsys.readouterr().err
+    assert target.read_bytes() == b"keep me"
+    assert cli.main(["export", str(out), "--out", str(target), "--overwrite"]) == 0
+    with np.load(target) as f:
+        assert "stamps_ns" in f.files
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["existing.npz"]

@@ -62,6 +62,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("capture", type=Path, help="capture folder")
     p.add_argument("--out", required=True, type=Path, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists (atomically)")
     add_fit_options(p)
     p.set_defaults(func=run)
 
@@ -86,31 +87,34 @@ def run(args: argparse.Namespace) -> int:
     from dytact_core.capture import load_capture
     from dytact_core.export import contacts_to_arrays, save_contacts
     from dytact_core.fit import save_checkpoint
+    from dytact_core.paths import atomic_output
     from dytact_core.pipeline import estimate_contacts
 
     config = config_from_args(args)
-    capture = load_capture(args.capture)
-    capture.validate()
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"fit: field '--out' is {str(args.out)!r}, which exists and is not a folder")
-    args.out.mkdir(parents=True, exist_ok=True)
-    print(f"fitting {args.capture}: {capture.num_frames} frames, {capture.num_cameras} cameras, "
-          f"hands {sorted(capture.hands)}, preset {config.preset}, {config.iterations} steps per window")
-    t0 = time.perf_counter()
-    result = estimate_contacts(capture, config)
-    seconds = time.perf_counter() - t0
-    save_contacts(args.out / "contacts.npz",
-                  contacts_to_arrays(result.instant, result.accumulated, result.stamps_ns, config.tau))
-    save_checkpoint(result.state, args.out / "checkpoint.pt")
-    counts = [{side: len(c) for side, c in frame.items()} for frame in result.instant]
-    summary = {
-        "capture": str(args.capture), "frames": capture.num_frames, "config": config.to_dict(),
-        "fit_seconds": seconds, "fit_seconds_per_frame": seconds / capture.num_frames,
-        "surfels": result.state.model.num_surfels(),
-        "model_mb": result.state.model.size_bytes() / 2**20,
-        "contact_points_per_frame": counts,
-    }
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
+    capture = load_capture(args.capture)
+    capture.validate()
+    # Entered before fitting: an existing or unwritable --out fails now, not after the fit.
+    with atomic_output(args.out, args.overwrite) as staged:
+        staged.mkdir()
+        print(f"fitting {args.capture}: {capture.num_frames} frames, {capture.num_cameras} cameras, "
+              f"hands {sorted(capture.hands)}, preset {config.preset}, {config.iterations} steps per window")
+        t0 = time.perf_counter()
+        result = estimate_contacts(capture, config)
+        seconds = time.perf_counter() - t0
+        save_contacts(staged / "contacts.npz",
+                      contacts_to_arrays(result.instant, result.accumulated, result.stamps_ns, config.tau))
+        save_checkpoint(result.state, staged / "checkpoint.pt")
+        counts = [{side: len(c) for side, c in frame.items()} for frame in result.instant]
+        summary = {
+            "capture": str(args.capture), "frames": capture.num_frames, "config": config.to_dict(),
+            "fit_seconds": seconds, "fit_seconds_per_frame": seconds / capture.num_frames,
+            "surfels": result.state.model.num_surfels(),
+            "model_mb": result.state.model.size_bytes() / 2**20,
+            "contact_points_per_frame": counts,
+        }
+        (staged / "summary.json").write_text(json.dumps(summary, indent=1))
     for j, c in enumerate(counts):
         print(f"  frame {j:3d}  stamp {int(result.stamps_ns[j])}  contact points " +
               "  ".join(f"{s}={n}" for s, n in c.items()))

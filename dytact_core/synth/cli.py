@@ -29,6 +29,7 @@ def register(subparsers) -> None:
                     "ground-truth contact, tracker-noised MANO input and a noisy object sample.",
     )
     p.add_argument("--out", required=True, type=Path, help="output capture folder")
+    p.add_argument("--overwrite", action="store_true", help="replace --out if it exists (atomically)")
     p.add_argument("--views", type=int, default=8, help="training cameras (default 8)")
     p.add_argument("--heldout-views", type=int, default=2, help="held-out cameras (default 2)")
     p.add_argument("--frames", type=int, default=16, help="frames (default 16)")
@@ -54,11 +55,13 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dytact_core.capture import save_capture
+    from dytact_core.paths import atomic_output, refuse_existing
     from dytact_core.synth.generate import SynthConfig, generate_capture, mm_per_pixel
     from dytact_core.synth.sheet import contact_sheet, grasp_frame
 
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"synth: field '--out' is {str(args.out)!r}, which exists and is not a folder")
+    refuse_existing(args.out, args.overwrite)  # before synthesizing, which takes a while
     width, height = args.resolution if args.resolution else (None, None)
     cfg = SynthConfig(views=args.views, heldout_views=args.heldout_views, frames=args.frames, width=width,
                       height=height, object=args.object, scenario=args.scenario, seed=args.seed,
@@ -67,11 +70,12 @@ def run(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     capture = generate_capture(cfg)
     t_gen = time.perf_counter() - start
-    save_capture(capture, args.out)
-    t_total = time.perf_counter() - start
     frame = grasp_frame(capture)
-    sheet = contact_sheet(capture, frame)
-    cv2.imwrite(str(args.out / "contact_sheet.png"), np.ascontiguousarray(sheet[..., ::-1]))
+    with atomic_output(args.out, args.overwrite) as staged:
+        save_capture(capture, staged)
+        t_total = time.perf_counter() - start
+        sheet = contact_sheet(capture, frame)
+        cv2.imwrite(str(staged / "contact_sheet.png"), np.ascontiguousarray(sheet[..., ::-1]))
 
     cam = capture.cameras[0]
     gt = capture.gt
