@@ -156,3 +156,11 @@ def test_fit_into_an_unwritable_out_fails_before_fitting(tmp_path, dytact, capsy
     assert dytact(["fit", str(cap), "--out", "/proc/dytact_fit", "--preset", "tiny"]) == 2
     captured = capsys.readouterr()
     assert "/proc/dytact_fit: cannot write the output there" in captured.err and "fitting" not in captured.out
+
+
+def test_fit_with_contacts_npz_as_a_folder_fails_before_fitting(tmp_path, dytact, capsys):
+    cap = make_capture_dir(tmp_path)
+    (tmp_path / "out" / "contacts.npz").mkdir(parents=True)
+    assert dytact(["fit", str(cap), "--out", str(tmp_path / "out"), "--preset", "tiny"]) == 2
+    captured = capsys.readouterr()
+    assert "out: output exists already, not overwriting" in captured.err and "fitting" not in captured.out

@@ -8,18 +8,19 @@ from pathlib import Path
 from dytact_core.errors import ConfigError
 
 
-def parse_overrides(items: list[str]) -> dict:
-    """["iterations=100", "density.enabled=false"] -> {"iterations": 100, "density.enabled": False}."""
+def parse_overrides(items: list[str]) -> dict[str, str]:
+    """["iterations=100", "density.enabled=false"] -> {"iterations": "100", "density.enabled": "false"}.
+
+    The values stay text: :func:`dytact_core.fit.config.apply_overrides`
+    parses each by the type of the field it sets, and refuses what does not
+    fit (``tau=inf``, ``iterations=1.5``, ``density.enabled=maybe``, ``lr=5``).
+    """
     out = {}
     for item in items:
         key, sep, text = item.partition("=")
-        if not sep or not key:
+        if not sep or not key.strip():
             raise ConfigError(f"--set: expected KEY=VALUE, got {item!r}")
-        try:
-            value = json.loads(text.lower() if text.lower() in ("true", "false", "null") else text)
-        except json.JSONDecodeError:
-            value = text
-        out[key] = tuple(value) if isinstance(value, list) else value
+        out[key.strip()] = text
     return out
 
 

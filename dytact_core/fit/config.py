@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from dytact_core.errors import ConfigError
+from dytact_core.fit.fields import check_device, check_value, field_types, typed_value
 from dytact_core.losses import LossWeights
 from dytact_core.surfels.refine import RefineConfig
 
@@ -113,6 +114,7 @@ class FitConfig:
     log_every: int = 10
 
     def __post_init__(self) -> None:
+        _check_types(self)
         positive = {"iterations": self.iterations, "surfels_per_face": self.surfels_per_face,
                     "image_scale": self.image_scale, "tau": self.tau, "log_every": self.log_every}
         for name, value in positive.items():
@@ -146,7 +148,21 @@ class FitConfig:
 _NESTED = {"refine": RefineConfig, "lr": LearningRates, "losses": LossWeights, "density": DensityConfig}
 
 
+def _check_types(config: FitConfig) -> None:
+    """Every field of `config` and of its sections has its annotated type (before any range check
+    compares it), and the device exists here."""
+    for f in fields(config):
+        check_value(getattr(config, f.name), field_types(FitConfig)[f.name], "FitConfig", f.name)
+    for head, cls in _NESTED.items():
+        for f in fields(cls):
+            check_value(getattr(getattr(config, head), f.name), field_types(cls)[f.name], "FitConfig",
+                        f"{head}.{f.name}")
+    check_device(config.device, "FitConfig")
+
+
 def _from_dict(cls, d: dict, where: str):
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: expected a mapping of fields, got {d!r}")
     names = {f.name for f in fields(cls)}
     unknown = sorted(set(d) - names)
     if unknown:
@@ -155,14 +171,19 @@ def _from_dict(cls, d: dict, where: str):
     for key, value in d.items():
         if cls is FitConfig and key in _NESTED and isinstance(value, dict):
             value = _from_dict(_NESTED[key], value, f"{where}.{key}")
-        elif key == "background":
-            value = tuple(value)
+        else:
+            value = typed_value(cls, key, value, where, key, text=False)
         kwargs[key] = value
     return cls(**kwargs)
 
 
 def apply_overrides(config: FitConfig, changes: dict) -> FitConfig:
-    """Apply {"iterations": 100, "density.enabled": False, ...} to a config."""
+    """Apply {"iterations": 100, "density.enabled": False, ...} to a config.
+
+    A string for a field of another type is parsed as that type
+    ("100", "false", "0.5,0.5,0.5"), as ``--set KEY=VALUE`` gives; every
+    value is checked against its field's type (:mod:`dytact_core.fit.fields`).
+    """
     flat: dict = {}
     nested: dict[str, dict] = {}
     for key, value in changes.items():
@@ -172,11 +193,11 @@ def apply_overrides(config: FitConfig, changes: dict) -> FitConfig:
                 raise ConfigError(f"FitConfig: {head!r} has no nested fields (in override {key!r})")
             if tail not in {f.name for f in fields(_NESTED[head])}:
                 raise ConfigError(f"FitConfig: unknown field {key!r}")
-            nested.setdefault(head, {})[tail] = value
+            nested.setdefault(head, {})[tail] = typed_value(_NESTED[head], tail, value, "FitConfig", key, text=True)
         else:
             if head not in {f.name for f in fields(FitConfig)}:
                 raise ConfigError(f"FitConfig: unknown field {key!r}")
-            flat[head] = value
+            flat[head] = typed_value(FitConfig, head, value, "FitConfig", key, text=True)
     for head, sub in nested.items():
         flat[head] = replace(getattr(config, head), **sub)
     return replace(config, **flat)
