@@ -102,6 +102,65 @@ def nearest_bruteforce(query: Any, reference: Any, chunk: int = 4096) -> tuple[n
     return torch.cat(dists).numpy(), torch.cat(idxs).numpy().astype(np.int64)
 
 
+def _surface_check(query: Any, centres: Any, normals: Any, radii: Any) -> tuple[np.ndarray, ...]:
+    q, c, n = _points(query, "query"), _points(centres, "centres"), _points(normals, "normals")
+    if n.shape != c.shape:
+        raise ConfigError(f"contact: normals must match centres {c.shape}, got {n.shape}")
+    r = _vector(radii, "radii", c.shape[0], np.float64)
+    if np.any(~np.isfinite(r)) or np.any(r < 0):
+        raise ConfigError("contact: radii must be finite and >= 0")
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return q, c, n, r
+
+
+def _disk_distance(offset: np.ndarray, normal: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Distance from points at `offset` (..., 3) from disk centres to disks of `radius` (...)."""
+    along = np.einsum("...i,...i->...", offset, normal)
+    across = np.sqrt(np.maximum(np.einsum("...i,...i->...", offset, offset) - along**2, 0.0))
+    return np.sqrt(along**2 + np.maximum(across - radius, 0.0) ** 2)
+
+
+def surface_distance_kdtree(query: Any, centres: Any, normals: Any, radii: Any, k: int = 8) -> np.ndarray:
+    """Distance of every `query` point to the surface a set of surfels renders.
+
+    Each surfel counts as a flat disk: its centre, unit normal and radius
+    (for example one standard deviation of the 2D Gaussian). A point's
+    distance is the smallest distance to the disks of its `k` nearest
+    centres; a point on a surface covered by the disks is at 0 even midway
+    between their centres, where the distance to the nearest centre is half
+    their spacing. Exact as long as a nearer disk's centre is among the k
+    nearest centres (always when the disks are small next to their spacing).
+
+    Parameters
+    ----------
+    query : (P, 3) float; centres, normals : (M, 3); radii : (M,) metres
+    k : centres examined per query point
+
+    Returns
+    -------
+    distance : (P,) float64, inf when M = 0
+    """
+    q, c, n, r = _surface_check(query, centres, normals, radii)
+    if k < 1:
+        raise ConfigError(f"surface_distance_kdtree: k must be >= 1, got {k}")
+    if c.shape[0] == 0 or q.shape[0] == 0:
+        return np.full(q.shape[0], np.inf)
+    k = min(k, c.shape[0])
+    _, idx = cKDTree(c).query(q, k=k)
+    idx = np.asarray(idx).reshape(q.shape[0], k)
+    return _disk_distance(q[:, None, :] - c[idx], n[idx], r[idx]).min(axis=1)
+
+
+def surface_distance_bruteforce(query: Any, centres: Any, normals: Any, radii: Any, chunk: int = 512) -> np.ndarray:
+    """Twin of :func:`surface_distance_kdtree` over every disk (no k limit), `chunk` queries at a time."""
+    q, c, n, r = _surface_check(query, centres, normals, radii)
+    if c.shape[0] == 0 or q.shape[0] == 0:
+        return np.full(q.shape[0], np.inf)
+    out = [_disk_distance(q[a:a + chunk, None, :] - c[None], n[None], r[None]).min(axis=1)
+           for a in range(0, q.shape[0], chunk)]
+    return np.concatenate(out)
+
+
 def contact_values(distance: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray:  # [P] -> [P]
     """c = 1 - min(d, tau) / tau: 1 at touching, 0 at tau and beyond (and for d = inf)."""
     tau = _check_tau(tau)
@@ -174,8 +233,13 @@ def instant_contacts(
     stamp_ns: int,
     tau: float = DEFAULT_TAU,
     method: str = "kdtree",
+    object_normals: Any = None,  # [M, 3]
+    object_radii: Any = None,  # [M]
 ) -> tuple[InstantContact, np.ndarray]:
     """This frame's contacts of one hand, and every surfel's contact value.
+
+    With `object_normals` and `object_radii`, d is the distance to the object
+    surfels' disks (:func:`surface_distance_kdtree`), else to their centres.
 
     Returns
     -------
@@ -195,7 +259,14 @@ def instant_contacts(
     search = {"kdtree": nearest_kdtree, "bruteforce": nearest_bruteforce}
     if method not in search:
         raise ConfigError(f"instant_contacts: method must be one of {sorted(search)}, got {method!r}")
-    distance, _ = search[method](means, object_means)
+    if (object_normals is None) != (object_radii is None):
+        raise ConfigError("instant_contacts: give both object_normals and object_radii, or neither")
+    if object_normals is None:
+        distance, _ = search[method](means, object_means)
+    elif method == "kdtree":
+        distance = surface_distance_kdtree(means, object_means, object_normals, object_radii)
+    else:
+        distance = surface_distance_bruteforce(means, object_means, object_normals, object_radii)
     values = contact_values(distance, tau)
     sel = np.nonzero(distance < tau)[0]
     contact = InstantContact(

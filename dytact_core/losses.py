@@ -248,7 +248,57 @@ def isotropy_loss(
     return _mean_or_zero((r - ratio) ** 2, scales)
 
 
-TERMS = ("rgb", "distortion", "normal", "position", "scale", "isotropy")
+def mesh_vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:  # [V, 3], [F, 3] -> [V, 3]
+    """Unit vertex normals: the area-weighted sum of the faces' normals (outward for
+    counter-clockwise faces, as the hand meshes are wound). Differentiable."""
+    tri = vertices[faces]
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    out = torch.zeros_like(vertices).index_add_(0, faces.reshape(-1), n.repeat_interleave(3, dim=0))
+    return out / out.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+
+
+def penetration_loss(
+    points: Tensor,  # [M, 3] object surfel centres, world
+    vertices: Tensor,  # [V, 3] posed hand mesh
+    normals: Tensor,  # [V, 3] its outward unit vertex normals
+    radius: float,
+    scale: float,
+) -> Tensor:
+    """Mean depth of object points inside the hand, over the points within `radius` of it.
+
+    A point's signed distance is its offset from the nearest hand vertex along
+    that vertex's outward normal; negative means inside the skin. Depths are in
+    units of `scale` (the contact threshold), so 1 means tau deep. The
+    nearest vertex is found without gradient; the loss moves the points and
+    the mesh apart along the normal. Points deeper than `radius` are not
+    judged (the nearest vertex may then be on the far side of a finger).
+    """
+    if points.ndim != 2 or points.shape[1] != 3 or vertices.shape != normals.shape:
+        raise ConfigError(f"penetration_loss: expected points [M, 3] and matching vertices/normals [V, 3], got "
+                          f"{tuple(points.shape)}, {tuple(vertices.shape)}, {tuple(normals.shape)}")
+    if points.shape[0] == 0 or vertices.shape[0] == 0:
+        return points.sum() * 0.0 + vertices.sum() * 0.0
+    with torch.no_grad():
+        d = torch.cdist(points.detach(), vertices.detach())
+        dist, idx = d.min(dim=1)
+        near = dist < radius
+    if not bool(near.any()):
+        return points.sum() * 0.0 + vertices.sum() * 0.0
+    p, i = points[near], idx[near]
+    signed = ((p - vertices[i]) * normals[i]).sum(-1)
+    return F.relu(-signed).mean() / scale
+
+
+def temporal_smoothness(values: Tensor) -> Tensor:  # [T, D] -> scalar
+    """Mean squared difference of consecutive rows (0 for a single row)."""
+    if values.ndim != 2:
+        raise ConfigError(f"temporal_smoothness: values must be [T, D], got {tuple(values.shape)}")
+    if values.shape[0] < 2:
+        return values.sum() * 0.0
+    return ((values[1:] - values[:-1]) ** 2).sum(-1).mean()
+
+
+TERMS = ("rgb", "distortion", "normal", "position", "scale", "isotropy", "penetration", "pose_smooth")
 
 
 @dataclass(frozen=True)
@@ -267,6 +317,9 @@ class LossWeights:
     position: float = 0.01
     scale: float = 1.0
     isotropy: float = 0.1
+    penetration: float = 0.0
+    pose_smooth: float = 0.0
+    penetration_radius: float = 0.006
     lambda_dssim: float = 0.2
     position_threshold: float = 1.0
     scale_threshold: float = 0.6

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import dataclass
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import numpy as np
 import torch
@@ -91,6 +91,38 @@ def fit_windows(
         yield state, range(a, done_until)
 
 
+class ObjectSurface(NamedTuple):
+    """What a frame's contacts are measured against: object surfel centres (M, 3),
+    and for the disk readout their unit normals (M, 3) and disk radii (M,)."""
+
+    centres: np.ndarray
+    normals: np.ndarray | None
+    radii: np.ndarray | None
+
+
+def object_surface(centres: np.ndarray, normals: np.ndarray, scales: np.ndarray, opacities: np.ndarray,
+                   readout: str = "centres", extent: float = 1.0, min_opacity: float = 0.0) -> ObjectSurface:
+    """The object surfels a readout uses (the floaters below `min_opacity` dropped)
+    from centres (M, 3), normals (M, 3), scales (M, 2) and opacities (M,).
+
+    A disk's radius is `extent` times the geometric mean of its two scales."""
+    keep = np.asarray(opacities) >= min_opacity
+    if readout == "centres":
+        return ObjectSurface(np.asarray(centres)[keep], None, None)
+    radii = extent * np.sqrt(np.prod(np.asarray(scales, dtype=np.float64), axis=1))
+    return ObjectSurface(np.asarray(centres)[keep], np.asarray(normals)[keep], radii[keep])
+
+
+def scene_object_surface(scene, config: FitConfig) -> ObjectSurface:
+    """:func:`object_surface` of every object group of a model's scene, as `config` reads it out."""
+    objs = [slice(g.start, g.stop) for g in scene.groups if g.kind == "object"]
+    normals = scene.normals()
+    parts = [np.concatenate([t[sl].detach().double().cpu().numpy() for sl in objs])
+             for t in (scene.means, normals, scene.scales, scene.opacities)]
+    return object_surface(*parts, readout=config.readout, extent=config.readout_extent,
+                          min_opacity=config.readout_min_opacity)
+
+
 @torch.no_grad()
 def model_contacts(
     model: DyTactModel,
@@ -98,8 +130,12 @@ def model_contacts(
     stamps_ns: np.ndarray,
     tau: float = 0.004,
     accumulators: dict[str, ContactAccumulator] | None = None,
+    config: FitConfig | None = None,
 ) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
-    """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None)."""
+    """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None).
+
+    `config` picks the readout (default: distances to object surfel centres)."""
+    config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
             side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side)
@@ -108,14 +144,15 @@ def model_contacts(
     instant = []
     for j in frames:
         scene = model.scene(j)
-        objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
+        surface = scene_object_surface(scene, config)
         normals = scene.normals()
         per_side = {}
         for side in model.sides:
             sl = scene.slice(f"hand_{side}")
             contact, values = instant_contacts(
-                scene.means[sl], normals[sl], model.hands[side].params["face_ids"], objects,
+                scene.means[sl], normals[sl], model.hands[side].params["face_ids"], surface.centres,
                 side=side, stamp_ns=int(stamps_ns[j]), tau=tau,
+                object_normals=surface.normals, object_radii=surface.radii,
             )
             accumulators[side].add(model.hands[side].params["face_ids"], values)
             per_side[side] = contact
@@ -141,7 +178,7 @@ def estimate_contacts(
     instant: list[dict[str, InstantContact]] = []
     acc = None
     for state, final in fit_windows(capture, config, progress):
-        frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc)
+        frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc, config)
         instant.extend(frames)
     return ContactResult(
         instant=instant,

@@ -190,7 +190,7 @@ class StreamingFitter:
         stamps = np.array([f.stamp_ns for f in self.frames], dtype=np.int64)
         frames = range(self.emitted, until)
         contacts, self.accumulators = model_contacts(model, frames, stamps, self.config.tau,
-                                                     self.accumulators or None)
+                                                     self.accumulators or None, self.config)
         out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j)) for j, c in zip(frames, contacts)]
         self.emitted = until
         return out

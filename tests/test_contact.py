@@ -16,6 +16,8 @@ from dytact_core.contact import (
     instant_contacts,
     nearest_bruteforce,
     nearest_kdtree,
+    surface_distance_bruteforce,
+    surface_distance_kdtree,
 )
 from dytact_core.errors import ConfigError
 
@@ -211,3 +213,80 @@ def test_more_contact_errors():
         ContactAccumulator([[0, 1, 2]], 3, "both")
     with pytest.raises(ConfigError, match=r"ContactAccumulator: faces must be \[F, 3\]"):
         ContactAccumulator([0, 1, 2], 3, "left")
+
+
+# -- distance to the object surfels' disks -----------------------------------------
+def _disks(m: int = 600, seed: int = 1):
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(m, 3)) * 0.03
+    normals = rng.normal(size=(m, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    radii = rng.uniform(0.0, 0.002, size=m)
+    return centres, normals, radii
+
+
+def test_surface_distance_kdtree_with_every_neighbour_matches_bruteforce():
+    query, _ = _clouds(p=300)
+    centres, normals, radii = _disks()
+    fast = surface_distance_kdtree(query, centres, normals, radii, k=len(centres))
+    slow = surface_distance_bruteforce(query, centres, normals, radii, chunk=37)
+    # The same float64 formula on the same pairs; only the order of the min differs.
+    np.testing.assert_allclose(fast, slow, rtol=1e-12, atol=0)
+
+
+def test_surface_distance_kdtree_default_k_matches_bruteforce_on_small_disks():
+    # Disks much smaller than their spacing: the nearest disk is among the 8 nearest centres.
+    query, _ = _clouds(p=300)
+    centres, normals, _ = _disks()
+    radii = np.full(len(centres), 1e-4)
+    np.testing.assert_allclose(surface_distance_kdtree(query, centres, normals, radii),
+                               surface_distance_bruteforce(query, centres, normals, radii), rtol=1e-12, atol=0)
+
+
+def test_surface_distance_by_hand():
+    # One disk of radius 2 mm in the z = 0 plane at the origin.
+    centres, normals, radii = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]), np.array([0.002])
+    query = np.array([[0.001, 0.0, 0.0],      # on the disk
+                      [0.001, 0.0, -0.003],   # 3 mm below it
+                      [0.005, 0.0, 0.0],      # 3 mm beyond its rim, in its plane
+                      [0.0, 0.006, 0.004]])   # 4 mm beyond the rim, 4 mm above
+    expected = [0.0, 0.003, 0.003, np.hypot(0.004, 0.004)]
+    for fn in (surface_distance_kdtree, surface_distance_bruteforce):
+        np.testing.assert_allclose(fn(query, centres, normals, radii), expected, atol=1e-15)
+
+
+def test_surface_distance_with_zero_radii_is_the_centre_distance():
+    query, ref = _clouds(p=200, m=300)
+    normals = np.tile([0.0, 1.0, 0.0], (len(ref), 1))
+    np.testing.assert_allclose(surface_distance_bruteforce(query, ref, normals, np.zeros(len(ref))),
+                               nearest_kdtree(query, ref)[0], rtol=1e-12)
+
+
+def test_surface_distance_empty_and_errors():
+    centres, normals, radii = _disks(m=5)
+    assert np.all(np.isinf(surface_distance_kdtree(np.zeros((3, 3)), np.zeros((0, 3)), np.zeros((0, 3)),
+                                                   np.zeros(0))))
+    assert surface_distance_bruteforce(np.zeros((0, 3)), centres, normals, radii).shape == (0,)
+    with pytest.raises(ConfigError, match=r"normals must match centres"):
+        surface_distance_kdtree(np.zeros((1, 3)), centres, normals[:2], radii)
+    with pytest.raises(ConfigError, match=r"radii must be finite and >= 0"):
+        surface_distance_kdtree(np.zeros((1, 3)), centres, normals, -radii)
+    with pytest.raises(ConfigError, match=r"k must be >= 1, got 0"):
+        surface_distance_kdtree(np.zeros((1, 3)), centres, normals, radii, k=0)
+    with pytest.raises(ConfigError, match=r"give both object_normals and object_radii"):
+        instant_contacts(np.zeros((1, 3)), np.zeros((1, 3)), [0], centres, "right", 0, object_normals=normals)
+
+
+def test_instant_contacts_on_disks_reach_between_centres():
+    # Two disks of radius 3 mm, 6 mm apart: a hand point midway, 1 mm above their
+    # plane, is 3.2 mm from either centre but 1 mm from the surface they cover.
+    centres = np.array([[-0.003, 0.0, 0.0], [0.003, 0.0, 0.0]])
+    normals = np.tile([0.0, 0.0, 1.0], (2, 1))
+    hand = np.array([[0.0, 0.0, 0.001]])
+    _, by_centre = instant_contacts(hand, normals[:1], [0], centres, "left", 0)
+    for method in ("kdtree", "bruteforce"):
+        contact, by_disk = instant_contacts(hand, normals[:1], [0], centres, "left", 0, method=method,
+                                            object_normals=normals, object_radii=[0.003, 0.003])
+        np.testing.assert_allclose(contact.distance, [0.001])
+        np.testing.assert_allclose(by_disk, [0.75])
+    np.testing.assert_allclose(by_centre, [1 - np.hypot(0.003, 0.001) / 0.004])

@@ -297,3 +297,26 @@ def test_window_fit_moves_its_hand_corrections_and_freezes_the_rest(tiny_capture
     # New frames start from the last finished frame's correction, then move on their own.
     assert not torch.equal(after[2], first[1]) and not torch.equal(after[3], first[1])
     assert torch.all(after[4:] == 0)
+
+
+def test_shape_correction_and_geometric_priors_take_part_in_the_fit(tiny_capture):
+    cfg = preset("tiny", iterations=10, hand_pose_refine=True, hand_shape_refine=True, threads=1,
+                 **{"losses.penetration": 1.0, "losses.pose_smooth": 1.0})
+    state = init_state(tiny_capture, cfg)
+    model = state.model
+    hand = model.hand_models["right"]
+    mano = tiny_capture.hands["right"]
+    # A shape correction poses the hand model at tracked betas + the correction.
+    with torch.no_grad():
+        model.shape_delta["right"][:] = torch.linspace(-0.5, 0.5, 10)
+    ref = hand(*(torch.tensor(getattr(mano, k)[1:2]).float() for k in ("global_orient", "hand_pose")),
+               torch.tensor(mano.betas[1:2]).float() + torch.linspace(-0.5, 0.5, 10),
+               torch.tensor(mano.transl[1:2]).float()).vertices[0]
+    torch.testing.assert_close(model.hand_vertices("right", 1), ref, atol=1e-6, rtol=0)
+    before = model.shape_delta["right"].detach().clone()
+    fit_window(tiny_capture, (0, 3), state, data=FitData.from_capture(tiny_capture, cfg), progress=False)
+    assert not torch.equal(model.shape_delta["right"].detach(), before), "the shape correction never moved"
+    logged = state.history[-1]
+    assert "penetration" in logged and "pose_smooth" in logged
+    with pytest.raises(ConfigError, match=r"'hand_shape_refine' needs hand_pose_refine=true"):
+        preset("tiny", hand_shape_refine=True)

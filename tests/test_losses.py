@@ -5,10 +5,14 @@ import math
 import numpy as np
 import pytest
 import torch
+import trimesh
 from scipy import ndimage
 
 from dytact_core.errors import ConfigError
 from dytact_core.losses import (
+    mesh_vertex_normals,
+    penetration_loss,
+    temporal_smoothness,
     SSIM_C1,
     SSIM_C2,
     LossWeights,
@@ -211,3 +215,56 @@ def test_loss_errors():
 def test_more_loss_errors(call, match):
     with pytest.raises(ConfigError, match=match):
         call()
+
+
+# -- non-penetration and temporal prior ------------------------------------------
+def _box_mesh(half: float = 0.01):
+    box = trimesh.creation.box(extents=(2 * half,) * 3)
+    return torch.from_numpy(np.asarray(box.vertices)).float(), torch.from_numpy(np.asarray(box.faces)).long()
+
+
+def test_mesh_vertex_normals_point_outward():
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.02)
+    v = torch.from_numpy(np.asarray(sphere.vertices)).double()
+    n = mesh_vertex_normals(v, torch.from_numpy(np.asarray(sphere.faces)).long())
+    # On a sphere about the origin the outward normal is the position's direction;
+    # the facets' unequal areas tilt the weighted sum by up to about 1.5 degrees.
+    torch.testing.assert_close(n, v / v.norm(dim=-1, keepdim=True), atol=3e-2, rtol=0)
+    torch.testing.assert_close(n.norm(dim=-1), torch.ones(len(v), dtype=torch.float64))
+
+
+def test_penetration_loss_by_hand():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
+    v = torch.from_numpy(np.asarray(sphere.vertices)).double()
+    f = torch.from_numpy(np.asarray(sphere.faces)).long()
+    n = mesh_vertex_normals(v, f)
+    # Through a vertex: 2 mm inside, 1 mm outside, and one point too far to judge.
+    vid = 5
+    d = n[vid]
+    pts = torch.stack([v[vid] - 0.002 * d, v[vid] + 0.001 * d, v[vid] + 0.05 * d]).requires_grad_(True)
+    loss = penetration_loss(pts, v, n, radius=0.006, scale=0.004)
+    # Mean over the two judged points of the depth inside (2 mm and 0) in units of 4 mm.
+    torch.testing.assert_close(loss, torch.tensor(0.002 / 2 / 0.004, dtype=torch.float64), atol=1e-9, rtol=0)
+    loss.backward()
+    # Only the inside point is pushed, outward along the normal.
+    assert float(pts.grad[0] @ d) < 0 and torch.count_nonzero(pts.grad[1:]) == 0
+
+
+def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():
+    v, f = _box_mesh()
+    n = mesh_vertex_normals(v, f)
+    far = torch.full((4, 3), 1.0, requires_grad=True)
+    for pts in (far, far[:0]):
+        loss = penetration_loss(pts, v, n, radius=0.006, scale=0.004)
+        assert float(loss) == 0.0 and loss.requires_grad
+    with pytest.raises(ConfigError, match=r"penetration_loss: expected points \[M, 3\]"):
+        penetration_loss(far[:, :2], v, n, 0.006, 0.004)
+
+
+def test_temporal_smoothness_by_hand():
+    x = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 2.0]])
+    # Squared steps 1 and 4, mean 2.5.
+    assert float(temporal_smoothness(x)) == pytest.approx(2.5)
+    assert float(temporal_smoothness(x[:1])) == 0.0
+    with pytest.raises(ConfigError, match=r"temporal_smoothness: values must be \[T, D\]"):
+        temporal_smoothness(torch.zeros(3))

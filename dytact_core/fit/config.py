@@ -34,6 +34,7 @@ class LearningRates:
     pose_trans: float = 2e-4
     hand_pose: float = 2e-3
     hand_transl: float = 2e-4
+    hand_shape: float = 1e-2
     refine: float = 1e-4
 
 
@@ -69,16 +70,25 @@ class FitConfig:
     hand_model : "procedural" or "mano"; mano_dir: where MANO_*.pkl lie
         (None: $DYTACT_MANO_DIR)
     surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
+    hand_opacity_init, object_opacity_init : starting opacity of the hand and
+        object surfels (2DGS starts every splat at 0.1)
     refine : the time-dependent refinement MLP; use_refine=False is the ablation
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
         (axis-angle of every joint, translation), posed through LBS; the paper
         keeps the tracked MANO fixed (False)
+    hand_shape_refine : with hand_pose_refine, also learn one correction of each
+        hand's shape parameters (betas) for the whole sequence
     object_surfels : how many object init points to keep (random subset), 0 = all
     object_follow_distance : a new frame's object pose follows the rigid motion of
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
     tau : contact threshold (metres, MANUS: 4 mm)
+    readout : what a hand surfel's distance d is measured to: "centres", the
+        nearest object surfel centre (MANUS), or "disks", the nearest object
+        surfel's disk of radius `readout_extent` standard deviations
+    readout_min_opacity : object surfels fainter than this are left out of the
+        readout (floaters); 0 keeps every surfel
     backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
     device : torch device string
     seed : seeds the initialisation, the frame/camera sampling and the splits
@@ -95,14 +105,20 @@ class FitConfig:
     mano_dir: str | None = None
     surfels_per_face: int = 5
     position_var: float = 0.5
+    hand_opacity_init: float = 0.1
+    object_opacity_init: float = 0.1
     use_refine: bool = True
     hand_pose_refine: bool = False
+    hand_shape_refine: bool = False
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01
     cameras_per_step: int = 0
     image_scale: float = 1.0
     tau: float = 0.004
+    readout: str = "centres"
+    readout_extent: float = 1.0
+    readout_min_opacity: float = 0.0
     lr: LearningRates = field(default_factory=LearningRates)
     losses: LossWeights = field(default_factory=LossWeights)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -123,10 +139,22 @@ class FitConfig:
         for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
+        for name in ("hand_opacity_init", "object_opacity_init"):
+            if not 0.0 < getattr(self, name) < 1.0:
+                raise ConfigError(f"FitConfig: field {name!r} must be in (0, 1), got {getattr(self, name)!r}")
+        if self.hand_shape_refine and not self.hand_pose_refine:
+            raise ConfigError("FitConfig: field 'hand_shape_refine' needs hand_pose_refine=true")
         if self.stride and (not self.window or self.stride > self.window):
             raise ConfigError(f"FitConfig: field 'stride' must be in [1, window={self.window}], got {self.stride}")
         if self.hand_model not in ("procedural", "mano"):
             raise ConfigError(f"FitConfig: field 'hand_model' must be 'procedural' or 'mano', got {self.hand_model!r}")
+        if self.readout not in ("centres", "disks"):
+            raise ConfigError(f"FitConfig: field 'readout' must be 'centres' or 'disks', got {self.readout!r}")
+        if not (0.0 <= self.readout_extent < float("inf")):
+            raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
+        if not 0.0 <= self.readout_min_opacity < 1.0:
+            raise ConfigError(f"FitConfig: field 'readout_min_opacity' must be in [0, 1), got "
+                              f"{self.readout_min_opacity!r}")
         if self.backend not in ("auto", "cpu", "torch", "gsplat"):
             raise ConfigError(f"FitConfig: field 'backend' must be auto|cpu|torch|gsplat, got {self.backend!r}")
         if len(self.background) != 3:

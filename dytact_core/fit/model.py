@@ -106,6 +106,7 @@ class DyTactModel(nn.Module):
         refine: RefinementMLP | None,
         source: str = "capture",
         mano: dict[str, Tensor] | None = None,  # side -> [T, 3 + P + 10 + 3] tracked parameters
+        shape_refine: bool = False,
     ) -> None:
         super().__init__()
         self.source = source
@@ -124,6 +125,11 @@ class DyTactModel(nn.Module):
             self.pose_delta = nn.ParameterDict(
                 {s: nn.Parameter(torch.zeros(m.shape[0], m.shape[1] - 13)) for s, m in mano.items()})
             self.transl_delta = nn.ParameterDict({s: nn.Parameter(torch.zeros(m.shape[0], 3)) for s, m in mano.items()})
+        # One shape correction per hand for the whole sequence: a subject's shape
+        # does not change, and a tracker's shape error is constant.
+        self.shape_delta: nn.ParameterDict | None = None
+        if mano is not None and shape_refine:
+            self.shape_delta = nn.ParameterDict({s: nn.Parameter(torch.zeros(10)) for s in mano})
         self.objects = nn.ModuleList(objects)
         self.refine = refine
 
@@ -146,7 +152,8 @@ class DyTactModel(nn.Module):
                 )
             hands[side] = HandSurfels(
                 model.faces, v.shape[1], per_face=config.surfels_per_face,
-                position_var=config.position_var, side=side, generator=gen,
+                position_var=config.position_var, init_opacity=config.hand_opacity_init, side=side,
+                generator=gen,
             )
             models[side], verts[side] = model, v
             mano[side] = mano_tensor(capture.hands[side])
@@ -158,7 +165,8 @@ class DyTactModel(nn.Module):
             colors = None if colors is None else np.asarray(colors)[keep]
         # The init cloud is in world coordinates at the first frame, so the
         # canonical frame is the world and every pose starts at the identity.
-        objects = [ObjectSurfels.from_points(points, colors, num_frames=T, name="object0")]
+        objects = [ObjectSurfels.from_points(points, colors, num_frames=T, name="object0",
+                                             init_opacity=config.object_opacity_init)]
         refine = None
         if config.use_refine:
             # Normalise by the first window only: a stream knows nothing later.
@@ -169,7 +177,8 @@ class DyTactModel(nn.Module):
                 config=config.refine,
             )
         model = cls(hands, models, verts, objects, refine, source=capture.source,
-                    mano=mano if config.hand_pose_refine else None)
+                    mano=mano if config.hand_pose_refine else None,
+                    shape_refine=config.hand_shape_refine)
         model.init_colors_from_images(capture)
         return model
 
@@ -245,8 +254,9 @@ class DyTactModel(nn.Module):
         m = getattr(self, f"mano_{side}")[frame]
         d, dt = self.pose_delta[side][frame], self.transl_delta[side][frame]
         P = d.shape[0] - 3
+        betas = m[3 + P:13 + P] if self.shape_delta is None else m[3 + P:13 + P] + self.shape_delta[side]
         out = self.hand_models[side](
-            (m[:3] + d[:3])[None], (m[3:3 + P] + d[3:])[None], m[3 + P:13 + P][None], (m[13 + P:] + dt)[None])
+            (m[:3] + d[:3])[None], (m[3:3 + P] + d[3:])[None], betas[None], (m[13 + P:] + dt)[None])
         return out.vertices[0]
 
     def frame_parameters(self) -> list[Tensor]:

@@ -31,10 +31,13 @@ from dytact_core.losses import (
     combine_losses,
     distortion_loss,
     isotropy_loss,
+    mesh_vertex_normals,
     normal_consistency_loss,
+    penetration_loss,
     photometric_loss,
     position_regularizer,
     scale_regularizer,
+    temporal_smoothness,
     visible_from_radii,
 )
 from dytact_core.render import rasterize
@@ -150,6 +153,8 @@ def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[st
     opts.update(_pose_optimizers(model, config))
     if model.refine is not None:
         opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
+    if model.shape_delta is not None:
+        opts["hand_shape"] = {s: _adam([model.shape_delta[s]], lr.hand_shape) for s in model.sides}
     return opts
 
 
@@ -452,6 +457,13 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
         terms["position"] = torch.stack(pos).mean()
         terms["scale"] = torch.stack(scl).mean()
     terms["isotropy"] = isotropy_loss(scene.scales, iso_mask, cfg.losses.isotropy_ratio)
+    if cfg.losses.penetration > 0:
+        terms["penetration"] = _penetration(model, scene, frame, cfg)
+    if cfg.losses.pose_smooth > 0 and model.pose_delta is not None:
+        terms["pose_smooth"] = torch.stack([
+            temporal_smoothness(torch.cat([model.pose_delta[s][start:stop],
+                                           model.transl_delta[s][start:stop] / _TRANSL_UNIT], dim=1))
+            for s in model.sides]).mean()
     # Warm-up runs on the global step: geometry terms stay on after the first window.
     loss, logged = combine_losses(terms, cfg.losses, state.step + 1, cfg.iterations)
     if not torch.isfinite(loss):
@@ -495,6 +507,22 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     record = {"frame": frame, "loss": float(loss.detach()), "psnr": _psnr(mse), **logged, **counts,
               "contact_surfels": int(iso_mask.sum())}
     return record
+
+
+# Translation corrections are compared with rotation corrections (radians) in
+# centimetres: 1 cm of drift weighs like 1 rad of joint rotation.
+_TRANSL_UNIT = 0.01
+
+
+def _penetration(model: DyTactModel, scene: Scene, frame: int, cfg: FitConfig) -> Tensor:
+    """Depth of the object surfels inside each hand's posed mesh, in units of tau."""
+    objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
+    parts = []
+    for side in model.sides:
+        verts = model.hand_vertices(side, frame)
+        normals = mesh_vertex_normals(verts, model.hands[side].faces)
+        parts.append(penetration_loss(objects, verts, normals, cfg.losses.penetration_radius, cfg.tau))
+    return torch.stack(parts).mean()
 
 
 def _contact_masks(state: FitState, scene: Scene) -> tuple[dict[str, Tensor], dict[str, Tensor]]:

@@ -1,0 +1,80 @@
+"""Where DyTact's contact error comes from: the oracle decomposition of one fit.
+
+Synthesizes a capture (or loads one with ground truth), fits it (or loads a
+checkpoint of a fit of it) and prints which half of the contact readout
+loses F1: the fitted hand, the fitted object, or reading distances between
+surfel centres; plus opacity and surface-error statistics of the surfels.
+
+    .venv/bin/python bench/contact_oracles.py [--object cylinder] [--scenario grasp] [--frames 16]
+        [--seed 0] [--fit-seed 0] [--preset cpu] [--set KEY=VALUE ...] [--save fit.pt] [--load fit.pt]
+        [--capture DIR] [--json out.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from dytact_core.capture import load_capture
+from dytact_core.diagnose import decomposition, format_decomposition
+from dytact_core.evaluate import heldout_metrics
+from dytact_core.fit import preset
+from dytact_core.fit.cli import parse_overrides
+from dytact_core.fit.window import load_checkpoint, save_checkpoint
+from dytact_core.pipeline import estimate_contacts
+from dytact_core.synth import SynthConfig, generate_capture
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--capture", type=Path, default=None, help="capture folder with gt.npz (default: synthesize)")
+    p.add_argument("--object", default="cylinder")
+    p.add_argument("--scenario", default="grasp")
+    p.add_argument("--frames", type=int, default=16)
+    p.add_argument("--seed", type=int, default=0, help="synthetic capture seed")
+    p.add_argument("--fit-seed", type=int, default=0)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    p.add_argument("--save", type=Path, default=None, help="write the fit's checkpoint here")
+    p.add_argument("--load", type=Path, default=None, help="diagnose this checkpoint instead of fitting")
+    p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
+                   help="diagnose with another readout than the fit's, e.g. readout=disks")
+    p.add_argument("--no-render", action="store_true", help="skip the rendered (MANUS) F1")
+    p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
+    args = p.parse_args(argv)
+    t0 = time.perf_counter()
+    if args.capture is not None:
+        capture = load_capture(args.capture)
+    else:
+        capture = generate_capture(SynthConfig(object=args.object, scenario=args.scenario, frames=args.frames,
+                                               seed=args.seed, width=None, height=None))
+    print(f"capture: {capture.num_frames} frames x {capture.num_cameras} views at "
+          f"{capture.cameras[0].width}x{capture.cameras[0].height} ({time.perf_counter() - t0:.0f} s)", flush=True)
+    if args.load is not None:
+        state = load_checkpoint(args.load, capture)
+        seconds = state.fit_seconds
+    else:
+        cfg = preset(args.preset, seed=args.fit_seed, **parse_overrides(args.set))
+        t0 = time.perf_counter()
+        state = estimate_contacts(capture, cfg, progress=False).state
+        seconds = time.perf_counter() - t0
+        if args.save is not None:
+            save_checkpoint(state, args.save)
+    views = heldout_metrics(state.model, capture, backend=state.config.backend)
+    t0 = time.perf_counter()
+    config = state.config.override(**parse_overrides(args.readout))
+    result = decomposition(capture, state.model, config, rendered=not args.no_render)
+    result["fit"] = {"seconds": seconds, "psnr": views["psnr"], "ssim": views["ssim"],
+                     "surfels": state.model.num_surfels()}
+    print(f"fit: {seconds:.0f} s, held-out PSNR {views['psnr']:.2f} dB, SSIM {views['ssim']:.3f}, "
+          f"{state.model.num_surfels()} surfels (diagnosis {time.perf_counter() - t0:.0f} s)")
+    print(format_decomposition(result))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

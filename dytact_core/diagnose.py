@@ -1,0 +1,337 @@
+"""Where a fit's contact error comes from: oracle readouts and surfel statistics.
+
+A synthetic capture knows the true hand and object at every frame, so each
+half of DyTact's contact readout can be swapped for the truth:
+
+- ``MANO baseline``: the tracked mesh against the true object (the
+  benchmark's baseline);
+- ``MANO vs fitted object``: the tracked mesh against the fitted object
+  surfels (the comparison MANUS's own code makes);
+- ``DyTact``: the fitted hand surfels against the fitted object surfels;
+- ``fitted hand vs true object``: what the hand fit alone is worth;
+- ``true hand vs fitted object``: what the object fit and reading distance
+  to surfel centres cost on their own.
+
+Every readout gives per-frame per-vertex contact values c in [0, 1] by the
+same rule (a face's value is the mean c of its points, a vertex's the mean
+over the points of its faces), accumulated over frames and scored like the
+benchmark: rendered MANUS F1 and per-vertex F1 of the accumulated map, plus
+the per-frame ("instant") precision, recall and F1 of every (frame, vertex)
+pair, each frame's map binarised at 0.5 like the accumulated one.
+
+Surfel statistics: opacity distributions (all hand surfels, those visible in
+some training view, object surfels), distances of hand surfels to the true
+hand surface (visible and hidden apart), of object surfels to the true object
+surface (and the share inside it), and the object's per-frame pose error.
+`bench/contact_oracles.py` prints all of it; `dytact_core.benchmark` reports
+a subset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import trimesh
+
+from dytact_core.capture import Capture
+from dytact_core.contact import contact_values, frame_maps, nearest_kdtree, surface_distance_kdtree
+from dytact_core.errors import CaptureError
+from dytact_core.evaluate import _face_samples, contact_metrics
+from dytact_core.fit.config import FitConfig
+from dytact_core.fit.model import DyTactModel, posed_vertices
+from dytact_core.geometry import MeshDistance
+from dytact_core.hands import load_hand_model
+from dytact_core.metrics import binary_iou_f1
+from dytact_core.pipeline import ObjectSurface, scene_object_surface
+from dytact_core.synth.mesh_render import rasterize_mesh
+
+# A surfel counts as seen by a camera when it lies at most this far behind the
+# nearest true surface along the camera ray (metres): hand surfels sit 1-2 mm
+# off the true skin, and an occluder in front is centimetres thick.
+VISIBLE_DEPTH_TOLERANCE = 0.003
+
+
+@dataclass(frozen=True)
+class FrameSurfels:
+    """One frame of a fitted model, as numpy arrays (world coordinates, metres).
+
+    hands : side -> (means (N, 3), face_ids (N,), opacities (N,))
+    objects : (M, 3) every object surfel centre; object_opacities : (M,)
+    surface : the object surfels as the fit's readout sees them
+    """
+
+    hands: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
+    objects: np.ndarray
+    object_opacities: np.ndarray
+    surface: ObjectSurface
+
+    def object_distance(self, points: np.ndarray) -> np.ndarray:  # (P, 3) -> (P,)
+        """Distance of `points` to the fitted object, by the fit's readout."""
+        s = self.surface
+        if s.normals is None:
+            return nearest_kdtree(points, s.centres)[0]
+        return surface_distance_kdtree(points, s.centres, s.normals, s.radii)
+
+
+@torch.no_grad()
+def model_frames(model: DyTactModel, frames: range | list[int], config: FitConfig | None = None) -> list[FrameSurfels]:
+    """The model's surfels at every frame in `frames` (`config`: the readout, default centres)."""
+    config = config or FitConfig()
+    out = []
+    for j in frames:
+        scene = model.scene(j)
+        means = scene.means.double().cpu().numpy()
+        opac = scene.opacities.double().cpu().numpy()
+        hands = {}
+        for side in model.sides:
+            sl = scene.slice(f"hand_{side}")
+            hands[side] = (means[sl], model.hands[side].params["face_ids"].cpu().numpy(), opac[sl])
+        obj = [g for g in scene.groups if g.kind == "object"]
+        out.append(FrameSurfels(
+            hands=hands,
+            objects=np.concatenate([means[g.start:g.stop] for g in obj]),
+            object_opacities=np.concatenate([opac[g.start:g.stop] for g in obj]),
+            surface=scene_object_surface(scene, config),
+        ))
+    return out
+
+
+def _true_object(capture: Capture, frame: int) -> np.ndarray:  # (Vo, 3) world
+    gt = capture.gt
+    pose = gt.object_poses[frame]
+    return gt.object_vertices @ pose[:3, :3].T + pose[:3, 3]
+
+
+# Surface errors are measured exactly up to this distance and reported capped
+# there (metres); the exact search cost grows with the square of it.
+STAT_DISTANCE_CAP = 0.02
+
+
+def _object_distance(capture: Capture, max_distance: float):
+    """points (P, 3) world, frame -> (P,) unsigned distance to the true object, inf from `max_distance` on."""
+    gt = capture.gt
+    mesh = MeshDistance(gt.object_vertices, gt.object_faces, max_distance=max_distance)
+
+    def distance(points: np.ndarray, frame: int) -> np.ndarray:
+        pose = gt.object_poses[frame]
+        return mesh((points - pose[:3, 3]) @ pose[:3, :3])
+
+    return distance
+
+
+def _surfel_vertex_map(face_ids: np.ndarray, c: np.ndarray, faces: np.ndarray, num_vertices: int) -> np.ndarray:
+    return frame_maps(face_ids, c, faces, num_vertices)[1]
+
+
+def _mesh_vertex_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float) -> np.ndarray:
+    """Per-vertex c of a hand mesh from the distances of its face samples (the baseline's rule)."""
+    pts = _face_samples(vertices, faces).reshape(-1, 3)
+    per_face = contact_values(distance(pts), tau).reshape(-1, 6).mean(axis=1)
+    return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0])[1]
+
+
+def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
+                surfels: list[FrameSurfels] | None = None,
+                hand_model: str = "procedural", mano_dir: str | None = None) -> dict[str, dict[str, np.ndarray]]:
+    """Per-frame per-vertex contact maps of every readout.
+
+    Returns
+    -------
+    readout name -> side -> (T, V) float64 contact values c per frame
+    """
+    gt = _require_gt(capture)
+    tau = config.tau
+    T = capture.num_frames
+    surfels = surfels or model_frames(model, range(T), config)
+    true_dist = _object_distance(capture, tau)
+    out: dict[str, dict[str, np.ndarray]] = {k: {} for k in READOUTS}
+    for side in model.sides:
+        faces = model.hands[side].faces.cpu().numpy()
+        V = model.hands[side].num_vertices
+        hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
+        tracked = posed_vertices(hand, capture.hands[side], capture.source).double().numpy()
+        maps = {k: np.zeros((T, V)) for k in READOUTS}
+        for j, fs in enumerate(surfels):
+            means, fid, _ = fs.hands[side]
+            fitted_obj = fs.object_distance
+            maps["DyTact"][j] = _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V)
+            maps["fitted hand vs true object"][j] = _surfel_vertex_map(
+                fid, contact_values(true_dist(means, j), tau), faces, V)
+            maps["true hand vs fitted object"][j] = _mesh_vertex_map(gt.hand_vertices[side][j], faces, fitted_obj, tau)
+            maps["MANO vs fitted object"][j] = _mesh_vertex_map(tracked[j], faces, fitted_obj, tau)
+            maps["MANO baseline"][j] = _mesh_vertex_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
+        for k in READOUTS:
+            out[k][side] = maps[k]
+    return out
+
+
+READOUTS = ("MANO baseline", "MANO vs fitted object", "DyTact", "fitted hand vs true object",
+            "true hand vs fitted object")
+
+
+def _prf(pred: np.ndarray, true: np.ndarray) -> tuple[float, float, float]:
+    tp = float(np.sum(pred & true))
+    p = tp / max(float(pred.sum()), 1.0) if pred.any() else (1.0 if not true.any() else 0.0)
+    r = tp / max(float(true.sum()), 1.0) if true.any() else 1.0
+    f1 = binary_iou_f1(pred, true)[1]
+    return p, r, f1
+
+
+def score_maps(capture: Capture, maps: dict[str, np.ndarray], hand_model: str = "procedural",
+               mano_dir: str | None = None, rendered: bool = True) -> dict[str, float]:
+    """Scores of one readout's per-frame maps (side -> (T, V)), averaged over sides.
+
+    Keys: "F1" (rendered MANUS, accumulated; NaN when `rendered` is False),
+    "vertex F1", "vertex P", "vertex R" (accumulated, per vertex), "instant P",
+    "instant R", "instant F1" (every frame and vertex pooled).
+    """
+    gt = _require_gt(capture)
+    acc = {s: m.sum(axis=0) for s, m in maps.items()}
+    rows = []
+    manus = contact_metrics(acc, capture, hand_model=hand_model, mano_dir=mano_dir) if rendered else None
+    for side, m in maps.items():
+        pa, ra, fa = _prf(np.clip(acc[side], 0, 1) >= 0.5, np.clip(gt.accumulated[side], 0, 1) >= 0.5)
+        pi, ri, fi = _prf(m >= 0.5, gt.contact_value[side] >= 0.5)
+        rows.append({"F1": manus[side]["f1"] if manus else float("nan"), "vertex F1": fa, "vertex P": pa,
+                     "vertex R": ra, "instant P": pi, "instant R": ri, "instant F1": fi})
+    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+
+
+def instant_f1(capture: Capture, maps: dict[str, np.ndarray]) -> float:
+    """Pooled per-frame per-vertex F1 of side -> (T, V) contact maps (binarised at 0.5)."""
+    gt = _require_gt(capture)
+    return float(np.mean([binary_iou_f1(m >= 0.5, gt.contact_value[s] >= 0.5)[1] for s, m in maps.items()]))
+
+
+def visible_mask(capture: Capture, points: np.ndarray, frame: int) -> np.ndarray:
+    """(P,) bool: the point is seen by at least one training camera at `frame`,
+    judged against a z-buffer of the true hands and object."""
+    gt = _require_gt(capture)
+    verts = [gt.hand_vertices[s][frame] for s in sorted(gt.hand_vertices)] + [_true_object(capture, frame)]
+    faces = [gt.hand_faces[s] for s in sorted(gt.hand_vertices)] + [gt.object_faces]
+    offsets = np.cumsum([0] + [len(v) for v in verts[:-1]])
+    V = np.concatenate(verts)
+    F = np.concatenate([f + o for f, o in zip(faces, offsets)])
+    seen = np.zeros(len(points), dtype=bool)
+    for cam in capture.cameras:
+        depth = rasterize_mesh(V, F, cam).depth
+        uv, z = cam.project(points)
+        ij = np.floor(np.nan_to_num(uv, nan=-1.0)).astype(np.int64)
+        inside = (z > 0) & (ij[:, 0] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height)
+        front = np.zeros(len(points), dtype=bool)
+        front[inside] = z[inside] <= depth[ij[inside, 1], ij[inside, 0]] + VISIBLE_DEPTH_TOLERANCE
+        seen |= front
+    return seen
+
+
+def _quantiles(x: np.ndarray) -> dict[str, float]:
+    if x.size == 0:
+        return {"median": float("nan"), "p90": float("nan")}
+    return {"median": float(np.median(x)), "p90": float(np.quantile(x, 0.9))}
+
+
+def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameSurfels] | None = None,
+                      frames: list[int] | None = None) -> dict[str, float]:
+    """Opacity and surface-error statistics of a fitted model (distances in mm,
+    capped at STAT_DISTANCE_CAP).
+
+    `frames` (default: every frame) are the frames whose surfels are measured;
+    the visibility test renders the true scene from every training camera at
+    each of them, the slowest part.
+    """
+    gt = _require_gt(capture)
+    frames = list(range(capture.num_frames)) if frames is None else list(frames)
+    surfels = surfels or model_frames(model, range(capture.num_frames))
+    obj_mesh = trimesh.Trimesh(gt.object_vertices, gt.object_faces, process=False)
+    obj_dist = _object_distance(capture, STAT_DISTANCE_CAP)
+    centroid = gt.object_vertices.mean(axis=0)
+    vis_op, hid_op, d_vis, d_hid, d_obj, inside, pose_err = [], [], [], [], [], [], []
+    for j in frames:
+        fs = surfels[j]
+        for side, (means, _, opac) in fs.hands.items():
+            seen = visible_mask(capture, means, j)
+            hand = MeshDistance(gt.hand_vertices[side][j], gt.hand_faces[side], max_distance=STAT_DISTANCE_CAP)
+            d = np.minimum(hand(means), STAT_DISTANCE_CAP) * 1e3
+            vis_op.append(opac[seen])
+            hid_op.append(opac[~seen])
+            d_vis.append(d[seen])
+            d_hid.append(d[~seen])
+        d_obj.append(np.minimum(obj_dist(fs.objects, j), STAT_DISTANCE_CAP) * 1e3)
+        pose = gt.object_poses[j]
+        local = (fs.objects - pose[:3, 3]) @ pose[:3, :3]
+        inside.append(obj_mesh.contains(local))
+        # The fitted object's canonical frame is the world at frame 0, so its pose
+        # moves the object's frame-0 centroid where the true pose moves it.
+        fitted = model.objects[0].pose_matrix(j).detach().double().numpy()
+        at0 = gt.object_poses[0][:3, :3] @ centroid + gt.object_poses[0][:3, 3]
+        moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
+        pose_err.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
+    hand_op = np.concatenate([np.concatenate(vis_op), np.concatenate(hid_op)])
+    vis_op, d_vis, d_hid, d_obj = (np.concatenate(x) for x in (vis_op, d_vis, d_hid, d_obj))
+    obj_op = np.concatenate([surfels[j].object_opacities for j in frames])
+    return {
+        "hand opacity median": float(np.median(hand_op)),
+        "hand opacity > 0.5": float(np.mean(hand_op > 0.5)),
+        "visible hand opacity median": float(np.median(vis_op)) if vis_op.size else float("nan"),
+        "visible hand share": float(vis_op.size / max(hand_op.size, 1)),
+        "object opacity median": float(np.median(obj_op)),
+        "object opacity > 0.5": float(np.mean(obj_op > 0.5)),
+        "visible hand surfel to true hand mm median": _quantiles(d_vis)["median"],
+        "visible hand surfel to true hand mm p90": _quantiles(d_vis)["p90"],
+        "hidden hand surfel to true hand mm median": _quantiles(d_hid)["median"],
+        "hidden hand surfel to true hand mm p90": _quantiles(d_hid)["p90"],
+        "object surfel to true object mm median": _quantiles(d_obj)["median"],
+        "object surfel to true object mm p90": _quantiles(d_obj)["p90"],
+        "object surfels inside true object": float(np.mean(np.concatenate(inside))),
+        "object pose error mm median": float(np.median(pose_err)),
+        "object pose error mm max": float(np.max(pose_err)),
+        "object pose error mm per frame": pose_err,
+    }
+
+
+def _require_gt(capture: Capture):
+    if capture.gt is None:
+        raise CaptureError(f"{capture.source}: the diagnosis needs ground truth (gt.npz), the capture has none")
+    return capture.gt
+
+
+def decomposition(capture: Capture, model: DyTactModel, config: FitConfig, rendered: bool = True,
+                  stats_frames: list[int] | None = None) -> dict[str, dict]:
+    """Every readout's scores and the surfel statistics: {"readouts": {name: scores},
+    "per_frame": {name: [instant F1 per frame]}, "surfels": stats}. `config` is the
+    fit's: its readout, tau and hand model."""
+    hand_model, mano_dir = config.hand_model, config.mano_dir
+    surfels = model_frames(model, range(capture.num_frames), config)
+    maps = oracle_maps(capture, model, config, surfels, hand_model, mano_dir)
+    gt = _require_gt(capture)
+    readouts = {name: score_maps(capture, m, hand_model, mano_dir, rendered) for name, m in maps.items()}
+    per_frame = {}
+    for name, m in maps.items():
+        per_frame[name] = [
+            float(np.mean([binary_iou_f1(m[s][j] >= 0.5, gt.contact_value[s][j] >= 0.5)[1] for s in m]))
+            for j in range(capture.num_frames)
+        ]
+    stats = surfel_statistics(capture, model, surfels, stats_frames)
+    per_frame["object pose error mm"] = stats.pop("object pose error mm per frame")
+    return {"readouts": readouts, "per_frame": per_frame,
+            "surfels": stats}
+
+
+def format_decomposition(result: dict) -> str:
+    """Markdown tables of :func:`decomposition`'s result."""
+    cols = ("F1", "vertex F1", "vertex P", "vertex R", "instant F1", "instant P", "instant R")
+    lines = ["| readout | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    for name, s in result["readouts"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{s[c]:.3f}" for c in cols) + " |")
+    lines += ["", "| per-frame instant F1 | " + " | ".join(str(j) for j in range(len(result["per_frame"]["DyTact"])))
+              + " |", "|---|" + "---|" * len(result["per_frame"]["DyTact"])]
+    for name in ("MANO baseline", "DyTact", "object pose error mm"):
+        lines.append(f"| {name} | " + " | ".join(f"{v:.2f}" for v in result["per_frame"][name]) + " |")
+    lines += ["", "| surfel statistic | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.3f} |" for k, v in result["surfels"].items()]
+    return "\n".join(lines)
+
+
+__all__ = ["READOUTS", "decomposition", "format_decomposition", "instant_f1", "model_frames", "oracle_maps",
+           "score_maps", "surfel_statistics", "visible_mask"]

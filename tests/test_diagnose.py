@@ -1,0 +1,76 @@
+"""The contact diagnosis: its oracle readouts agree with the benchmark's definitions."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dytact_core.diagnose import decomposition, format_decomposition, model_frames, oracle_maps, visible_mask
+from dytact_core.errors import CaptureError
+from dytact_core.evaluate import mano_baseline
+from dytact_core.fit import init_state, preset
+from dytact_core.synth import SynthConfig, generate_capture
+
+
+@pytest.fixture(scope="module")
+def capture():
+    return generate_capture(SynthConfig(views=3, heldout_views=1, frames=5, width=64, height=64, seed=3))
+
+
+@pytest.fixture(scope="module")
+def model(capture):
+    return init_state(capture, preset("tiny")).model
+
+
+def test_baseline_readout_is_the_benchmark_baseline(capture, model):
+    maps = oracle_maps(capture, model, preset("tiny"))
+    expected = mano_baseline(capture)
+    for side, per_frame in maps["MANO baseline"].items():
+        np.testing.assert_allclose(per_frame.sum(axis=0), expected[side], rtol=1e-12, atol=1e-12)
+
+
+def test_true_hand_against_true_object_would_be_perfect(capture, model):
+    # The "true hand vs fitted object" readout with the object surfels replaced by
+    # dense samples of the true object reproduces the ground-truth maps closely.
+    surfels = model_frames(model, range(capture.num_frames))
+    gt = capture.gt
+    import trimesh
+
+    from dytact_core.pipeline import ObjectSurface
+
+    mesh = trimesh.Trimesh(gt.object_vertices, gt.object_faces, process=False)
+    dense = np.asarray(trimesh.sample.sample_surface_even(mesh, 40000, seed=0)[0])
+    for j, fs in enumerate(surfels):
+        pose = gt.object_poses[j]
+        world = dense @ pose[:3, :3].T + pose[:3, 3]
+        surfels[j] = fs.__class__(fs.hands, world, np.ones(len(world)), ObjectSurface(world, None, None))
+    maps = oracle_maps(capture, model, preset("tiny"), surfels)
+    for side, per_frame in maps["true hand vs fitted object"].items():
+        truth = gt.contact_value[side]
+        # The readout averages c over face samples, the truth is per vertex: close, not equal.
+        assert np.abs(per_frame - truth).mean() < 0.02
+        assert ((per_frame >= 0.5) == (truth >= 0.5)).mean() > 0.97
+
+
+def test_visible_mask_sees_the_front_and_not_the_inside(capture):
+    gt = capture.gt
+    cam = capture.cameras[0]
+    pose = gt.object_poses[0]
+    centre = gt.object_vertices.mean(axis=0) @ pose[:3, :3].T + pose[:3, 3]
+    # A point between the camera and the scene is in front of everything.
+    in_front = centre + 0.5 * (cam.center - centre)
+    seen = visible_mask(capture, np.stack([in_front, centre]), 0)
+    assert seen.tolist() == [True, False]
+
+
+def test_decomposition_runs_and_formats(capture, model):
+    result = decomposition(capture, model, preset("tiny"), rendered=False, stats_frames=[0, 4])
+    assert set(result["readouts"]) >= {"MANO baseline", "DyTact"}
+    assert len(result["per_frame"]["DyTact"]) == capture.num_frames
+    assert 0.0 < result["surfels"]["hand opacity median"] < 1.0
+    assert "| DyTact |" in format_decomposition(result)
+
+
+def test_diagnosis_needs_ground_truth(capture, model):
+    bare = capture.__class__(**{**capture.__dict__, "gt": None})
+    with pytest.raises(CaptureError, match=r"needs ground truth \(gt.npz\)"):
+        oracle_maps(bare, model, preset("tiny"))
