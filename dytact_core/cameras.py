@@ -139,6 +139,8 @@ class Camera:
 
     @classmethod
     def from_dict(cls, d: dict, where: str = "camera") -> "Camera":
+        if not isinstance(d, dict):
+            raise CalibrationError(f"{where}: camera entry must be an object, got {str(d)[:80]!r}")
         missing = [k for k in ("name", "width", "height", "K", "R", "t") if k not in d]
         if missing:
             raise CalibrationError(f"{where}: camera entry is missing field(s) {missing}")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -326,6 +327,8 @@ class Capture:
         for t, s in enumerate(stamps):
             if isinstance(s, bool) or not isinstance(s, (int, np.integer)):
                 raise CaptureError(f"{src}/capture.json: field 'stamps_ns' has non-integer value {s!r} at frame {t}")
+            if s < 0:
+                raise CaptureError(f"{src}/capture.json: field 'stamps_ns' has negative value {s} at frame {t}")
         for t in range(1, len(stamps)):
             if stamps[t] <= stamps[t - 1]:
                 raise CaptureError(f"{src}/capture.json: field 'stamps_ns' does not increase at frame {t}: "
@@ -420,8 +423,11 @@ def read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
             return {k: data[k] for k in data.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise CaptureError(f"{path}: not a readable npz file ({exc})") from None
+    # zipfile raises NotImplementedError for an unknown compression and
+    # RuntimeError for an encrypted member; zlib and EOF errors for torn data.
+    except (OSError, ValueError, EOFError, NotImplementedError, RuntimeError, zipfile.BadZipFile,
+            zlib.error) as exc:
+        raise CaptureError(f"{path}: not a readable npz file ({type(exc).__name__}: {exc})") from None
 
 
 def write_png(path: Path, image: np.ndarray) -> None:
@@ -443,7 +449,9 @@ def read_png(path: Path, rgb: bool) -> np.ndarray:
     if not path.is_file():
         raise CaptureError(f"{path}: file is missing")
     flag = cv2.IMREAD_COLOR if rgb else cv2.IMREAD_GRAYSCALE
-    img = cv2.imdecode(np.frombuffer(path.read_bytes(), dtype=np.uint8), flag)
+    data = path.read_bytes()
+    # cv2 raises on an empty buffer and returns None on other undecodable bytes.
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag) if data else None
     if img is None:
         raise CaptureError(f"{path}: not a readable PNG image")
     return np.ascontiguousarray(img[..., ::-1]) if rgb else img
@@ -500,14 +508,19 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         if parts[0] == "format":
             fmt = parts[1]
         elif parts[0] == "element":
-            in_vertex = parts[1] == "vertex"
+            in_vertex = len(parts) > 1 and parts[1] == "vertex"
             if in_vertex:
+                if len(parts) != 3 or not parts[2].isdigit():
+                    raise CaptureError(f"{path}: header line {line.strip()!r}: the vertex count must be "
+                                       "an integer >= 0")
                 count = int(parts[2])
             elif not props:
                 elements_before = True
         elif parts[0] == "property" and in_vertex:
-            if parts[1] == "list":
+            if len(parts) > 1 and parts[1] == "list":
                 raise CaptureError(f"{path}: field 'vertex' has a list property {parts[-1]!r}, not supported")
+            if len(parts) != 3:
+                raise CaptureError(f"{path}: header line {line.strip()!r}: expected 'property TYPE NAME'")
             if parts[1] not in _PLY_TYPES:
                 raise CaptureError(f"{path}: field {parts[2]!r} has unknown PLY type {parts[1]!r}")
             props.append((parts[2], _PLY_TYPES[parts[1]]))
@@ -600,6 +613,24 @@ def _save_gt(gt: GroundTruth, root: Path) -> None:
                 write_png(root / "gt" / "heldout_masks" / cam.name / f"{t:06d}.png", gt.heldout_masks[t][c])
 
 
+def _is_int(v: object) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+# The form of each header field, checked before anything is read by it.
+_HEADER_FIELDS = (
+    ("num_frames", lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    ("num_cameras", lambda v: _is_int(v) and v >= 0, "an integer >= 0"),
+    ("camera_names", lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v), "a list of names"),
+    ("stamps_ns", lambda v: isinstance(v, list) and all(_is_int(x) and x >= 0 for x in v),
+     "a list of integer nanoseconds >= 0"),
+    ("hands", lambda v: isinstance(v, list) and all(x in SIDES for x in v), f"a list of sides from {list(SIDES)}"),
+    ("has_masks", lambda v: isinstance(v, bool), "true or false"),
+    ("has_gt", lambda v: isinstance(v, bool), "true or false"),
+    ("meta", lambda v: isinstance(v, dict), "an object"),
+)
+
+
 def _read_header(root: Path) -> dict:
     path = root / "capture.json"
     if not path.is_file():
@@ -618,6 +649,9 @@ def _read_header(root: Path) -> dict:
     for key in ("num_frames", "num_cameras", "camera_names", "stamps_ns", "hands", "has_masks", "has_gt"):
         if key not in header:
             raise CaptureError(f"{path}: field {key!r} is missing")
+    for key, ok, expected in _HEADER_FIELDS:
+        if key in header and not ok(header[key]):
+            raise CaptureError(f"{path}: field {key!r} is {str(header[key])[:80]!r}, expected {expected}")
     if len(header["stamps_ns"]) != header["num_frames"]:
         raise CaptureError(f"{path}: field 'stamps_ns' has {len(header['stamps_ns'])} entries, "
                            f"field 'num_frames' is {header['num_frames']}")
@@ -692,6 +726,8 @@ def _load_gt(root: Path, T: int) -> GroundTruth:
     for key in ("tau", "object_vertices", "object_faces", "object_poses"):
         if key not in arrays:
             raise CaptureError(f"{path}: field {key!r} is missing")
+    if arrays["tau"].shape != () or arrays["tau"].dtype.kind not in "fiu" or not np.isfinite(arrays["tau"]):
+        raise CaptureError(f"{path}: field 'tau' must be one finite number, got {arrays['tau']!r}")
     sides = [s for s in SIDES if f"{s}_hand_vertices" in arrays]
     for side in sides:
         for key in ("hand_faces", "distance"):

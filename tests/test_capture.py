@@ -4,10 +4,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from dytact_core.cameras import dome_rig, save_cameras
 from dytact_core.capture import (
@@ -277,6 +280,81 @@ def test_non_integer_stamp():
         cap.validate()
 
 
+def test_negative_stamp():
+    cap = make_capture()
+    cap.frames[0].stamp_ns = -5
+    with pytest.raises(CaptureError, match=r"field 'stamps_ns' has negative value -5 at frame 0"):
+        cap.validate()
+
+
+@pytest.mark.parametrize("key,value,match", [
+    ("stamps_ns", "123", r"field 'stamps_ns' is '123', expected a list of integer nanoseconds >= 0"),
+    ("stamps_ns", [-1, 5, 9], r"field 'stamps_ns' is '\[-1, 5, 9\]', expected a list of integer nanoseconds"),
+    ("hands", "right", r"field 'hands' is 'right', expected a list of sides from \['left', 'right'\]"),
+    ("num_frames", "3", r"field 'num_frames' is '3', expected an integer >= 0"),
+    ("camera_names", [1, 2], r"field 'camera_names' is '\[1, 2\]', expected a list of names"),
+    ("has_masks", "yes", r"field 'has_masks' is 'yes', expected true or false"),
+    ("meta", [], r"field 'meta' is '\[\]', expected an object"),
+])
+def test_header_fields_of_the_wrong_form(tmp_path, key, value, match):
+    root = _saved(tmp_path)
+    header = json.loads((root / "capture.json").read_text())
+    header[key] = value
+    (root / "capture.json").write_text(json.dumps(header))
+    with pytest.raises(CaptureError, match=r"capture\.json: " + match):
+        load_capture(root)
+
+
+def test_camera_entry_that_is_not_an_object(tmp_path):
+    root = _saved(tmp_path)
+    data = json.loads((root / "cameras.json").read_text())
+    data["cameras"][1] = 7
+    (root / "cameras.json").write_text(json.dumps(data))
+    with pytest.raises(CaptureError, match=r"cameras\.json: cameras\[1\]: camera entry must be an object, got '7'"):
+        load_capture(root)
+
+
+@pytest.mark.parametrize("header,match", [
+    ("element vertex abc", r"header line 'element vertex abc': the vertex count must be an integer >= 0"),
+    ("element vertex -2", r"header line 'element vertex -2': the vertex count must be an integer"),
+    ("element vertex 1\nproperty float", r"header line 'property float': expected 'property TYPE NAME'"),
+])
+def test_ply_header_damage(tmp_path, header, match):
+    (tmp_path / "o.ply").write_text(f"ply\nformat ascii 1.0\n{header}\nproperty float x\nend_header\n0\n")
+    with pytest.raises(CaptureError, match=r"o\.ply: " + match):
+        read_ply(tmp_path / "o.ply")
+
+
+@pytest.mark.parametrize("tau", [np.array([0.004, 0.005]), np.array(np.nan), np.array("x")])
+def test_ground_truth_tau_must_be_one_number(tmp_path, tau):
+    root = _saved(tmp_path)
+    arrays = read_npz(root / "gt.npz")
+    arrays["tau"] = tau
+    write_npz(root / "gt.npz", arrays)
+    with pytest.raises(CaptureError, match=r"gt\.npz: field 'tau' must be one finite number"):
+        load_capture(root)
+
+
+@pytest.mark.parametrize("rel", ["mano.npz", "images/cam0/000000.png"])
+def test_empty_and_truncated_files(tmp_path, rel):
+    root = _saved(tmp_path)
+    data = (root / rel).read_bytes()
+    for cut in (b"", data[:len(data) // 2]):
+        (root / rel).write_bytes(cut)
+        with pytest.raises(CaptureError, match=re.escape(rel) + r": not a readable"):
+            load_capture(root)
+
+
+def test_npz_with_an_unknown_compression_method(tmp_path):
+    root = _saved(tmp_path)
+    data = bytearray((root / "mano.npz").read_bytes())
+    entry = data.rfind(b"PK\x01\x02")  # the last central-directory entry; its method is at +10
+    data[entry + 10] = 99
+    (root / "mano.npz").write_bytes(bytes(data))
+    with pytest.raises(CaptureError, match=r"mano\.npz: not a readable npz file \(NotImplementedError"):
+        load_capture(root)
+
+
 def test_unknown_version(tmp_path):
     root = _saved(tmp_path)
     header = json.loads((root / "capture.json").read_text())
@@ -419,3 +497,80 @@ def test_images_array_needs_equal_sizes():
         f.masks = None
     with pytest.raises(CaptureError, match=r"field 'masks' of frame 0 is None"):
         cap.masks_array(0)
+
+
+# ---------------------------------------------------------------------------
+# Fuzz: a mutated capture folder gives a CaptureError or a valid capture, never another exception
+# ---------------------------------------------------------------------------
+_JSON_FILES = ("capture.json", "cameras.json", "gt/heldout_cameras.json")
+_JSON = st.recursive(st.none() | st.booleans() | st.integers(-2**70, 2**70) | st.floats() | st.text(max_size=8),
+                     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=6), inner,
+                                                                                  max_size=3), max_leaves=6)
+
+
+def _json_paths(node, prefix=()):
+    """Every (key/index path) into a JSON document, the root included."""
+    yield prefix
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield from _json_paths(v, prefix + (k,))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield from _json_paths(v, prefix + (i,))
+
+
+def _mutate(root: Path, files: list[str], mutation: tuple) -> None:
+    kind, which, where, value, byte = mutation
+    if kind == "json":
+        path = root / _JSON_FILES[which % len(_JSON_FILES)]
+        try:
+            doc = json.loads(path.read_text())
+        except (OSError, ValueError):  # already deleted or broken by an earlier mutation
+            return
+        paths = list(_json_paths(doc))
+        target = paths[int(where * (len(paths) - 1))]
+        if not target:
+            doc = value
+        else:
+            node = doc
+            for k in target[:-1]:
+                node = node[k]
+            node[target[-1]] = value
+        path.write_text(json.dumps(doc))
+        return
+    path = root / files[which % len(files)]
+    if not path.exists():
+        return
+    data = bytearray(path.read_bytes())
+    if kind == "delete":
+        path.unlink()
+    elif kind == "truncate":
+        path.write_bytes(bytes(data[:int(where * len(data))]))
+    elif data:  # overwrite one byte
+        data[min(int(where * len(data)), len(data) - 1)] = byte
+        path.write_bytes(bytes(data))
+
+
+_MUTATION = st.tuples(st.sampled_from(["json", "json", "delete", "truncate", "byte", "byte"]),
+                      st.integers(0, 10**6), st.floats(0, 1), _JSON, st.integers(0, 255))
+
+
+@pytest.fixture(scope="module")
+def fuzz_source(tmp_path_factory) -> Path:
+    return save_capture(make_capture(), tmp_path_factory.mktemp("fuzz") / "cap")
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(mutations=st.lists(_MUTATION, min_size=1, max_size=3))
+def test_fuzzed_capture_folders_give_capture_errors_only(fuzz_source, tmp_path, mutations):
+    root = tmp_path / "cap"
+    if root.exists():
+        shutil.rmtree(root)
+    shutil.copytree(fuzz_source, root)
+    files = sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+    for m in mutations:
+        _mutate(root, files, m)
+    try:
+        load_capture(root)
+    except CaptureError:
+        pass
