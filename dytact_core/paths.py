@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 from dytact_core.errors import ConfigError, DytactError
 
@@ -74,7 +74,8 @@ def refuse_existing(path: str | Path, overwrite: bool) -> None:
 
 
 @contextmanager
-def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
+def atomic_output(path: str | Path, overwrite: bool = False,
+                  inputs: Sequence[str | Path] = ()) -> Iterator[Path]:
     """Write an output (file or folder) whole or not at all.
 
     Yields a path with the same name as `path` inside a fresh temporary
@@ -84,25 +85,48 @@ def atomic_output(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     So `path` is always the old result, the new one, or (for a moment, when
     a folder replaces another) absent, never a mix of both.
 
+    Parameters
+    ----------
+    path : the output
+    overwrite : replace an existing output
+    inputs : what the command reads; an output that is or holds one of them
+        (or the working directory) is refused, since replacing it would
+        delete the input
+
     Raises
     ------
     ConfigError
         `path` exists and `overwrite` is false (see :func:`refuse_existing`),
-        or nothing can be written beside it; both before anything is written.
+        it holds an input, or nothing can be written beside it; all before
+        anything is written.
     """
-    path = Path(path)
-    refuse_existing(path, overwrite)
+    shown = Path(path)
+    # abspath, not resolve: a symbolic link as the output is replaced itself.
+    path = Path(os.path.abspath(shown))
+    if path == Path(path.anchor):
+        raise ConfigError(f"{shown}: not a file or folder that an output can replace")
+    for held in (*inputs, Path.cwd()):
+        if _inside(Path(held), path):
+            raise ConfigError(f"{shown}: the output holds {held}, which replacing it would delete; "
+                              "choose another output")
+    refuse_existing(shown, overwrite)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot write the output there ({exc.strerror or exc})") from None
+        raise ConfigError(f"{shown}: cannot write the output there ({exc.strerror or exc})") from None
     try:
         new = staging / path.name
         yield new
         _swap_in(new, path, staging)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _inside(inner: Path, outer: Path) -> bool:
+    """Whether `inner` is `outer` or lies under it (links followed)."""
+    inner, outer = inner.resolve(), outer.resolve()
+    return inner == outer or outer in inner.parents
 
 
 def _swap_in(new: Path, path: Path, staging: Path) -> None:

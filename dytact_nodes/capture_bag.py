@@ -200,7 +200,7 @@ def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: b
     header = json.loads((capture_dir / "capture.json").read_text())
     gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
     first = int(capture.frames[0].stamp_ns)
-    with atomic_output(out, overwrite) as staged:
+    with atomic_output(out, overwrite, inputs=[capture_dir]) as staged:
         writer = BagWriter(staged, compression=compression, chunk_size=chunk_size)
         try:
             write_capture(writer, capture, tf_static=tf_static)
@@ -442,7 +442,7 @@ def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int 
     from dytact_core.capture import load_capture, save_capture
 
     out_dir = Path(out_dir)
-    with atomic_output(out_dir, overwrite) as staged:
+    with atomic_output(out_dir, overwrite, inputs=[bag]) as staged:
         with BagReader(bag) as reader:
             result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
         save_capture(result.capture, staged)

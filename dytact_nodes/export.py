@@ -229,7 +229,7 @@ def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: st
     arrays = bag_arrays(bag, tau)
     if input_bag is not None:
         _add_input_mano(arrays, input_bag)
-    with atomic_output(out, overwrite) as staged:
+    with atomic_output(out, overwrite, inputs=[bag] + ([input_bag] if input_bag is not None else [])) as staged:
         (write_npz if fmt == "npz" else write_hdf5)(staged, arrays)
     return arrays
 

@@ -164,3 +164,33 @@ def test_fit_with_contacts_npz_as_a_folder_fails_before_fitting(tmp_path, dytact
     assert dytact(["fit", str(cap), "--out", str(tmp_path / "out"), "--preset", "tiny"]) == 2
     captured = capsys.readouterr()
     assert "out: output exists already, not overwriting" in captured.err and "fitting" not in captured.out
+
+
+def test_an_output_that_holds_an_input_or_the_working_directory_is_refused(tmp_path, dytact, capsys,
+                                                                           monkeypatch):
+    src = make_capture_dir(tmp_path / "a")
+    bag = src / "inside.mcap"
+    assert dytact(["bag", "from-capture", str(src), str(tmp_path / "c.mcap")]) == 0
+    (tmp_path / "c.mcap").rename(bag)
+    before = tree_hash(src)
+    assert dytact(["bag", "to-capture", "--overwrite", str(bag), str(src)]) == 2
+    assert f"{src}: the output holds {bag}, which replacing it would delete" in capsys.readouterr().err
+    assert dytact(["fit", str(src), "--out", str(src), "--overwrite", "--preset", "tiny"]) == 2
+    assert f"{src}: the output holds {src}" in capsys.readouterr().err
+    monkeypatch.chdir(src)
+    with pytest.raises(ConfigError, match=r"the output holds .*which replacing it would delete"):
+        with atomic_output(Path(".."), overwrite=True):
+            raise AssertionError("the block must not run")
+    with pytest.raises(ConfigError, match=r"/: not a file or folder that an output can replace"):
+        with atomic_output(Path("/"), overwrite=True):
+            raise AssertionError("the block must not run")
+    assert tree_hash(src) == before
+
+
+def test_a_symbolic_link_as_the_output_is_replaced_not_its_target(tmp_path):
+    target = _old_folder(tmp_path / "target")
+    (tmp_path / "link").symlink_to(target)
+    with atomic_output(tmp_path / "link", overwrite=True) as staged:
+        staged.write_text("new")
+    assert (tmp_path / "link").read_text() == "new" and not (tmp_path / "link").is_symlink()
+    assert sorted(p.name for p in target.iterdir()) == ["keep.txt", "old.txt"]

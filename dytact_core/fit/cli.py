@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     capture = load_capture(args.capture)
     capture.validate()
     # Entered before fitting: an existing or unwritable --out fails now, not after the fit.
-    with atomic_output(args.out, args.overwrite) as staged:
+    with atomic_output(args.out, args.overwrite, inputs=[args.capture]) as staged:
         staged.mkdir()
         print(f"fitting {args.capture}: {capture.num_frames} frames, {capture.num_cameras} cameras, "
               f"hands {sorted(capture.hands)}, preset {config.preset}, {config.iterations} steps per window")
