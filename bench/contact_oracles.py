@@ -41,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--load", type=Path, default=None, help="diagnose this checkpoint instead of fitting")
     p.add_argument("--readout", action="append", default=[], metavar="KEY=VALUE",
                    help="diagnose with another readout than the fit's, e.g. readout=disks")
+    p.add_argument("--stats-every", type=int, default=1,
+                   help="measure the surfel statistics on every n-th frame (they render the true scene)")
     p.add_argument("--no-render", action="store_true", help="skip the rendered (MANUS) F1")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     args = p.parse_args(argv)
@@ -65,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     views = heldout_metrics(state.model, capture, backend=state.config.backend)
     t0 = time.perf_counter()
     config = state.config.override(**parse_overrides(args.readout))
-    result = decomposition(capture, state.model, config, rendered=not args.no_render)
+    result = decomposition(capture, state.model, config, rendered=not args.no_render,
+                           stats_frames=list(range(0, capture.num_frames, args.stats_every)))
     result["fit"] = {"seconds": seconds, "psnr": views["psnr"], "ssim": views["ssim"],
                      "surfels": state.model.num_surfels()}
     print(f"fit: {seconds:.0f} s, held-out PSNR {views['psnr']:.2f} dB, SSIM {views['ssim']:.3f}, "

@@ -36,7 +36,7 @@ import trimesh
 
 from dytact_core.capture import Capture
 from dytact_core.contact import contact_values, frame_maps, nearest_kdtree, surface_distance_kdtree
-from dytact_core.errors import CaptureError
+from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.evaluate import _face_samples, contact_metrics
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, posed_vertices
@@ -133,8 +133,9 @@ def _mesh_vertex_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: flo
 
 def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
                 surfels: list[FrameSurfels] | None = None,
-                hand_model: str = "procedural", mano_dir: str | None = None) -> dict[str, dict[str, np.ndarray]]:
-    """Per-frame per-vertex contact maps of every readout.
+                hand_model: str = "procedural", mano_dir: str | None = None,
+                readouts: tuple[str, ...] = ()) -> dict[str, dict[str, np.ndarray]]:
+    """Per-frame per-vertex contact maps of the `readouts` (default: all of READOUTS).
 
     Returns
     -------
@@ -145,24 +146,51 @@ def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
     T = capture.num_frames
     surfels = surfels or model_frames(model, range(T), config)
     true_dist = _object_distance(capture, tau)
-    out: dict[str, dict[str, np.ndarray]] = {k: {} for k in READOUTS}
+    wanted = readouts or READOUTS
+    unknown = sorted(set(wanted) - set(READOUTS))
+    if unknown:
+        raise ConfigError(f"oracle_maps: unknown readout(s) {unknown}, expected some of {READOUTS}")
+    out: dict[str, dict[str, np.ndarray]] = {k: {} for k in wanted}
     for side in model.sides:
         faces = model.hands[side].faces.cpu().numpy()
         V = model.hands[side].num_vertices
         hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
         tracked = posed_vertices(hand, capture.hands[side], capture.source).double().numpy()
-        maps = {k: np.zeros((T, V)) for k in READOUTS}
+        maps = {k: np.zeros((T, V)) for k in wanted}
         for j, fs in enumerate(surfels):
             means, fid, _ = fs.hands[side]
             fitted_obj = fs.object_distance
-            maps["DyTact"][j] = _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V)
-            maps["fitted hand vs true object"][j] = _surfel_vertex_map(
-                fid, contact_values(true_dist(means, j), tau), faces, V)
-            maps["true hand vs fitted object"][j] = _mesh_vertex_map(gt.hand_vertices[side][j], faces, fitted_obj, tau)
-            maps["MANO vs fitted object"][j] = _mesh_vertex_map(tracked[j], faces, fitted_obj, tau)
-            maps["MANO baseline"][j] = _mesh_vertex_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
-        for k in READOUTS:
+            readout = {
+                "DyTact": lambda: _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V),
+                "fitted hand vs true object": lambda: _surfel_vertex_map(
+                    fid, contact_values(true_dist(means, j), tau), faces, V),
+                "true hand vs fitted object": lambda: _mesh_vertex_map(gt.hand_vertices[side][j], faces,
+                                                                       fitted_obj, tau),
+                "MANO vs fitted object": lambda: _mesh_vertex_map(tracked[j], faces, fitted_obj, tau),
+            }
+            for k in wanted:
+                if k != "MANO baseline":
+                    maps[k][j] = readout[k]()
+        for k in wanted:
             out[k][side] = maps[k]
+    if "MANO baseline" in wanted:
+        out["MANO baseline"] = baseline_maps(capture, tau, hand_model, mano_dir)
+    return out
+
+
+def baseline_maps(capture: Capture, tau: float, hand_model: str = "procedural",
+                  mano_dir: str | None = None) -> dict[str, np.ndarray]:
+    """side -> (T, V) per-frame contact maps of the MANO baseline: the tracked mesh
+    against the true object, by the rule of `evaluate.mano_baseline` (which sums them)."""
+    _require_gt(capture)
+    true_dist = _object_distance(capture, tau)
+    out = {}
+    for side, mano in capture.hands.items():
+        hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
+        tracked = posed_vertices(hand, mano, capture.source).double().numpy()
+        faces = hand.faces.numpy()
+        out[side] = np.stack([_mesh_vertex_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
+                              for j in range(capture.num_frames)])
     return out
 
 
@@ -261,10 +289,12 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         pose = gt.object_poses[j]
         local = (fs.objects - pose[:3, 3]) @ pose[:3, :3]
         inside.append(obj_mesh.contains(local))
-        # The fitted object's canonical frame is the world at frame 0, so its pose
-        # moves the object's frame-0 centroid where the true pose moves it.
+    # The fitted object's canonical frame is the world at frame 0, so its pose
+    # moves the object's frame-0 centroid where the true pose moves it.
+    at0 = gt.object_poses[0][:3, :3] @ centroid + gt.object_poses[0][:3, 3]
+    for j in range(capture.num_frames):
         fitted = model.objects[0].pose_matrix(j).detach().double().numpy()
-        at0 = gt.object_poses[0][:3, :3] @ centroid + gt.object_poses[0][:3, 3]
+        pose = gt.object_poses[j]
         moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
         pose_err.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
     hand_op = np.concatenate([np.concatenate(vis_op), np.concatenate(hid_op)])
@@ -333,5 +363,5 @@ def format_decomposition(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["READOUTS", "decomposition", "format_decomposition", "instant_f1", "model_frames", "oracle_maps",
+__all__ = ["READOUTS", "baseline_maps", "decomposition", "format_decomposition", "instant_f1", "model_frames", "oracle_maps",
            "score_maps", "surfel_statistics", "visible_mask"]

@@ -263,12 +263,16 @@ def penetration_loss(
     normals: Tensor,  # [V, 3] its outward unit vertex normals
     radius: float,
     scale: float,
+    margin: float = 0.0,
 ) -> Tensor:
-    """Mean depth of object points inside the hand, over the points within `radius` of it.
+    """Mean depth beyond `margin` of object points inside the hand, over the points
+    within `radius` of it.
 
     A point's signed distance is its offset from the nearest hand vertex along
-    that vertex's outward normal; negative means inside the skin. Depths are in
-    units of `scale` (the contact threshold), so 1 means tau deep. The
+    that vertex's outward normal; negative means inside the skin. Skin gives
+    way where it presses on an object, so the template mesh may sink `margin`
+    metres into it unpenalised. Depths are in units of `scale` (the contact
+    threshold), so 1 means tau deep. The
     nearest vertex is found without gradient; the loss moves the points and
     the mesh apart along the normal. Points deeper than `radius` are not
     judged (the nearest vertex may then be on the far side of a finger).
@@ -286,7 +290,7 @@ def penetration_loss(
         return points.sum() * 0.0 + vertices.sum() * 0.0
     p, i = points[near], idx[near]
     signed = ((p - vertices[i]) * normals[i]).sum(-1)
-    return F.relu(-signed).mean() / scale
+    return F.relu(-signed - margin).mean() / scale
 
 
 def temporal_smoothness(values: Tensor) -> Tensor:  # [T, D] -> scalar
@@ -320,6 +324,7 @@ class LossWeights:
     penetration: float = 0.0
     pose_smooth: float = 0.0
     penetration_radius: float = 0.006
+    penetration_margin: float = 0.0
     lambda_dssim: float = 0.2
     position_threshold: float = 1.0
     scale_threshold: float = 0.6

@@ -3,14 +3,22 @@ from __future__ import annotations
 
 import json
 
-from dytact_core.benchmark import ROWS, BenchCase, rewrite_report, run_benchmark, targets
+import numpy as np
+import pytest
+
+from dytact_core.benchmark import ROWS, BenchCase, error_closed, rewrite_report, run_benchmark, targets
 from dytact_core.fit import preset
 from dytact_core.synth import SynthConfig
 
 
-def _rows(f1_base: float, f1: float, psnr: float = 31.0, surfels: int = 1000, mb: float = 1.0) -> dict:
-    dytact = {"F1": f1, "PSNR": psnr, "surfels": surfels, "MB": mb}
-    return {"MANO baseline": {"F1": f1_base}, **{name: dict(dytact) for name in ROWS[1:]}}
+def _rows(base: float, f1: float, psnr: float = 31.0, surfels: int = 1000, mb: float = 1.0, instant: float = 0.7,
+          opacity: float = 0.8, worst: float | None = None) -> dict:
+    dytact = {"F1": f1, "vertex F1": f1, "instant F1": instant, "PSNR": psnr, "opacity": opacity,
+              "surfels": surfels, "MB": mb}
+    low = worst if worst is not None else f1
+    seeds = [dict(dytact), dict(dytact, **{"F1": low, "vertex F1": low})]
+    return {"MANO baseline": {"F1": base, "vertex F1": base, "instant F1": 0.5},
+            "DyTact full": dict(dytact, seeds=seeds), **{name: dict(dytact) for name in ROWS[2:]}}
 
 
 def _status(lines: list[str]) -> list[str]:
@@ -18,22 +26,33 @@ def _status(lines: list[str]) -> list[str]:
 
 
 def test_targets_report_each_target_met_or_not():
-    good = {"a": _rows(0.4, 0.65), "b": _rows(0.3, 0.61)}
-    assert _status(targets(good, seconds=60)) == ["met"] * 6
-    bad = {"a": _rows(0.4, 0.65), "b": _rows(0.5, 0.55, psnr=25.0, surfels=20_001, mb=14.0)}
-    assert _status(targets(bad, seconds=31 * 60)) == ["not met"] * 6
-    text = "\n".join(targets(bad, seconds=31 * 60))
-    assert "a 1.62x; b 1.10x" in text and "b 25.0 dB" in text and "31.0 min" in text
+    # 1 - 0.7 (1 - 0.4) = 0.58 and 1 - 0.7 (1 - 0.6) = 0.72 are the F1s that close 30%.
+    good = {"a": _rows(0.4, 0.59), "b": _rows(0.6, 0.73, psnr=28.5)}
+    assert _status(targets(good, seconds=60)) == ["met"] * 10
+    bad = {"a": _rows(0.4, 0.57, worst=0.39, instant=0.5, opacity=0.4),
+           "b": _rows(0.6, 0.71, psnr=27.0, surfels=20_001, mb=14.0, worst=0.5)}
+    assert _status(targets(bad, seconds=46 * 60)) == ["not met"] * 10
+    text = "\n".join(targets(bad, seconds=46 * 60))
+    assert "a 0.570 vs 0.400 (+28%)" in text and "b 27.0 dB" in text and "46.0 min" in text
+    assert "worst 0.390" in text
+
+
+def test_error_closed_by_hand():
+    assert error_closed(0.58, 0.4) == pytest.approx(0.3)
+    assert error_closed(0.3, 0.4) == pytest.approx(-1 / 6)
 
 
 def test_tiny_benchmark_end_to_end(tmp_path):
     case = BenchCase("tiny grasp", SynthConfig(frames=5, views=3, heldout_views=1, width=48, height=48, seed=3))
     cfg = preset("tiny", iterations=4)
-    results = run_benchmark(tmp_path, cfg, [case], log=lambda s: None)
+    results = run_benchmark(tmp_path, cfg, [case], log=lambda s: None, seeds=(0, 1))
     rows = results["tiny grasp"]
     assert set(ROWS) <= set(rows)
     for name in ROWS[1:]:
         assert 0.0 <= rows[name]["F1"] <= 1.0 and rows[name]["surfels"] > 0 and rows[name]["fit s/frame"] > 0
+        assert 0.0 <= rows[name]["instant F1"] <= 1.0 and 0.0 < rows[name]["opacity"] < 1.0
+    assert [r["seed"] for r in rows["DyTact full"]["seeds"]] == [0, 1]
+    assert rows["DyTact full"]["F1"] == pytest.approx(np.median([r["F1"] for r in rows["DyTact full"]["seeds"]]))
     report = (tmp_path / "report.md").read_text()
     assert "| tiny grasp | w/o refinement |" in report and "## Targets" in report
     assert (tmp_path / "tiny_grasp_right_contact.png").stat().st_size > 0

@@ -320,3 +320,34 @@ def test_shape_correction_and_geometric_priors_take_part_in_the_fit(tiny_capture
     assert "penetration" in logged and "pose_smooth" in logged
     with pytest.raises(ConfigError, match=r"'hand_shape_refine' needs hand_pose_refine=true"):
         preset("tiny", hand_shape_refine=True)
+
+
+@pytest.mark.parametrize("truth", ["current", "copied"])
+def test_retracking_keeps_a_good_pose_and_replaces_a_bad_one(tiny_capture, truth):
+    """Images rendered at frame 1's true pose: re-tracking keeps that pose when the
+    frame already holds it, and takes the previous frame's pose when that is the
+    truth and the frame drifted 3 cm away."""
+    from dytact_core.fit.window import render_views, retrack_objects
+
+    cfg = preset("tiny", hand_pose_refine=False)
+    state = init_state(tiny_capture, cfg)
+    model, obj = state.model, state.model.objects[0]
+    data = FitData.from_capture(tiny_capture, cfg)
+    with torch.no_grad():
+        model.vertices_right[:] += 1.0  # hands a metre away: only copy and current compete
+        obj.pose_trans[1] = torch.tensor([0.0, 0.02, 0.0]) if truth == "current" else obj.pose_trans[0]
+        expected = obj.pose_matrix(1).detach().clone()
+        data.images[1] = render_views(model, 1, data.viewmats, data.Ks, data.width, data.height)
+        if truth == "copied":
+            obj.pose_trans[1] += torch.tensor([0.03, 0.0, 0.0])
+    retrack_objects(state, data, 1, 2)
+    torch.testing.assert_close(obj.pose_matrix(1), expected, atol=1e-6, rtol=0)
+
+
+def test_paper_preset_runs_a_few_steps(tiny_capture):
+    # The GPU preset (8 x 256 refinement MLP, 5 surfels per face) must not rot on CPU-only CI.
+    cfg = preset("paper", iterations=3, log_every=1, threads=1)
+    state = fit_window(tiny_capture, (0, tiny_capture.num_frames), config=cfg, progress=False)
+    assert state.window_step == 3 and len(state.history) == 3
+    assert all(np.isfinite(r["loss"]) for r in state.history)
+    assert state.model.refine is not None and state.model.num_surfels() >= 5 * state.model.hands["right"].num_faces

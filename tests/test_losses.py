@@ -248,6 +248,9 @@ def test_penetration_loss_by_hand():
     loss.backward()
     # Only the inside point is pushed, outward along the normal.
     assert float(pts.grad[0] @ d) < 0 and torch.count_nonzero(pts.grad[1:]) == 0
+    # With a 1.5 mm margin only the 0.5 mm beyond it counts.
+    margin = penetration_loss(pts.detach(), v, n, radius=0.006, scale=0.004, margin=0.0015)
+    torch.testing.assert_close(margin, torch.tensor(0.0005 / 2 / 0.004, dtype=torch.float64), atol=1e-9, rtol=0)
 
 
 def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():

@@ -81,6 +81,9 @@ class FitConfig:
     object_surfels : how many object init points to keep (random subset), 0 = all
     object_follow_distance : a new frame's object pose follows the rigid motion of
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
+    retrack : fractions of a window's steps at which every frame's object pose is
+        chosen again from its current pose and the poses carried from the
+        previous frame, by the training images (() = never)
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
     tau : contact threshold (metres, MANUS: 4 mm)
@@ -113,6 +116,7 @@ class FitConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01
+    retrack: tuple[float, ...] = ()
     cameras_per_step: int = 0
     image_scale: float = 1.0
     tau: float = 0.004

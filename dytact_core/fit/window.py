@@ -275,6 +275,8 @@ def fit_window(
     while state.window_step < total:
         if stop_after is not None and steps_run >= stop_after:
             break
+        if state.window_step in _retrack_steps(cfg):
+            retrack_objects(state, data, start, stop)
         record = _train_step(state, data, start, stop)
         state.window_step += 1
         state.step += 1
@@ -291,6 +293,11 @@ def fit_window(
     if checkpoint_path:
         save_checkpoint(state, checkpoint_path)
     return state
+
+
+def _retrack_steps(cfg: FitConfig) -> set[int]:
+    """Window steps before which the object poses are re-tracked (`FitConfig.retrack`)."""
+    return {int(round(f * cfg.iterations)) for f in cfg.retrack if 0 < f < 1}
 
 
 def _rebuild_pose_optimizers(state: FitState) -> None:
@@ -316,26 +323,65 @@ def _begin_window(state: FitState, start: int, stop: int, data: FitData | None =
     state.window = (start, stop)
     state.window_step = 0
     # Pose moments from the last window would keep moving its frames' poses.
+    _clear_pose_moments(state)
+
+
+def _clear_pose_moments(state: FitState) -> None:
     for name, opts in state.optimizers.items():
         if name.endswith("_pose"):
             for opt in opts.values():
                 opt.state.clear()
 
 
+@torch.no_grad()
+def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> None:
+    """Pick every window frame's object pose again, in frame order, with the model
+    as fitted so far: its current pose, or one carried from the previous frame
+    (copied, or moved with a hand that holds the object).
+
+    A window's poses are first chosen before any step, from an untrained
+    model and the tracked hands; an error there grows frame after frame and
+    is too large for the photometric gradients to undo (they move a pose by
+    a few millimetres in a fit). With opaque, aligned hands the images tell
+    the candidates apart much better.
+    """
+    cfg = state.config
+    for j in range(max(start, 1), stop):
+        score = _image_error(state.model, data, j, cfg)
+        for obj in state.model.objects:
+            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True)
+    _clear_pose_moments(state)
+
+
+# Pose candidates are scored on at most this many training views at half
+# resolution: a wrong pose is off by millimetres to centimetres, several
+# pixels even at half size, and scoring is 8x cheaper than at full size.
+SCORE_VIEWS, SCORE_SCALE = 4, 0.5
+
+
 def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfig) -> Callable[[], float]:
     """A callable: the mean absolute colour error of the model's render at `frame`,
-    as it stands when called, over every training view."""
+    as it stands when called, over up to SCORE_VIEWS evenly spread training views
+    at SCORE_SCALE of their size."""
+    C = data.viewmats.shape[0]
+    views = torch.linspace(0, C - 1, min(SCORE_VIEWS, C)).round().long().unique()
+    w, h = max(1, round(data.width * SCORE_SCALE)), max(1, round(data.height * SCORE_SCALE))
+    Ks = data.Ks[views].clone()
+    Ks[:, 0] *= w / data.width
+    Ks[:, 1] *= h / data.height
+    target = data.images[frame, views].permute(0, 3, 1, 2)
+    target = torch.nn.functional.interpolate(target, size=(h, w), mode="area").permute(0, 2, 3, 1)
+
     def score() -> float:
         with torch.no_grad():
-            render = render_views(model, frame, data.viewmats, data.Ks, data.width, data.height,
-                                  config.background, config.backend)
-            return float((render - data.images[frame].to(render)).abs().mean())
+            render = render_views(model, frame, data.viewmats[views], Ks, w, h, config.background, config.backend)
+            return float((render - target.to(render)).abs().mean())
     return score
 
 
 @torch.no_grad()
 def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float,
-                     score: Callable[[], float] | None = None) -> None:
+                     score: Callable[[], float] | None = None, keep_current: bool = False) -> None:
     """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
     carried along by a tracked hand that holds it.
 
@@ -355,7 +401,11 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     directions from its centre is below 0.9; a box held from above measures
     0.72-0.79, a fingertip touch close to 1) and move rigidly (Kabsch
     residual below `follow_distance` / 3). follow_distance = 0 always copies.
+    With `keep_current` (and `score`), the frame's current pose is a candidate
+    too: re-tracking a frame that has been fitted keeps its pose unless a
+    pose carried from the previous frame renders closer.
     """
+    current = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
     obj.init_pose_from_previous(frame)
     if follow_distance <= 0:
         return
@@ -379,7 +429,8 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
             if residual > follow_distance / 3:  # the fingers move on their own: opening or closing
                 continue
         candidates.append((int(near.sum()), R, t))
-    if not candidates:
+    keep_current = keep_current and score is not None
+    if not candidates and not keep_current:
         return
     pose = obj.pose_matrix(frame - 1).double().numpy()
     copied = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
@@ -390,11 +441,12 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     if score is None:
         best = moved_poses[0]  # the hand with the most vertices at the object
     else:
+        options = ([current] if keep_current else []) + [copied] + moved_poses
         errors = []
-        for q, t in [copied] + moved_poses:
+        for q, t in options:
             obj.pose_quats[frame], obj.pose_trans[frame] = q, t
             errors.append(score())
-        best = ([copied] + moved_poses)[int(np.argmin(errors))]
+        best = options[int(np.argmin(errors))]
     obj.pose_quats[frame], obj.pose_trans[frame] = best
 
 
@@ -521,7 +573,8 @@ def _penetration(model: DyTactModel, scene: Scene, frame: int, cfg: FitConfig) -
     for side in model.sides:
         verts = model.hand_vertices(side, frame)
         normals = mesh_vertex_normals(verts, model.hands[side].faces)
-        parts.append(penetration_loss(objects, verts, normals, cfg.losses.penetration_radius, cfg.tau))
+        parts.append(penetration_loss(objects, verts, normals, cfg.losses.penetration_radius, cfg.tau,
+                                      cfg.losses.penetration_margin))
     return torch.stack(parts).mean()
 
 
