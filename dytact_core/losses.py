@@ -59,16 +59,19 @@ def ssim_map(
         raise ConfigError(f"ssim: padding must be 'same' or 'valid', got {padding!r}")
     d = img1.shape[-1]
     x, y = img1.permute(0, 3, 1, 2), img2.permute(0, 3, 1, 2)
-    window = gaussian_window(window_size, sigma, x.dtype).to(x.device).expand(d, 1, window_size, window_size)
     pad = window_size // 2 if padding == "same" else 0
-
-    def blur(t: Tensor) -> Tensor:
-        return F.conv2d(t, window, padding=pad, groups=d)
-
-    mu1, mu2 = blur(x), blur(y)
-    s11 = blur(x * x) - mu1 * mu1
-    s22 = blur(y * y) - mu2 * mu2
-    s12 = blur(x * y) - mu1 * mu2
+    # The window is the outer product of a 1D Gaussian, so the 2D blur is a
+    # column pass then a row pass (2 w instead of w^2 products per pixel; zero
+    # padding commutes with it), and the five blurred maps go through one call.
+    g = gaussian_window(window_size, sigma, torch.float64).sum(dim=1).to(x)
+    stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)
+    c = stack.shape[1]
+    blurred = F.conv2d(stack, g.view(1, 1, -1, 1).expand(c, 1, window_size, 1), padding=(pad, 0), groups=c)
+    blurred = F.conv2d(blurred, g.view(1, 1, 1, -1).expand(c, 1, 1, window_size), padding=(0, pad), groups=c)
+    mu1, mu2, e11, e22, e12 = blurred.split(d, dim=1)
+    s11 = e11 - mu1 * mu1
+    s22 = e22 - mu2 * mu2
+    s12 = e12 - mu1 * mu2
     num = (2 * mu1 * mu2 + SSIM_C1) * (2 * s12 + SSIM_C2)
     den = (mu1 * mu1 + mu2 * mu2 + SSIM_C1) * (s11 + s22 + SSIM_C2)
     return (num / den).permute(0, 2, 3, 1)

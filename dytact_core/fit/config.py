@@ -35,6 +35,7 @@ class LearningRates:
     hand_pose: float = 2e-3
     hand_transl: float = 2e-4
     hand_shape: float = 1e-2
+    shading: float = 5e-3
     refine: float = 1e-4
 
 
@@ -73,6 +74,8 @@ class FitConfig:
     hand_opacity_init, object_opacity_init : starting opacity of the hand and
         object surfels (2DGS starts every splat at 0.1)
     refine : the time-dependent refinement MLP; use_refine=False is the ablation
+    shading : surfel colours are albedos lit by a learnt static SH irradiance of
+        their world normals (dytact_core.surfels.shading); False: plain colours
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
         (axis-angle of every joint, translation), posed through LBS; the paper
         keeps the tracked MANO fixed (False)
@@ -113,6 +116,7 @@ class FitConfig:
     use_refine: bool = True
     hand_pose_refine: bool = False
     hand_shape_refine: bool = False
+    shading: bool = False
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01

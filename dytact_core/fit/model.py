@@ -28,6 +28,7 @@ from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.fit.config import FitConfig
 from dytact_core.hands import HandModel, load_hand_model
 from dytact_core.surfels import HandSurfels, ObjectSurfels, RefinementMLP, face_frames, surfel_normals
+from dytact_core.surfels.shading import Lighting, outward
 
 SIDES = ("left", "right")
 
@@ -107,6 +108,7 @@ class DyTactModel(nn.Module):
         source: str = "capture",
         mano: dict[str, Tensor] | None = None,  # side -> [T, 3 + P + 10 + 3] tracked parameters
         shape_refine: bool = False,
+        shading: bool = False,
     ) -> None:
         super().__init__()
         self.source = source
@@ -132,6 +134,7 @@ class DyTactModel(nn.Module):
             self.shape_delta = nn.ParameterDict({s: nn.Parameter(torch.zeros(10)) for s in mano})
         self.objects = nn.ModuleList(objects)
         self.refine = refine
+        self.lighting = Lighting() if shading else None
 
     @classmethod
     def from_capture(cls, capture: Capture, config: FitConfig) -> "DyTactModel":
@@ -178,7 +181,7 @@ class DyTactModel(nn.Module):
             )
         model = cls(hands, models, verts, objects, refine, source=capture.source,
                     mano=mano if config.hand_pose_refine else None,
-                    shape_refine=config.hand_shape_refine)
+                    shape_refine=config.hand_shape_refine, shading=config.shading)
         model.init_colors_from_images(capture)
         return model
 
@@ -313,6 +316,13 @@ class DyTactModel(nn.Module):
             groups.append(Group(f"object{i}", "object", start, start + m.shape[0]))
             start += m.shape[0]
         cat = [torch.cat([p[k] for p in parts]) for k in range(5)]
+        if self.lighting is not None:
+            # Shading follows the geometry; it does not steer it.
+            normals = surfel_normals(cat[1].detach())
+            for g in groups:
+                if g.kind == "object":  # object surfel normals have no set side
+                    normals[g.start:g.stop] = outward(normals[g.start:g.stop], cat[0][g.start:g.stop].detach())
+            cat[4] = cat[4] * self.lighting(normals)
         return Scene(*cat, groups=groups, face_scales=face_scales)
 
     def group_params(self) -> dict[str, nn.ParameterDict]:

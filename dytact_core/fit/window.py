@@ -153,6 +153,8 @@ def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[st
     opts.update(_pose_optimizers(model, config))
     if model.refine is not None:
         opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
+    if model.lighting is not None:
+        opts["lighting"] = {"coeffs": _adam([model.lighting.coeffs], lr.shading)}
     if model.shape_delta is not None:
         opts["hand_shape"] = {s: _adam([model.shape_delta[s]], lr.hand_shape) for s in model.sides}
     return opts
