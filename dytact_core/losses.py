@@ -316,6 +316,12 @@ class LossWeights:
     term after step 3000 of 30000. Fits here are shorter, so the starts are
     fractions of the fit's iteration count: a term is active when
     step > round(start * total_steps).
+
+    Two terms are ours, not the paper's: `penetration` keeps the object
+    surfels out of the posed hand meshes beyond `penetration_margin` metres
+    of give in the skin (judged within `penetration_radius`), and
+    `pose_smooth` keeps consecutive frames' hand pose corrections close.
+    Both only act on what the pose correction and the object fit can move.
     """
 
     rgb: float = 1.0
@@ -324,10 +330,10 @@ class LossWeights:
     position: float = 0.01
     scale: float = 1.0
     isotropy: float = 0.1
-    penetration: float = 0.0
-    pose_smooth: float = 0.0
+    penetration: float = 1.0
+    pose_smooth: float = 1.0
     penetration_radius: float = 0.006
-    penetration_margin: float = 0.0
+    penetration_margin: float = 0.002
     lambda_dssim: float = 0.2
     position_threshold: float = 1.0
     scale_threshold: float = 0.6

@@ -14,7 +14,8 @@ is done (or ``end_grace`` seconds later), it publishes
 ``/dytact/contact/end_of_stream``.
 
 Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
-``mano_dir``, ``end_grace``.
+``mano_dir``, ``readout`` (disks|centres), ``readout_extent``,
+``readout_min_opacity`` (as in ``FitConfig``), ``end_grace``.
 """
 from __future__ import annotations
 
@@ -31,6 +32,10 @@ PARAMS = (
     Param("tau", 0.004, "contact threshold in metres (> 0)", positive),
     Param("hand_model", "procedural", "hand template the surfels are bound to", one_of("procedural", "mano")),
     Param("mano_dir", "", "folder with MANO_*.pkl for hand_model mano"),
+    Param("readout", "disks", "distance to the object surfels' disks or to their centres",
+          one_of("disks", "centres")),
+    Param("readout_extent", 1.0, "disk radius in standard deviations of the surfel (>= 0)", at_least(0.0)),
+    Param("readout_min_opacity", 0.0, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream",
           at_least(0.0)),
 )
@@ -48,7 +53,9 @@ class ContactNode(DytactNode):
         from .pipeline import ContactStage
         from .sync import Synchronizer
 
-        self.stage = ContactStage(self.param("tau"), self.param("hand_model"), self.param("mano_dir") or None)
+        self.stage = ContactStage(self.param("tau"), self.param("hand_model"), self.param("mano_dir") or None,
+                                  self.param("readout"), self.param("readout_extent"),
+                                  self.param("readout_min_opacity"))
         self.sync = Synchronizer([SURFELS_HAND, SURFELS_OBJECT], queue_size=64)
         self.pubs = {
             CONTACT_INSTANT: self.create_publisher(PointCloud2, CONTACT_INSTANT, topic_qos(CONTACT_INSTANT)),

@@ -156,6 +156,16 @@ def object_points_from_msg(msg: Any, where: str = SURFELS_OBJECT) -> np.ndarray:
     return _xyz(cloud)
 
 
+def object_surfels_from_msg(msg: Any, where: str = SURFELS_OBJECT) -> dict[str, np.ndarray]:
+    """Every object surfel of an object cloud, float64: positions (M, 3), normals
+    (M, 3), scales (M, 2) and opacity (M,), what a contact readout measures against."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, OBJECT_SURFEL_DTYPE, where)
+    return {"positions": _xyz(cloud), "normals": _xyz(cloud, "normal"),
+            "scales": np.stack([cloud["scale_u"], cloud["scale_v"]], axis=1).astype(np.float64),
+            "opacity": cloud["opacity"].astype(np.float64)}
+
+
 def poses_msg(poses: np.ndarray, stamp_ns: int) -> Any:  # [K, 4, 4] object -> world
     """``/dytact/object/poses``: one Pose per object."""
     from geometry_msgs.msg import Pose, PoseArray

@@ -48,7 +48,7 @@ from .messages import (
     diagnostics_msg,
     hand_surfels_from_msg,
     instant_msg,
-    object_points_from_msg,
+    object_surfels_from_msg,
     poses_msg,
     surfel_msgs,
     window_values,
@@ -332,10 +332,14 @@ class ContactStage:
     hand_model, mano_dir : which template the fitting node bound the surfels to
     """
 
-    def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None) -> None:
+    def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
+                 readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.0) -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
+        if readout not in ("centres", "disks"):
+            raise ConfigError(f"contact stage: readout must be 'centres' or 'disks', got {readout!r}")
         self.tau = float(tau)
+        self.readout = (readout, float(readout_extent), float(readout_min_opacity))
         self.hand_model = hand_model
         self.mano_dir = mano_dir
         self.accumulators: dict = {}
@@ -356,13 +360,17 @@ class ContactStage:
     def add(self, hand_msg: Any, object_msg: Any, stamp_ns: int) -> tuple[Published, dict]:
         """One frame; returns the messages to publish and side -> InstantContact."""
         from dytact_core.contact import instant_contacts
+        from dytact_core.pipeline import object_surface
 
         hands = hand_surfels_from_msg(hand_msg)
-        objects = object_points_from_msg(object_msg)
+        o = object_surfels_from_msg(object_msg)
+        readout, extent, min_opacity = self.readout
+        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout, extent, min_opacity)
         contacts = {}
         for side, h in hands.items():
-            contact, values = instant_contacts(h["positions"], h["normals"], h["face_id"], objects, side=side,
-                                               stamp_ns=stamp_ns, tau=self.tau)
+            contact, values = instant_contacts(h["positions"], h["normals"], h["face_id"], surface.centres, side=side,
+                                               stamp_ns=stamp_ns, tau=self.tau, object_normals=surface.normals,
+                                               object_radii=surface.radii)
             self._accumulator(side).add(h["face_id"], values)
             contacts[side] = contact
         self.frames += 1
@@ -449,7 +457,8 @@ def process(
     out = Path(out)
     if out.exists():
         raise BagError(f"{out}: output exists already, not overwriting")
-    contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir)
+    contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir,
+                           config.readout, config.readout_extent, config.readout_min_opacity)
     fit = FitStage(config, on_window=log)
     with BagReader(bag) as reader, BagWriter(out) as writer:
         inputs = bag_inputs(reader)

@@ -318,8 +318,8 @@ def test_shape_correction_and_geometric_priors_take_part_in_the_fit(tiny_capture
     assert not torch.equal(model.shape_delta["right"].detach(), before), "the shape correction never moved"
     logged = state.history[-1]
     assert "penetration" in logged and "pose_smooth" in logged
-    with pytest.raises(ConfigError, match=r"'hand_shape_refine' needs hand_pose_refine=true"):
-        preset("tiny", hand_shape_refine=True)
+    # Without the pose correction the tracked MANO is used as it is, shape included.
+    assert init_state(tiny_capture, preset("tiny", hand_pose_refine=False)).model.shape_delta is None
 
 
 @pytest.mark.parametrize("truth", ["current", "copied"])

@@ -259,7 +259,7 @@ def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():
     far = torch.full((4, 3), 1.0, requires_grad=True)
     for pts in (far, far[:0]):
         loss = penetration_loss(pts, v, n, radius=0.006, scale=0.004)
-        assert float(loss) == 0.0 and loss.requires_grad
+        assert float(loss.detach()) == 0.0 and loss.requires_grad
     with pytest.raises(ConfigError, match=r"penetration_loss: expected points \[M, 3\]"):
         penetration_loss(far[:, :2], v, n, 0.006, 0.004)
 

@@ -7,6 +7,7 @@ import pytest
 from dytact_core.contact import ContactAccumulator, InstantContact, instant_contacts
 from dytact_core.errors import BagError, ConfigError
 from dytact_core.evaluate import canonical_hand
+from dytact_core.pipeline import object_surface
 from dytact_nodes.bag import BagReader, BagWriter
 from dytact_nodes.capture_bag import camera_topics, mano_topic
 from dytact_nodes.messages import (
@@ -72,22 +73,29 @@ def test_surfel_cloud_errors(surfels):
         hand_surfels_from_msg(obj)
 
 
-def test_contact_stage_matches_direct_computation(surfels):
+@pytest.mark.parametrize("readout", ["centres", "disks"])
+def test_contact_stage_matches_direct_computation(surfels, readout):
     """The contact node's contacts from clouds equal instant_contacts on the model's arrays."""
     rng = np.random.default_rng(1)
-    stage = ContactStage(tau=0.004)
+    stage = ContactStage(tau=0.004, readout=readout)
     verts, faces = canonical_hand("right")
     acc = {s: ContactAccumulator(faces, len(verts), s) for s in ("left", "right")}
     objects = np.concatenate([surfels["object0"]["positions"], surfels["object1"]["positions"]])
     for frame in range(3):
-        moved = {k: dict(v, positions=(v["positions"] + rng.normal(scale=0.002, size=v["positions"].shape))
-                         .astype(np.float32).astype(np.float64)) for k, v in surfels.items()}
+        moved = {k: dict(v, positions=(v["positions"] + rng.normal(scale=0.002, size=v["positions"].shape)))
+                 for k, v in surfels.items()}
+        # The clouds carry float32: the direct computation starts from the same values.
+        moved = {k: {f: (a.astype(np.float32).astype(np.float64) if a.dtype.kind == "f" else a)
+                     for f, a in v.items()} for k, v in moved.items()}
         hand, obj = surfel_msgs(moved, 100 + frame)
         published, contacts = stage.add(hand, obj, 100 + frame)
-        objects = np.concatenate([moved["object0"]["positions"], moved["object1"]["positions"]])
+        o = {f: np.concatenate([moved["object0"][f], moved["object1"][f]])
+             for f in ("positions", "normals", "scales", "opacity")}
+        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout)
         for side in ("left", "right"):
             g = moved[f"hand_{side}"]
-            want, values = instant_contacts(g["positions"], g["normals"], g["face_id"], objects, side, 100 + frame)
+            want, values = instant_contacts(g["positions"], g["normals"], g["face_id"], surface.centres, side,
+                                            100 + frame, object_normals=surface.normals, object_radii=surface.radii)
             acc[side].add(g["face_id"], values)
             np.testing.assert_array_equal(contacts[side].distance, want.distance)
             np.testing.assert_array_equal(contacts[side].surfel_index, want.surfel_index)

@@ -72,27 +72,34 @@ class FitConfig:
         (None: $DYTACT_MANO_DIR)
     surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
     hand_opacity_init, object_opacity_init : starting opacity of the hand and
-        object surfels (2DGS starts every splat at 0.1)
+        object surfels. 2DGS starts every splat at 0.1 because a point cloud
+        says nothing about occupancy; surfels bound to a solid hand or sampled
+        on an object's surface start opaque (0.9)
     refine : the time-dependent refinement MLP; use_refine=False is the ablation
     shading : surfel colours are albedos lit by a learnt static SH irradiance of
-        their world normals (dytact_core.surfels.shading); False: plain colours
+        their world normals (dytact_core.surfels.shading; default True); False:
+        one fixed colour per surfel, as in the paper
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
-        (axis-angle of every joint, translation), posed through LBS; the paper
-        keeps the tracked MANO fixed (False)
+        (axis-angle of every joint, translation), posed through LBS (default
+        True); the paper keeps the tracked MANO fixed (False). The visible
+        parts of the hand correct the pose of the parts no camera sees
     hand_shape_refine : with hand_pose_refine, also learn one correction of each
-        hand's shape parameters (betas) for the whole sequence
+        hand's shape parameters (betas) for the whole sequence (default True;
+        without hand_pose_refine the tracked MANO is used as it is)
     object_surfels : how many object init points to keep (random subset), 0 = all
     object_follow_distance : a new frame's object pose follows the rigid motion of
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
     retrack : fractions of a window's steps at which every frame's object pose is
         chosen again from its current pose and the poses carried from the
-        previous frame, by the training images (() = never)
+        previous frame, by the training images (default (0.3, 0.6); () = never)
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
     tau : contact threshold (metres, MANUS: 4 mm)
-    readout : what a hand surfel's distance d is measured to: "centres", the
-        nearest object surfel centre (MANUS), or "disks", the nearest object
-        surfel's disk of radius `readout_extent` standard deviations
+    readout : what a hand surfel's distance d is measured to: "disks" (default),
+        the nearest object surfel's disk of radius `readout_extent` standard
+        deviations, the surface the surfels render; or "centres", the nearest
+        object surfel centre (MANUS), which overstates d by up to half the
+        spacing of the object surfels
     readout_min_opacity : object surfels fainter than this are left out of the
         readout (floaters); 0 keeps every surfel
     backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
@@ -111,20 +118,20 @@ class FitConfig:
     mano_dir: str | None = None
     surfels_per_face: int = 5
     position_var: float = 0.5
-    hand_opacity_init: float = 0.1
-    object_opacity_init: float = 0.1
+    hand_opacity_init: float = 0.9
+    object_opacity_init: float = 0.9
     use_refine: bool = True
-    hand_pose_refine: bool = False
-    hand_shape_refine: bool = False
-    shading: bool = False
+    hand_pose_refine: bool = True
+    hand_shape_refine: bool = True
+    shading: bool = True
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01
-    retrack: tuple[float, ...] = ()
+    retrack: tuple[float, ...] = (0.3, 0.6)
     cameras_per_step: int = 0
     image_scale: float = 1.0
     tau: float = 0.004
-    readout: str = "centres"
+    readout: str = "disks"
     readout_extent: float = 1.0
     readout_min_opacity: float = 0.0
     lr: LearningRates = field(default_factory=LearningRates)
@@ -150,8 +157,6 @@ class FitConfig:
         for name in ("hand_opacity_init", "object_opacity_init"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ConfigError(f"FitConfig: field {name!r} must be in (0, 1), got {getattr(self, name)!r}")
-        if self.hand_shape_refine and not self.hand_pose_refine:
-            raise ConfigError("FitConfig: field 'hand_shape_refine' needs hand_pose_refine=true")
         if self.stride and (not self.window or self.stride > self.window):
             raise ConfigError(f"FitConfig: field 'stride' must be in [1, window={self.window}], got {self.stride}")
         if self.hand_model not in ("procedural", "mano"):
