@@ -288,6 +288,25 @@ def targets(results: dict, seconds: float) -> list[str]:
     return out
 
 
+def ablation_lines(results: dict) -> list[str]:
+    """Markdown: each ablation's change against the full row, and whether the F1
+    change is larger than the spread of the full row's seeds (one seed per ablation)."""
+    out = ["## Ablations", "",
+           "Each ablation is one fit (the first seed); a change counts as beyond noise when it is larger "
+           "than the max - min spread of the full row's seeds on that capture.", "",
+           "| capture | row | F1 change | vertex F1 change | instant F1 change | F1 change beyond the seeds' spread |",
+           "|---|---|---|---|---|---|"]
+    for case, rows in results.items():
+        full = rows["DyTact full"]
+        spread = full.get("F1 spread") or 0.0
+        for name in ROWS[2:]:
+            d = {k: rows[name][k] - full[k] for k in ("F1", "vertex F1", "instant F1")}
+            beyond = "yes" if abs(d["F1"]) > spread else "no"
+            out.append(f"| {case} | {name} | {d['F1']:+.3f} | {d['vertex F1']:+.3f} | {d['instant F1']:+.3f} | "
+                       f"{beyond} (spread {spread:.3f}) |")
+    return out
+
+
 def rewrite_report(out: Path) -> None:
     """Write `out/report.md` again from `out/results.json` (no fitting)."""
     saved = json.loads((out / "results.json").read_text())
@@ -318,7 +337,7 @@ def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Pa
               "surfels and of the object surfels to the true surfaces. The full row is the median over "
               f"fitting seeds {', '.join(str(s['seed']) for s in next(iter(results.values()))['DyTact full'].get('seeds', []))}"
               " (spread: max - min); the ablations use the first seed.", ""]
-    lines += targets(results, seconds) + [""]
+    lines += targets(results, seconds) + [""] + ablation_lines(results) + [""]
     for case, rows in results.items():
         slug = rows["_meta"]["slug"]
         lines.append(f"## {case}")

@@ -1,4 +1,4 @@
-"""Loss terms of the DyTact fit (DESIGN section 4) and their paper weights.
+"""Loss terms of the DyTact fit and their paper weights.
 
 L = L_c + 100 L_d + 0.005 L_n + 0.01 L_p + 1 L_s + 0.1 L_i with
 L_c = 0.8 L1 + 0.2 (1 - SSIM). Images are channel-last [B, H, W, D] like

@@ -1,6 +1,6 @@
 """rosbag2-compatible MCAP bags: a writer and a streaming reader.
 
-The format (DESIGN.md section 7) is what ``ros2 bag record -s mcap`` writes
+The format (bags/README.md) is what ``ros2 bag record -s mcap`` writes
 on Jazzy: profile ``ros2``, message encoding ``cdr`` (bytes from
 ``rclpy.serialization``), schema encoding ``ros2msg`` with the full
 concatenated definition, channel metadata ``offered_qos_profiles`` (rosbag2

@@ -1,4 +1,4 @@
-"""Capture folder <-> bag, losslessly, under the DyTact topic contract (DESIGN.md section 7).
+"""Capture folder <-> bag, losslessly, under the DyTact topic contract (bags/README.md).
 
 A capture becomes, at each frame stamp (log time = header stamp = capture time):
 

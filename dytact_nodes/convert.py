@@ -1,6 +1,6 @@
 """Conversions between ROS 2 messages and DyTact's plain data, with no per-element loops.
 
-ROS types appear only here, at the edge (DESIGN.md section 7):
+ROS types appear only here, at the edge:
 
 - ``sensor_msgs/Image`` (rgb8, bgr8, mono8; rows padded to ``step``) <-> uint8 arrays;
 - ``sensor_msgs/CameraInfo`` + ``geometry_msgs/TransformStamped``
@@ -25,7 +25,7 @@ import numpy as np
 from dytact_core.cameras import Camera
 from dytact_core.errors import BagError, CalibrationError
 
-# MANO's 15 articulated joints, in parameter order (DESIGN.md section 2).
+# MANO's 15 articulated joints, in parameter order.
 JOINT_NAMES = (
     "index1", "index2", "index3", "middle1", "middle2", "middle3",
     "pinky1", "pinky2", "pinky3", "ring1", "ring2", "ring3",

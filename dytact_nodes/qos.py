@@ -1,4 +1,4 @@
-"""QoS profiles of the DyTact topic contract (DESIGN.md section 7, bags/README.md).
+"""QoS profiles of the DyTact topic contract (bags/README.md).
 
 Every topic is reliable and keep_last. Latched topics (camera extrinsics,
 the object cloud, the accumulated contact map, ``/tf_static``) are

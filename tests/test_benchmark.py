@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from dytact_core.benchmark import ROWS, BenchCase, error_closed, rewrite_report, run_benchmark, targets
+from dytact_core.benchmark import ROWS, BenchCase, ablation_lines, error_closed, rewrite_report, run_benchmark, targets
 from dytact_core.fit import preset
 from dytact_core.synth import SynthConfig
 
@@ -37,6 +37,15 @@ def test_targets_report_each_target_met_or_not():
     assert "worst 0.390" in text
 
 
+def test_ablation_lines_compare_with_the_full_row_and_its_spread():
+    rows = _rows(0.4, 0.6)
+    rows["DyTact full"]["F1 spread"] = 0.05
+    rows["w/o refinement"].update({"F1": 0.7, "vertex F1": 0.58, "instant F1": 0.6})
+    lines = ablation_lines({"a": rows})
+    assert "| a | w/o refinement | +0.100 | -0.020 | -0.100 | yes (spread 0.050) |" in lines
+    assert "| a | w/o contact-guided density | +0.000 | +0.000 | +0.000 | no (spread 0.050) |" in lines
+
+
 def test_error_closed_by_hand():
     assert error_closed(0.58, 0.4) == pytest.approx(0.3)
     assert error_closed(0.3, 0.4) == pytest.approx(-1 / 6)
@@ -54,7 +63,7 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     assert [r["seed"] for r in rows["DyTact full"]["seeds"]] == [0, 1]
     assert rows["DyTact full"]["F1"] == pytest.approx(np.median([r["F1"] for r in rows["DyTact full"]["seeds"]]))
     report = (tmp_path / "report.md").read_text()
-    assert "| tiny grasp | w/o refinement |" in report and "## Targets" in report
+    assert "| tiny grasp | w/o refinement |" in report and "## Targets" in report and "## Ablations" in report
     assert (tmp_path / "tiny_grasp_right_contact.png").stat().st_size > 0
     assert (tmp_path / "tiny_grasp_views.png").stat().st_size > 0
     assert json.loads((tmp_path / "results.json").read_text())["results"]["tiny grasp"]["_meta"]["frames"] == 5

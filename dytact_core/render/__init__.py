@@ -9,7 +9,7 @@ per pixel with the chosen backend and assembles the maps:
 - ``"gsplat"``: ``gsplat.rasterization_2dgs`` on CUDA (``_gsplat``);
 - ``"auto"``: gsplat for CUDA tensors when it is installed, else the CPU kernel.
 
-The conventions are those of gsplat's ``rasterization_2dgs`` (DESIGN.md §3);
+The conventions are those of gsplat's ``rasterization_2dgs``;
 the module docstrings of ``_project`` and ``_torch`` give the exact formulas.
 """
 from __future__ import annotations
