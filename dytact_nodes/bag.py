@@ -479,11 +479,7 @@ class BagReader:
         file = self.files[i]
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise BagError(f"{file}: not an MCAP file (bad magic)")
-        body = self._top_record(f, _OP_HEADER)
-        try:
-            profile, _ = _read_str(memoryview(body), 0) if body is not None else ("", 0)
-        except (ValueError, struct.error):
-            profile = ""
+        profile = self._header_profile(f, file)
         if profile != PROFILE:
             raise BagError(f"{file}: MCAP profile {profile!r}, expected {PROFILE!r}")
         try:
@@ -498,15 +494,26 @@ class BagReader:
             self._scan_definitions(i)
 
     @staticmethod
-    def _top_record(f: io.BufferedReader, opcode: int) -> bytes | None:
+    def _header_profile(f: io.BufferedReader, file: Path) -> str:
+        """The profile in the header record after the magic; a cut or malformed header is a BagError."""
+        size = os.fstat(f.fileno()).st_size
+        damaged = f"{file}: damaged or truncated MCAP file ({size} bytes)"
         head = f.read(_RECORD_HEAD.size)
         if len(head) < _RECORD_HEAD.size:
-            return None
+            raise BagError(f"{damaged}: it ends {len(head)} bytes into the header record, "
+                           f"which needs {_RECORD_HEAD.size} for its opcode and length")
         op, n = _RECORD_HEAD.unpack(head)
-        if op != opcode or n > _remaining(f):
-            return None
-        body = f.read(n)
-        return body if len(body) == n else None
+        if op != _OP_HEADER:
+            raise BagError(f"{damaged}: the first record has opcode {op:#x}, not the header's {_OP_HEADER:#x}")
+        if n > _remaining(f):
+            raise BagError(f"{damaged}: the header record length {n} runs past the end of the file "
+                           f"({_remaining(f)} bytes left)")
+        try:
+            profile, _ = _read_str(memoryview(f.read(n)), 0)
+        except (ValueError, struct.error) as exc:
+            raise BagError(f"{damaged}: the header record of {n} bytes holds no readable profile "
+                           f"({exc!s:.200})") from None
+        return profile
 
     def _read_summary(self, i: int) -> None:
         from mcap.reader import SeekingReader

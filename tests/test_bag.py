@@ -301,7 +301,8 @@ def test_truncated_bag_recovers_complete_records(tmp_path, good_bag, fraction):
 
 def test_truncated_inside_the_header_is_a_clear_error(tmp_path, good_bag):
     path, _ = good_bag
-    for n, match in [(0, "bad magic"), (5, "bad magic"), (12, "profile ''")]:
+    for n, match in [(0, "bad magic"), (5, "bad magic"),
+                     (12, r"cut12\.mcap: damaged or truncated MCAP file \(12 bytes\): it ends 4 bytes into the header")]:
         cut = tmp_path / f"cut{n}.mcap"
         cut.write_bytes(path.read_bytes()[:n])
         with pytest.raises(BagError, match=match):
@@ -365,6 +366,25 @@ def test_undecodable_payload_is_a_counted_skip(tmp_path):
     (b"\x89MCAP0\r\n\x01\x0c\x00\x00\x00\x00\x00\x00\x00\x04\x00\x00\x00ros1\x00\x00\x00\x00", "profile 'ros1'"),
 ])
 def test_not_a_ros2_mcap(tmp_path, content, match):
+    p = tmp_path / "x.mcap"
+    p.write_bytes(content)
+    with pytest.raises(BagError, match=match):
+        BagReader(p)
+
+
+MAGIC = b"\x89MCAP0\r\n"
+
+
+@pytest.mark.parametrize("content, match", [
+    (MAGIC, r"x\.mcap: damaged or truncated MCAP file \(8 bytes\): it ends 0 bytes into the header record"),
+    (MAGIC + b"\x01" + b"\xff" * 8 + b"\x04\x00\x00\x00ros2",
+     r"x\.mcap: damaged or truncated MCAP file \(25 bytes\): the header record length 18446744073709551615 "
+     r"runs past the end of the file \(8 bytes left\)"),
+    (MAGIC + b"\x05" + bytes(8), r"damaged .*: the first record has opcode 0x5, not the header's 0x1"),
+    (MAGIC + b"\x01\x06" + bytes(7) + b"\xff\xff\x00\x00ro",
+     r"damaged .*: the header record of 6 bytes holds no readable profile \(string of 65535 bytes"),
+])
+def test_damaged_header_is_reported_as_damage(tmp_path, content, match):
     p = tmp_path / "x.mcap"
     p.write_bytes(content)
     with pytest.raises(BagError, match=match):
