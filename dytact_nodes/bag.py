@@ -827,3 +827,81 @@ class BagReader:
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata record name -> string map."""
         return {m.name: dict(m.metadata) for m in self._summary_records("metadata")}
+
+
+class Recovered(NamedTuple):
+    """What :func:`recover_bag` wrote, and the damage it read past."""
+
+    messages: int
+    topics: int
+    attachments: int
+    metadata: int
+    skipped: Counter[str]
+
+
+def recover_bag(bag: str | Path, out: str | Path, *, overwrite: bool = False) -> Recovered:
+    """Rewrite every readable record of a damaged bag into a complete bag at `out`.
+
+    The job of ``mcap recover``: a bag left without summary or footer (a
+    killed recorder), cut short, or with corrupt chunks is read as
+    :class:`BagReader` reads it, up to the last complete record and past
+    bad chunks, and its messages, topics (type, schema text, QoS, type
+    hash), attachments and metadata are written by :class:`BagWriter`
+    into a bag that has a summary, so every MCAP reader opens it. The
+    messages get fresh sequence numbers; the old ``rosbag2`` metadata
+    record is replaced by the writer's own.
+
+    Parameters
+    ----------
+    bag : path
+        The damaged bag (``.mcap`` file or rosbag2 directory).
+    out : path
+        The recovered bag: ``.mcap`` for a file, any other name for a rosbag2
+        directory. Written beside itself and renamed into place when
+        complete (:func:`dytact_core.paths.atomic_output`).
+    overwrite : bool
+        Replace an existing `out`.
+
+    Returns
+    -------
+    Recovered
+        Counts written; ``skipped`` holds the reader's skips by reason, plus
+        ``no_schema`` for messages on a channel without a schema (dropped).
+
+    Raises
+    ------
+    BagError
+        `bag` is not an MCAP bag, or its header is damaged.
+    ConfigError
+        `out` exists and `overwrite` is false, or it holds `bag`.
+    """
+    from dytact_core.paths import atomic_output
+
+    bag = Path(bag)
+    counts: Counter[str] = Counter()
+    with atomic_output(out, overwrite, inputs=[bag]) as staged, BagReader(bag) as reader:
+        with BagWriter(staged) as writer:
+            # Every topic the reader found, messages or not; the first file's definition wins.
+            for (i, _), ch in reader._channels.items():
+                schema = reader._schemas.get((i, ch.schema_id))
+                if schema is not None and ch.topic not in writer._topics:
+                    writer.add_topic(ch.topic, schema.name, qos=ch.metadata.get("offered_qos_profiles"),
+                                     definition=(schema.data.decode("utf-8", "replace"),
+                                                 ch.metadata.get("topic_type_hash", "")))
+            messages = 0
+            for m in reader.messages():
+                if m.topic not in writer._topics:
+                    counts["no_schema"] += 1
+                    continue
+                writer.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+                messages += 1
+            attachments = 0
+            for a in reader._summary_records("attachments"):
+                writer.attach(a.name, bytes(a.data), a.media_type, a.log_time)
+                attachments += 1
+            metadata = 0
+            for record in reader._summary_records("metadata"):
+                if record.name != "rosbag2":
+                    writer.add_metadata(record.name, dict(record.metadata))
+                    metadata += 1
+        return Recovered(messages, len(writer._topics), attachments, metadata, reader.skipped + counts)

@@ -3,6 +3,7 @@
     dytact bag from-capture CAPTURE_DIR OUT.mcap   (OUT without .mcap: a rosbag2 directory)
     dytact bag to-capture BAG OUT_DIR
     dytact bag info BAG
+    dytact bag recover BAG OUT.mcap   (a damaged bag rewritten whole, with a summary)
 
 Heavy imports happen inside the handlers.
 """
@@ -16,7 +17,7 @@ from typing import Any
 
 def register(sub: Any) -> None:
     """Add the ``bag`` command and its subcommands to the top-level subparsers."""
-    bag = sub.add_parser("bag", help="MCAP bag tools (capture <-> bag, info)",
+    bag = sub.add_parser("bag", help="MCAP bag tools (capture <-> bag, info, recover)",
                          description="rosbag2-compatible MCAP bag tools.")
     bsub = bag.add_subparsers(dest="bag_command", metavar="SUBCOMMAND", required=True)
 
@@ -38,6 +39,16 @@ def register(sub: Any) -> None:
                    help="skip messages that break the topic contract instead of failing")
     p.add_argument("--overwrite", action="store_true", help="replace OUT_DIR if it exists (atomically)")
     p.set_defaults(func=_to_capture)
+
+    p = bsub.add_parser("recover", help="rewrite the readable part of a damaged bag as a complete bag",
+                        description="Read a bag left by a killed recorder (no summary or footer), cut "
+                                    "short or with corrupt chunks up to its last complete record, and "
+                                    "write every readable message, topic, attachment and metadata record "
+                                    "into a complete bag (with a summary) that any MCAP reader opens.")
+    p.add_argument("bag", type=Path)
+    p.add_argument("out", type=Path, help="OUT.mcap, or a directory name for a rosbag2 bag directory")
+    p.add_argument("--overwrite", action="store_true", help="replace OUT if it exists (atomically)")
+    p.set_defaults(func=_recover)
 
     p = bsub.add_parser("info", help="topics, types, counts, duration and QoS of a bag")
     p.add_argument("bag", type=Path)
@@ -71,6 +82,17 @@ def _to_capture(args: argparse.Namespace) -> int:
           f"{sorted(cap.hands)}, ground truth {'yes' if cap.gt is not None else 'no'}")
     if result.skipped:
         print("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())))
+    return 0
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from .bag import recover_bag
+
+    result = recover_bag(args.bag, args.out, overwrite=args.overwrite)
+    print(f"wrote {args.out}: {result.messages} messages on {result.topics} topics, "
+          f"{result.attachments} attachments, {result.metadata} metadata records")
+    if result.skipped:
+        print("damage read past: " + ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())))
     return 0
 
 

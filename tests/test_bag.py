@@ -12,8 +12,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
 
-from dytact_core.errors import BagError
-from dytact_nodes.bag import BagReader, BagWriter, is_latched, qos_profile, qos_yaml
+from dytact_core.errors import BagError, ConfigError
+from dytact_nodes import cli
+from dytact_nodes.bag import BagReader, BagWriter, is_latched, qos_profile, qos_yaml, recover_bag
 from dytact_nodes.convert import (
     camera_to_msgs,
     image_from_msg,
@@ -543,3 +544,114 @@ def test_channel_without_schema(tmp_path):
         with pytest.raises(BagError, match="topic '/raw' has no schema"):
             bag.decode(m)
         assert list(bag.decoded()) == [] and bag.skipped == {"unknown_type": 1}
+
+
+# -- recovery ------------------------------------------------------------------------
+
+def _rosbags_messages(path: Path):
+    """(topic, log time, payload) of every message, by rosbags."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([path], default_typestore=_typestore()) as reader:
+        return [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+
+
+def _mcap_messages(path: Path):
+    """(topic, log time, payload) of every message, by the mcap library."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in make_reader(f).iter_messages()]
+
+
+@pytest.mark.parametrize("fraction", [0.1, 0.35, 0.6, 0.9, 0.999])
+def test_recovered_truncated_bag_opens_in_other_readers(tmp_path, good_bag, fraction):
+    from mcap.reader import make_reader
+
+    path, msgs = good_bag
+    data = path.read_bytes()
+    cut_at = int(len(data) * fraction)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    complete = [c for c in summary.chunk_indexes if c.chunk_start_offset + c.chunk_length <= cut_at]
+    # The lower cuts fall inside a chunk, the higher ones after the data (in the summary).
+    assert (len(complete) < len(summary.chunk_indexes)) == (fraction < 0.9)
+    # Messages go out in stamp order, so the complete chunks hold exactly those up to the last one's end.
+    last = max((c.message_end_time for c in complete), default=-1)
+    want = [(t, s, canonical_cdr(m, serialize_message(m))) for t, m, s in msgs if s <= last]
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[:cut_at])
+    result = recover_bag(cut, tmp_path / "fixed.mcap")
+    assert result.messages == len(want) and result.skipped["no_summary"] == 1
+    # A channel is defined just before its first message: the topics are those of the messages.
+    assert result.topics == len({t for t, _, _ in want})
+    assert _rosbags_messages(tmp_path / "fixed.mcap") == want
+    assert _mcap_messages(tmp_path / "fixed.mcap") == want
+    with BagReader(tmp_path / "fixed.mcap", strict=True) as bag:
+        assert not bag.skipped and {t: i.count for t, i in bag.topics.items()} == {
+            t: sum(w[0] == t for w in want) for t in {w[0] for w in want}}
+        assert bag.topics == {} or bag.topics[EXTR].qos == qos_yaml([qos_profile(True)])
+
+
+def test_recovered_killed_recording_keeps_topics_attachments_and_metadata(tmp_path):
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    msgs = sample_messages(6)
+    with BagWriter(tmp_path / "rec.mcap", chunk_size=500) as w:
+        w.add_topic("/quiet", "sensor_msgs/msg/JointState")
+        for topic, msg, stamp in msgs:
+            w.write(topic, msg, stamp)
+        w.attach("gt/gt.npz", b"ground truth", "application/x-npz", 1000)
+        w.add_metadata("dytact/capture", {"camera_names": '["cam0"]'})
+        w.flush()
+        # What a recorder killed with -9 leaves: everything flushed, no summary, no footer.
+        (tmp_path / "killed.mcap").write_bytes((tmp_path / "rec.mcap").read_bytes())
+    # The issue: the mcap library refuses it.
+    with open(tmp_path / "killed.mcap", "rb") as f, pytest.raises(McapError):
+        list(make_reader(f).iter_messages())
+    result = recover_bag(tmp_path / "killed.mcap", tmp_path / "fixed")  # a rosbag2 directory
+    assert (result.messages, result.topics, result.attachments, result.metadata) == (len(msgs), 4, 1, 1)
+    want = [(t, s, canonical_cdr(m, serialize_message(m))) for t, m, s in msgs]
+    assert _rosbags_messages(tmp_path / "fixed") == want
+    assert _mcap_messages(tmp_path / "fixed" / "fixed_0.mcap") == want
+    with BagReader(tmp_path / "fixed", strict=True) as bag:
+        assert bag.attachments() == {"gt/gt.npz": b"ground truth"}
+        assert bag.metadata()["dytact/capture"] == {"camera_names": '["cam0"]'}
+        assert bag.topics["/quiet"].count == 0 and bag.topics["/quiet"].type_name == "sensor_msgs/msg/JointState"
+        assert bag.metadata()["rosbag2"]["ROS_DISTRO"] == "jazzy"
+
+
+def test_recover_refuses_existing_output_and_its_input(tmp_path, good_bag):
+    path, _ = good_bag
+    (tmp_path / "taken.mcap").write_bytes(b"keep me")
+    with pytest.raises(ConfigError, match=r"taken\.mcap: output exists already, not overwriting"):
+        recover_bag(path, tmp_path / "taken.mcap")
+    assert (tmp_path / "taken.mcap").read_bytes() == b"keep me"
+    with pytest.raises(ConfigError, match=r"good\.mcap: the output holds .*good\.mcap"):
+        recover_bag(path, path, overwrite=True)
+    recover_bag(path, tmp_path / "taken.mcap", overwrite=True)
+    with BagReader(tmp_path / "taken.mcap") as bag:
+        assert len(list(bag.messages())) == len(good_bag[1])
+
+
+def test_cli_recover(tmp_path, good_bag, monkeypatch, capsys):
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_nodes.bag_cli"])
+    path, msgs = good_bag
+    data = path.read_bytes()
+    (tmp_path / "cut.mcap").write_bytes(data[:len(data) // 2])
+    assert cli.main(["bag", "recover", str(tmp_path / "cut.mcap"), str(tmp_path / "fixed.mcap")]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"wrote {tmp_path / 'fixed.mcap'}: ") and "on 3 topics, 0 attachments" in out
+    assert "damage read past: no_summary 1, truncated" in out
+    assert cli.main(["bag", "recover", str(tmp_path / "cut.mcap"), str(tmp_path / "fixed.mcap")]) == 2
+    assert "output exists already" in capsys.readouterr().err
+    (tmp_path / "magic.mcap").write_bytes(data[:8])
+    assert cli.main(["bag", "recover", str(tmp_path / "magic.mcap"), str(tmp_path / "m.mcap")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dytact bag: error: ") and "magic.mcap: damaged or truncated MCAP file" in err
+    (tmp_path / "junk.mcap").write_bytes(b"junk")
+    assert cli.main(["bag", "recover", str(tmp_path / "junk.mcap"), str(tmp_path / "j.mcap")]) == 2
+    assert "bad magic" in capsys.readouterr().err
+    assert not (tmp_path / "m.mcap").exists() and not (tmp_path / "j.mcap").exists()
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
