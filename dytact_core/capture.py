@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 import zipfile
 import zlib
 from dataclasses import dataclass, field
@@ -32,7 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from dytact_core.cameras import Camera, load_cameras, save_cameras
-from dytact_core.errors import CalibrationError, CaptureError
+from dytact_core.errors import CalibrationError, CaptureError, CaptureWarning
 from dytact_core.paths import check_component
 
 FORMAT_NAME = "dytact-capture"
@@ -443,17 +444,40 @@ def write_png(path: Path, image: np.ndarray) -> None:
 
 
 def read_png(path: Path, rgb: bool) -> np.ndarray:
-    """(H, W, 3) uint8 RGB if `rgb` else (H, W) uint8."""
+    """(H, W, 3) uint8 RGB if `rgb` else (H, W) uint8.
+
+    A PNG in another form is converted with a :class:`CaptureWarning` that
+    names the file and each conversion: 16-bit values are scaled to 8 bits
+    (rounded value / 257), an alpha channel is dropped, grey is copied to
+    R, G and B for an image, colour is converted to grey for a mask.
+    Palette and 1-, 2- or 4-bit PNGs are expanded to 8 bits without loss
+    and without a warning.
+    """
     import cv2
 
     if not path.is_file():
         raise CaptureError(f"{path}: file is missing")
-    flag = cv2.IMREAD_COLOR if rgb else cv2.IMREAD_GRAYSCALE
     data = path.read_bytes()
     # cv2 raises on an empty buffer and returns None on other undecodable bytes.
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flag) if data else None
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None:
         raise CaptureError(f"{path}: not a readable PNG image")
+    converted = []
+    if img.dtype == np.uint16:
+        img = np.rint(img / 257.0).astype(np.uint8)
+        converted.append("16-bit values scaled to 8 bits")
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+        converted.append("alpha channel dropped")
+    if rgb and img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+        converted.append("grey copied to R, G and B")
+    elif not rgb and img.ndim == 3:
+        img = cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_BGR2GRAY)
+        converted.append("colour converted to grey")
+    if converted:
+        warnings.warn(f"{path}: {'image' if rgb else 'mask'} converted on load ({'; '.join(converted)})",
+                      CaptureWarning, stacklevel=2)
     return np.ascontiguousarray(img[..., ::-1]) if rgb else img
 
 

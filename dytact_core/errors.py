@@ -44,3 +44,7 @@ class BagError(DytactError, ValueError):
 
 class SyncError(DytactError, ValueError):
     """Time synchronisation was configured or fed inconsistently."""
+
+
+class CaptureWarning(UserWarning):
+    """Capture data was converted on load (a PNG in another form); the message names the file."""

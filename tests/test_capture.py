@@ -5,6 +5,7 @@ import dataclasses
 import json
 import re
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from dytact_core.capture import (
     write_ply,
     write_png,
 )
-from dytact_core.errors import CaptureError
+from dytact_core.errors import CaptureError, CaptureWarning
 
 from folder_hash import tree_hash
 
@@ -574,3 +575,61 @@ def test_fuzzed_capture_folders_give_capture_errors_only(fuzz_source, tmp_path, 
         load_capture(root)
     except CaptureError:
         pass
+
+
+def _write_raw_png(path: Path, pixels: np.ndarray) -> None:
+    """Pixels as cv2 takes them (BGR, BGRA, grey; uint8 or uint16), written as a PNG."""
+    import cv2
+
+    ok, buf = cv2.imencode(".png", pixels)
+    assert ok
+    path.write_bytes(buf.tobytes())
+
+
+@pytest.mark.parametrize("form, converted", [
+    ("grey", r"grey copied to R, G and B"),
+    ("grey16", r"16-bit values scaled to 8 bits; grey copied to R, G and B"),
+    ("rgb16", r"16-bit values scaled to 8 bits\)"),
+    ("rgba", r"alpha channel dropped\)"),
+    ("rgba16", r"16-bit values scaled to 8 bits; alpha channel dropped\)"),
+])
+def test_other_png_forms_are_converted_with_a_warning(tmp_path, form, converted):
+    root = _saved(tmp_path)
+    want = make_capture().frames[1].images[0]  # RGB uint8
+    bgr = want[..., ::-1]
+    grey = want[..., 0]
+    pixels = {
+        "grey": grey, "grey16": grey.astype(np.uint16) * 257, "rgb16": bgr.astype(np.uint16) * 257,
+        "rgba": np.dstack([bgr, np.full((H, W), 7, np.uint8)]),
+        "rgba16": np.dstack([bgr, np.full((H, W), 7, np.uint8)]).astype(np.uint16) * 257,
+    }[form]
+    _write_raw_png(root / "images" / "cam0" / "000001.png", pixels)
+    with pytest.warns(CaptureWarning, match=r"images/cam0/000001\.png: image converted on load \(" + converted):
+        capture = load_capture(root)
+    got = capture.frames[1].images[0]
+    assert got.dtype == np.uint8 and got.shape == (H, W, 3)
+    np.testing.assert_array_equal(got, np.repeat(grey[..., None], 3, axis=2) if form.startswith("grey") else want)
+
+
+@pytest.mark.parametrize("form, converted", [
+    ("colour", r"colour converted to grey\)"),
+    ("grey16", r"16-bit values scaled to 8 bits\)"),
+    ("rgba", r"alpha channel dropped; colour converted to grey\)"),
+])
+def test_other_mask_forms_are_converted_with_a_warning(tmp_path, form, converted):
+    root = _saved(tmp_path)
+    want = make_capture().frames[0].masks[1]  # 0 / 255
+    pixels = {"colour": np.dstack([want] * 3), "grey16": want.astype(np.uint16) * 257,
+              "rgba": np.dstack([want] * 3 + [np.zeros_like(want)])}[form]
+    _write_raw_png(root / "masks" / "cam1" / "000000.png", pixels)
+    with pytest.warns(CaptureWarning, match=r"masks/cam1/000000\.png: mask converted on load \(" + converted):
+        capture = load_capture(root)
+    np.testing.assert_array_equal(capture.frames[0].masks[1], want)
+
+
+def test_capture_in_its_own_png_forms_loads_without_warnings(tmp_path):
+    root = _saved(tmp_path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", CaptureWarning)
+        capture = load_capture(root)
+    assert capture.frames[0].images[0].shape == (H, W, 3)
