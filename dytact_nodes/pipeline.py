@@ -19,6 +19,7 @@ contacts. Time is integer nanoseconds.
 """
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
@@ -31,6 +32,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from dytact_core.errors import BagError, ConfigError
+from dytact_core.paths import atomic_output
 
 from .bag import BagReader, BagWriter
 from .capture_bag import INIT_CLOUD, camera_topics, mano_topic
@@ -440,6 +442,12 @@ def bag_inputs(reader: BagReader, masks: str = "auto") -> Inputs:
     return inputs
 
 
+def _refuse_output(out: Path) -> None:
+    """`process` and `replay` never replace an output (they have no --overwrite)."""
+    if out.exists() or out.is_symlink():
+        raise BagError(f"{out}: output exists already, not overwriting (remove it first)")
+
+
 def process(
     bag: str | Path,
     out: str | Path,
@@ -451,16 +459,17 @@ def process(
     """Run the pipeline over `bag` without DDS and write the output topics to `out` (.mcap).
 
     The same stages as the nodes, on the same bytes, in the bag's order:
-    deterministic for a fixed configuration (seed, threads).
+    deterministic for a fixed configuration (seed, threads). `out` must
+    not exist; it is written beside itself and renamed into place when
+    complete, so a failure leaves nothing that blocks a rerun.
     """
     t0 = time.perf_counter()
     out = Path(out)
-    if out.exists():
-        raise BagError(f"{out}: output exists already, not overwriting")
+    _refuse_output(out)
     contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir,
                            config.readout, config.readout_extent, config.readout_min_opacity)
     fit = FitStage(config, on_window=log)
-    with BagReader(bag) as reader, BagWriter(out) as writer:
+    with atomic_output(out, inputs=[bag]) as staged, BagReader(bag) as reader, BagWriter(staged) as writer:
         inputs = bag_inputs(reader)
         assembler = FrameAssembler(inputs, epsilon_ns=epsilon_ns)
         log(f"process {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, "
@@ -557,31 +566,43 @@ def replay(
     One process with a MultiThreadedExecutor, or (``processes``) one
     process per node. Returns when the recorder has the whole stream (the
     end-of-stream signals have passed through every node) or raises
-    :class:`BagError` after `timeout` seconds.
+    :class:`BagError` after `timeout` seconds. The recorder writes beside
+    `out`, which is renamed into place only when the run succeeds, so a
+    failed or interrupted run leaves nothing that blocks a rerun.
+
+    Raises
+    ------
+    ConfigError
+        `rate` or `timeout` is not a finite number > 0; before anything starts.
+    BagError
+        `out` exists, the bag lacks an input, or the run fails or times out.
     """
     t0 = time.perf_counter()
+    for name, value in (("rate", rate), ("timeout", timeout)):
+        if not math.isfinite(value) or value <= 0:
+            raise ConfigError(f"replay: --{name} {value!r} must be a finite number > 0")
     out = Path(out)
-    if out.exists():
-        raise BagError(f"{out}: output exists already, not overwriting")
+    _refuse_output(out)
     with BagReader(bag) as reader:
         inputs = bag_inputs(reader)
-    tau = config.tau if tau is None else tau
-    params = {
-        # The fitting node takes every input; the recorder also takes the MANO topics.
-        "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
-                 "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
-        "fit": fit_parameters(config, inputs),
-        "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
-        "record": {"out": str(out), "stop_on_end": True,
-                   "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
-    }
-    log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
-        f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
-        f"{'one process per node' if processes else 'one process'}")
-    if processes:
-        _replay_processes(params, timeout, log)
-    else:
-        _replay_one_process(params, timeout, log)
+    with atomic_output(out, inputs=[bag]) as staged:
+        tau = config.tau if tau is None else tau
+        params = {
+            # The fitting node takes every input; the recorder also takes the MANO topics.
+            "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
+                     "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
+            "fit": fit_parameters(config, inputs),
+            "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
+            "record": {"out": str(staged), "stop_on_end": True,
+                       "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
+        }
+        log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
+            f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
+            f"{'one process per node' if processes else 'one process'}")
+        if processes:
+            _replay_processes(params, timeout, log)
+        else:
+            _replay_one_process(params, timeout, log)
     return summarize(out, time.perf_counter() - t0)
 
 

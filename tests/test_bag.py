@@ -302,8 +302,8 @@ def test_truncated_bag_recovers_complete_records(tmp_path, good_bag, fraction):
 
 def test_truncated_inside_the_header_is_a_clear_error(tmp_path, good_bag):
     path, _ = good_bag
-    for n, match in [(0, "bad magic"), (5, "bad magic"),
-                     (12, r"cut12\.mcap: damaged or truncated MCAP file \(12 bytes\): it ends 4 bytes into the header")]:
+    cut_in_header = r"cut12\.mcap: damaged or truncated MCAP file \(12 bytes\): it ends 4 bytes into the header"
+    for n, match in [(0, "bad magic"), (5, "bad magic"), (12, cut_in_header)]:
         cut = tmp_path / f"cut{n}.mcap"
         cut.write_bytes(path.read_bytes()[:n])
         with pytest.raises(BagError, match=match):

@@ -135,6 +135,38 @@ def test_process_needs_the_contract_inputs(tmp_path, tiny_bag):
         process(bag, tmp_path / "out.mcap", _config())
 
 
+def test_failed_process_leaves_no_output(tmp_path, tiny_bag):
+    from dytact_core.errors import BagError
+
+    bag = cut_bag(tiny_bag, tmp_path / "one_frame.mcap", frames=0)
+    for _ in range(2):  # the rerun fails the same way, not on a partial output
+        with pytest.raises(BagError, match=r"one_frame\.mcap: no complete frame"):
+            process(bag, tmp_path / "out.mcap", _config(), log=lambda s: None)
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["one_frame.mcap"]
+
+
+@pytest.mark.parametrize("option, value", [("--rate", "0"), ("--rate", "-1"), ("--rate", "nan"), ("--rate", "inf"),
+                                           ("--timeout", "-1"), ("--timeout", "0"), ("--timeout", "nan")])
+def test_replay_refuses_bad_rate_and_timeout_before_starting(tmp_path, tiny_bag, option, value, capsys):
+    from dytact_nodes import cli
+
+    code = cli.main(["replay", str(tiny_bag), "--out", str(tmp_path / "out.mcap"), "--preset", "tiny",
+                     option, value])
+    assert code == 2
+    shown = repr(float(value))
+    assert capsys.readouterr().err == f"dytact replay: error: replay: {option} {shown} must be a finite number > 0\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_timed_out_replay_leaves_no_output(tmp_path, tiny_bag, ros_domain):
+    from dytact_core.errors import BagError
+
+    for _ in range(2):  # the rerun times out the same way, not on a partial output
+        with pytest.raises(BagError, match=r"replay: no end of stream after 0 s"):
+            replay(tiny_bag, tmp_path / "out.mcap", _config(), timeout=0.01, log=lambda s: None)
+        assert list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.slow
 def test_replay_processes_matches_process(tmp_path, tiny_bag, ros_domain):
     process(tiny_bag, tmp_path / "process.mcap", _config(), log=lambda s: None)
