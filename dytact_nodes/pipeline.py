@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -566,9 +567,9 @@ def replay(
     One process with a MultiThreadedExecutor, or (``processes``) one
     process per node. Returns when the recorder has the whole stream (the
     end-of-stream signals have passed through every node) or raises
-    :class:`BagError` after `timeout` seconds. The recorder writes beside
-    `out`, which is renamed into place only when the run succeeds, so a
-    failed or interrupted run leaves nothing that blocks a rerun.
+    :class:`BagError` after `timeout` seconds. The recorder writes `out` as
+    it goes; a run that fails or times out removes it, so nothing blocks a
+    rerun, and one stopped with Ctrl-C keeps it, readable, with its summary.
 
     Raises
     ------
@@ -585,24 +586,33 @@ def replay(
     _refuse_output(out)
     with BagReader(bag) as reader:
         inputs = bag_inputs(reader)
-    with atomic_output(out, inputs=[bag]) as staged:
-        tau = config.tau if tau is None else tau
-        params = {
-            # The fitting node takes every input; the recorder also takes the MANO topics.
-            "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
-                     "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
-            "fit": fit_parameters(config, inputs),
-            "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
-            "record": {"out": str(staged), "stop_on_end": True,
-                       "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
-        }
-        log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
-            f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
-            f"{'one process per node' if processes else 'one process'}")
+    tau = config.tau if tau is None else tau
+    params = {
+        # The fitting node takes every input; the recorder also takes the MANO topics.
+        "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
+                 "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
+        "fit": fit_parameters(config, inputs),
+        "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
+        "record": {"out": str(out), "stop_on_end": True,
+                   "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
+    }
+    log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
+        f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
+        f"{'one process per node' if processes else 'one process'}")
+    try:
         if processes:
             _replay_processes(params, timeout, log)
         else:
             _replay_one_process(params, timeout, log)
+    except KeyboardInterrupt:
+        raise  # stopped on purpose: the recorder closed the bag, what it has stays readable
+    except Exception:
+        # `out` did not exist before the run: whatever is there now is this run's partial bag.
+        if out.is_dir() and not out.is_symlink():
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            out.unlink(missing_ok=True)
+        raise
     return summarize(out, time.perf_counter() - t0)
 
 
