@@ -11,6 +11,7 @@ Heavy imports (rclpy, torch) happen inside the handlers.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 NODES = {
@@ -29,6 +30,8 @@ def _pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tau", type=float, default=None, help="contact threshold in metres (default 0.004)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's; fix it to "
                    "compare runs)")
+    p.add_argument("--allow-drops", action="store_true",
+                   help="exit 0 even when input frames never reach the output (default: exit 1)")
     add_fit_options(p)
 
 
@@ -104,20 +107,27 @@ def _print_summary(summary) -> None:
         print(line)
 
 
+def _finish(summary, args: argparse.Namespace) -> int:
+    """Print the summary; a run that dropped frames fails (exit 1) unless --allow-drops."""
+    _print_summary(summary)
+    if summary.dropped_frames and not args.allow_drops:
+        print(f"error: {summary.dropped_frames} input frame(s) of {args.bag} never reached {summary.out} "
+              "(--allow-drops accepts that)", file=sys.stderr)
+        return 1
+    return 0
+
+
 def run_replay(args: argparse.Namespace) -> int:
     from .pipeline import replay
 
-    summary = replay(args.bag, args.out, _config(args), rate=args.rate, processes=args.processes,
-                     timeout=args.timeout)
-    _print_summary(summary)
-    return 0
+    return _finish(replay(args.bag, args.out, _config(args), rate=args.rate, processes=args.processes,
+                          timeout=args.timeout), args)
 
 
 def run_process(args: argparse.Namespace) -> int:
     from .pipeline import process
 
-    _print_summary(process(args.bag, args.out, _config(args)))
-    return 0
+    return _finish(process(args.bag, args.out, _config(args)), args)
 
 
 def run_node_command(args: argparse.Namespace) -> int:

@@ -414,8 +414,23 @@ class RunSummary:
                 f"{self.seconds:.1f} s -> {self.out}"]
 
 
-def summarize(out: str | Path, seconds: float) -> RunSummary:
-    """Read a run's output bag back: frames, contact counts, window diagnostics."""
+def input_frames(bag: str | Path) -> int:
+    """Frames the bag offers: the most messages on any one tracked hand's MANO topic
+    (every frame carries one per hand)."""
+    with BagReader(bag) as reader:
+        inputs = bag_inputs(reader)
+        counts = {t: 0 for t in (mano_topic(side) for side in inputs.sides)}
+        for m in reader.messages(list(counts)):
+            counts[m.topic] += 1
+    return max(counts.values(), default=0)
+
+
+def summarize(out: str | Path, seconds: float, expected_frames: int | None = None) -> RunSummary:
+    """Read a run's output bag back: frames, contact counts, window diagnostics.
+
+    Frames dropped are the most any window reported, or, when more, the input
+    frames (`expected_frames`) that never reached the output: a fitting node
+    that got no complete frame reports no window at all."""
     from .messages import diagnostics_values, instant_from_msg
 
     stamps, counts, windows = [], [], []
@@ -427,6 +442,8 @@ def summarize(out: str | Path, seconds: float) -> RunSummary:
             else:
                 windows += diagnostics_values(m.msg)
     dropped = max([int(w["dropped_frames"]) for w in windows] + [0])
+    if expected_frames is not None:
+        dropped = max(dropped, expected_frames - len(stamps))
     return RunSummary(Path(out), len(stamps), stamps, counts, windows, dropped, seconds)
 
 
@@ -502,7 +519,7 @@ def process(
         emit(fit.finish(assembler))
         if not fit.frames_published:
             raise BagError(f"{bag}: no complete frame (waiting for {assembler.waiting_for()})")
-    return summarize(out, time.perf_counter() - t0)
+    return summarize(out, time.perf_counter() - t0, input_frames(bag))
 
 
 # ---------------------------------------------------------------------------
@@ -592,7 +609,9 @@ def replay(
         "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
                  "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
         "fit": fit_parameters(config, inputs),
-        "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or ""},
+        "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or "",
+                    "readout": config.readout, "readout_extent": config.readout_extent,
+                    "readout_min_opacity": config.readout_min_opacity},
         "record": {"out": str(out), "stop_on_end": True,
                    "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
     }
@@ -613,7 +632,7 @@ def replay(
         else:
             out.unlink(missing_ok=True)
         raise
-    return summarize(out, time.perf_counter() - t0)
+    return summarize(out, time.perf_counter() - t0, input_frames(bag))
 
 
 def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> None:

@@ -186,3 +186,24 @@ def test_sample_bag_replay_matches_process(tmp_path, ros_domain):
     replay(bag, tmp_path / "replay.mcap", cfg, timeout=600, log=lambda s: None)
     frames, _ = assert_same_contacts(tmp_path / "process.mcap", tmp_path / "replay.mcap")
     assert len(frames) == 6
+
+
+def test_process_with_dropped_frames_fails_unless_allowed(tmp_path, tiny_bag, capsys):
+    """A run that loses a frame exits 1 and says how many; --allow-drops accepts it."""
+    from dytact_nodes import cli
+
+    bag = cut_bag(tiny_bag, tmp_path / "drop.mcap", drop={(camera_topics("cam1")["image_raw"], 2)})
+    args = ["process", str(bag), "--preset", "tiny", "--iterations", "4", "--threads", "1"]
+    assert cli.main(args + ["--out", str(tmp_path / "a.mcap")]) == 1
+    assert f"error: 1 input frame(s) of {bag} never reached" in capsys.readouterr().err
+    assert cli.main(args + ["--out", str(tmp_path / "b.mcap"), "--allow-drops"]) == 0
+
+
+def test_summary_counts_input_frames_that_never_arrived(tmp_path, tiny_bag):
+    """A fitting node that never completes a frame reports no window: the input count says what was lost."""
+    from dytact_nodes.pipeline import input_frames, summarize
+
+    out = tmp_path / "out.mcap"
+    summary = process(tiny_bag, out, _config(), log=lambda s: None)
+    assert summary.dropped_frames == 0 and summary.frames == input_frames(tiny_bag)
+    assert summarize(out, 0.0, expected_frames=summary.frames + 3).dropped_frames == 3
