@@ -37,7 +37,7 @@ import trimesh
 from dytact_core.capture import Capture
 from dytact_core.contact import contact_values, frame_maps, nearest_kdtree, surface_distance_kdtree
 from dytact_core.errors import CaptureError, ConfigError
-from dytact_core.evaluate import _face_samples, contact_metrics
+from dytact_core.evaluate import contact_metrics, mesh_contact_map
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, posed_vertices
 from dytact_core.geometry import MeshDistance
@@ -124,13 +124,6 @@ def _surfel_vertex_map(face_ids: np.ndarray, c: np.ndarray, faces: np.ndarray, n
     return frame_maps(face_ids, c, faces, num_vertices)[1]
 
 
-def _mesh_vertex_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float) -> np.ndarray:
-    """Per-vertex c of a hand mesh from the distances of its face samples (the baseline's rule)."""
-    pts = _face_samples(vertices, faces).reshape(-1, 3)
-    per_face = contact_values(distance(pts), tau).reshape(-1, 6).mean(axis=1)
-    return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0])[1]
-
-
 def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
                 surfels: list[FrameSurfels] | None = None,
                 hand_model: str = "procedural", mano_dir: str | None = None,
@@ -155,7 +148,8 @@ def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
         faces = model.hands[side].faces.cpu().numpy()
         V = model.hands[side].num_vertices
         hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
-        tracked = posed_vertices(hand, capture.hands[side], capture.source).double().numpy()
+        tracked = (posed_vertices(hand, capture.hands[side], capture.source).double().numpy()
+                   if "MANO vs fitted object" in wanted else None)
         maps = {k: np.zeros((T, V)) for k in wanted}
         for j, fs in enumerate(surfels):
             means, fid, _ = fs.hands[side]
@@ -164,9 +158,9 @@ def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
                 "DyTact": lambda: _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V),
                 "fitted hand vs true object": lambda: _surfel_vertex_map(
                     fid, contact_values(true_dist(means, j), tau), faces, V),
-                "true hand vs fitted object": lambda: _mesh_vertex_map(gt.hand_vertices[side][j], faces,
+                "true hand vs fitted object": lambda: mesh_contact_map(gt.hand_vertices[side][j], faces,
                                                                        fitted_obj, tau),
-                "MANO vs fitted object": lambda: _mesh_vertex_map(tracked[j], faces, fitted_obj, tau),
+                "MANO vs fitted object": lambda: mesh_contact_map(tracked[j], faces, fitted_obj, tau),
             }
             for k in wanted:
                 if k != "MANO baseline":
@@ -189,7 +183,7 @@ def baseline_maps(capture: Capture, tau: float, hand_model: str = "procedural",
         hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
         tracked = posed_vertices(hand, mano, capture.source).double().numpy()
         faces = hand.faces.numpy()
-        out[side] = np.stack([_mesh_vertex_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
+        out[side] = np.stack([mesh_contact_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
                               for j in range(capture.num_frames)])
     return out
 

@@ -93,6 +93,15 @@ def _face_samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.concatenate([tri, mids], axis=1)
 
 
+def mesh_contact_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float) -> np.ndarray:
+    """One frame's per-vertex contact (V,) of a hand mesh (V, 3): each face's value is the
+    mean c of its six samples (corners and edge midpoints) at `distance` (P, 3) -> (P,),
+    and a vertex takes the mean of its faces, as DyTact's surfels do."""
+    pts = _face_samples(vertices, faces).reshape(-1, 3)
+    per_face = contact_values(distance(pts), tau).reshape(-1, 6).mean(axis=1)
+    return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0])[1]
+
+
 def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: str | None = None) -> dict[str, np.ndarray]:
     """Accumulated contact per template vertex from the tracked MANO meshes alone.
 
@@ -110,10 +119,8 @@ def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: st
         acc = np.zeros(verts.shape[1])
         for j in range(capture.num_frames):
             pose = gt.object_poses[j]
-            pts = _face_samples(verts[j], faces).reshape(-1, 3)
-            local = (pts - pose[:3, 3]) @ pose[:3, :3]  # into the object's frame
-            per_face = contact_values(distance(local), gt.tau).reshape(-1, 6).mean(axis=1)
-            acc += frame_maps(np.arange(len(faces)), per_face, faces, verts.shape[1])[1]
+            # Distances in the object's frame, where the true mesh is.
+            acc += mesh_contact_map(verts[j], faces, lambda p: distance((p - pose[:3, 3]) @ pose[:3, :3]), gt.tau)
         out[side] = acc
     return out
 

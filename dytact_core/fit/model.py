@@ -47,7 +47,9 @@ class Scene(NamedTuple):
 
     means [N, 3], quats [N, 4], scales [N, 2] (metres), opacities [N],
     colors [N, 3]; `groups` names the slices; `face_scales` maps each hand
-    group to its faces' scale k [F] at this frame.
+    group to its faces' scale k [F] at this frame, `hand_vertices` to the
+    posed mesh [V, 3] its surfels are bound to (with gradient to the pose
+    correction).
     """
 
     means: Tensor
@@ -57,6 +59,7 @@ class Scene(NamedTuple):
     colors: Tensor
     groups: list[Group]
     face_scales: dict[str, Tensor]
+    hand_vertices: dict[str, Tensor]
 
     def slice(self, name: str) -> slice:
         for g in self.groups:
@@ -301,6 +304,7 @@ class DyTactModel(nn.Module):
         parts: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor]] = []
         groups: list[Group] = []
         face_scales: dict[str, Tensor] = {}
+        hand_vertices: dict[str, Tensor] = {}
         start = 0
         for side, hand in self.hands.items():
             verts = self.hand_vertices(side, frame)
@@ -309,6 +313,7 @@ class DyTactModel(nn.Module):
             name = f"hand_{side}"
             groups.append(Group(name, "hand", start, start + m.shape[0]))
             face_scales[name] = face_frames(verts.detach(), hand.faces)[2]
+            hand_vertices[name] = verts
             start += m.shape[0]
         for i, obj in enumerate(self.objects):
             m, q, s = obj.world(frame)
@@ -323,7 +328,7 @@ class DyTactModel(nn.Module):
                 if g.kind == "object":  # object surfel normals have no set side
                     normals[g.start:g.stop] = outward(normals[g.start:g.stop], cat[0][g.start:g.stop].detach())
             cat[4] = cat[4] * self.lighting(normals)
-        return Scene(*cat, groups=groups, face_scales=face_scales)
+        return Scene(*cat, groups=groups, face_scales=face_scales, hand_vertices=hand_vertices)
 
     def group_params(self) -> dict[str, nn.ParameterDict]:
         """Resizable parameters of every group, by group name (what the strategies edit)."""

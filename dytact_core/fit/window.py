@@ -512,7 +512,7 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
         terms["scale"] = torch.stack(scl).mean()
     terms["isotropy"] = isotropy_loss(scene.scales, iso_mask, cfg.losses.isotropy_ratio)
     if cfg.losses.penetration > 0:
-        terms["penetration"] = _penetration(model, scene, frame, cfg)
+        terms["penetration"] = _penetration(model, scene, cfg)
     if cfg.losses.pose_smooth > 0 and model.pose_delta is not None:
         terms["pose_smooth"] = torch.stack([
             temporal_smoothness(torch.cat([model.pose_delta[s][start:stop],
@@ -568,12 +568,12 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
 _TRANSL_UNIT = 0.01
 
 
-def _penetration(model: DyTactModel, scene: Scene, frame: int, cfg: FitConfig) -> Tensor:
+def _penetration(model: DyTactModel, scene: Scene, cfg: FitConfig) -> Tensor:
     """Depth of the object surfels inside each hand's posed mesh, in units of tau."""
     objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
     parts = []
     for side in model.sides:
-        verts = model.hand_vertices(side, frame)
+        verts = scene.hand_vertices[f"hand_{side}"]
         normals = mesh_vertex_normals(verts, model.hands[side].faces)
         parts.append(penetration_loss(objects, verts, normals, cfg.losses.penetration_radius, cfg.tau,
                                       cfg.losses.penetration_margin))
