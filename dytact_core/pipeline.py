@@ -101,7 +101,7 @@ class ObjectSurface(NamedTuple):
 
 
 def object_surface(centres: np.ndarray, normals: np.ndarray, scales: np.ndarray, opacities: np.ndarray,
-                   readout: str = "centres", extent: float = 1.0, min_opacity: float = 0.0) -> ObjectSurface:
+                   readout: str = "disks", extent: float = 1.0, min_opacity: float = 0.0) -> ObjectSurface:
     """The object surfels a readout uses (the floaters below `min_opacity` dropped)
     from centres (M, 3), normals (M, 3), scales (M, 2) and opacities (M,).
 
@@ -113,10 +113,11 @@ def object_surface(centres: np.ndarray, normals: np.ndarray, scales: np.ndarray,
     return ObjectSurface(np.asarray(centres)[keep], np.asarray(normals)[keep], radii[keep])
 
 
-def scene_object_surface(scene, config: FitConfig) -> ObjectSurface:
-    """:func:`object_surface` of every object group of a model's scene, as `config` reads it out."""
+def scene_object_surface(scene, config: FitConfig, normals: torch.Tensor | None = None) -> ObjectSurface:
+    """:func:`object_surface` of every object group of a model's scene, as `config` reads it out
+    (`normals`: the scene's surfel normals [N, 3], when already computed)."""
     objs = [slice(g.start, g.stop) for g in scene.groups if g.kind == "object"]
-    normals = scene.normals()
+    normals = scene.normals() if normals is None else normals
     parts = [np.concatenate([t[sl].detach().double().cpu().numpy() for sl in objs])
              for t in (scene.means, normals, scene.scales, scene.opacities)]
     return object_surface(*parts, readout=config.readout, extent=config.readout_extent,
@@ -134,7 +135,7 @@ def model_contacts(
 ) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
     """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None).
 
-    `config` picks the readout (default: distances to object surfel centres)."""
+    `config` picks the readout (default: FitConfig's, the object surfels' disks)."""
     config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
@@ -144,8 +145,8 @@ def model_contacts(
     instant = []
     for j in frames:
         scene = model.scene(j)
-        surface = scene_object_surface(scene, config)
         normals = scene.normals()
+        surface = scene_object_surface(scene, config, normals)
         per_side = {}
         for side in model.sides:
             sl = scene.slice(f"hand_{side}")
