@@ -26,14 +26,14 @@ from dytact_core.evaluate import (
     mano_baseline,
     mean_over_sides,
 )
-from dytact_core.diagnose import baseline_maps, instant_f1, oracle_maps, surfel_statistics
+from dytact_core.diagnose import TrueDepths, baseline_maps, instant_f1, oracle_maps, surfel_statistics
 from dytact_core.fit import FitConfig, preset
 from dytact_core.fit.window import render_views
 from dytact_core.metrics import render_vertex_values
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
 
-ROWS = ("MANO baseline", "DyTact full", "w/o contact-guided density", "w/o refinement")
+ROWS = ("MANO baseline", "DyTact full")  # every capture's first rows; the ablations follow
 COLUMNS = ("mIoU", "F1", "F1 spread", "vertex F1", "vertex F1 spread", "instant F1", "PSNR", "SSIM", "opacity",
            "hand mm", "object mm", "surfels", "MB", "fit s/frame")
 
@@ -56,11 +56,19 @@ def default_cases(frames: int = 12, views: int = 8, heldout: int = 2) -> list[Be
 
 
 def ablations(config: FitConfig) -> dict[str, FitConfig]:
+    """The full method and each ablation: one component switched against `config`
+    (the refinement MLP is off in the cpu preset, so its row adds it)."""
+    refine = "w/o refinement" if config.use_refine else "with refinement MLP"
     return {
         "DyTact full": config,
         "w/o contact-guided density": config.override(**{"density.contact_guided": False}),
-        "w/o refinement": config.override(use_refine=False),
+        refine: config.override(use_refine=not config.use_refine),
     }
+
+
+def row_names(rows: dict) -> list[str]:
+    """A capture's rows in table order: ROWS, then its ablations."""
+    return list(ROWS) + [n for n in rows if n not in ROWS and not n.startswith("_")]
 
 
 def _heat(values: np.ndarray, coverage: np.ndarray) -> np.ndarray:
@@ -130,6 +138,7 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tu
     fits = [("DyTact full", config.override(seed=s)) for s in seeds]
     fits += [(name, cfg.override(seed=seeds[0])) for name, cfg in ablations(config).items() if name != "DyTact full"]
     per_seed: list[dict] = []
+    depths = TrueDepths(capture)
     for name, cfg in fits:
         t0 = time.perf_counter()
         result = estimate_contacts(capture, cfg, progress=False)
@@ -139,7 +148,8 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tu
         views = heldout_metrics(result.state.model, capture, backend=cfg.backend)
         model = result.state.model
         maps = oracle_maps(capture, model, cfg, readouts=("DyTact",))["DyTact"]
-        stats = surfel_statistics(capture, model, frames=list(range(0, capture.num_frames, STATS_EVERY)))
+        stats = surfel_statistics(capture, model, frames=list(range(0, capture.num_frames, STATS_EVERY)),
+                                  depths=depths)
         row = _row(m, views, model.num_surfels(), model.size_bytes() / 2**20, seconds / capture.num_frames,
                    instant=instant_f1(capture, maps), stats=stats)
         row["seed"] = cfg.seed
@@ -212,7 +222,7 @@ def table(results: dict[str, dict]) -> str:
     """Markdown table: one block of rows per capture."""
     lines = ["| capture | method | " + " | ".join(COLUMNS) + " |", "|---|---|" + "---|" * len(COLUMNS)]
     for case, rows in results.items():
-        for name in ROWS:
+        for name in row_names(rows):
             lines.append(f"| {case} | {name} | " + " | ".join(_fmt(rows[name].get(c)) for c in COLUMNS) + " |")
     return "\n".join(lines)
 
@@ -277,11 +287,11 @@ def targets(results: dict, seconds: float) -> list[str]:
              {c: f"{r['opacity']:.2f}" for c, r in full.items()},
              all(r["opacity"] >= TARGET_OPACITY for r in full.values())),
         line(f"<= {TARGET_SURFELS} surfels (every row)",
-             {c: str(max(rows[n]["surfels"] for n in ROWS[1:])) for c, rows in results.items()},
-             all(rows[n]["surfels"] <= TARGET_SURFELS for rows in results.values() for n in ROWS[1:])),
+             {c: str(max(rows[n]["surfels"] for n in row_names(rows)[1:])) for c, rows in results.items()},
+             all(rows[n]["surfels"] <= TARGET_SURFELS for rows in results.values() for n in row_names(rows)[1:])),
         line(f"<= {TARGET_MB:.0f} MB (every row)",
-             {c: f"{max(rows[n]['MB'] for n in ROWS[1:]):.2f} MB" for c, rows in results.items()},
-             all(rows[n]["MB"] <= TARGET_MB for rows in results.values() for n in ROWS[1:])),
+             {c: f"{max(rows[n]['MB'] for n in row_names(rows)[1:]):.2f} MB" for c, rows in results.items()},
+             all(rows[n]["MB"] <= TARGET_MB for rows in results.values() for n in row_names(rows)[1:])),
         f"| whole benchmark <= {TARGET_MINUTES:.0f} min | {seconds / 60:.1f} min | "
         f"{'met' if seconds <= TARGET_MINUTES * 60 else 'not met'} |",
     ]
@@ -299,7 +309,7 @@ def ablation_lines(results: dict) -> list[str]:
     for case, rows in results.items():
         full = rows["DyTact full"]
         spread = full.get("F1 spread") or 0.0
-        for name in ROWS[2:]:
+        for name in row_names(rows)[2:]:
             d = {k: rows[name][k] - full[k] for k in ("F1", "vertex F1", "instant F1")}
             beyond = "yes" if abs(d["F1"]) > spread else "no"
             out.append(f"| {case} | {name} | {d['F1']:+.3f} | {d['vertex F1']:+.3f} | {d['instant F1']:+.3f} | "

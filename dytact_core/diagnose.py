@@ -226,18 +226,34 @@ def instant_f1(capture: Capture, maps: dict[str, np.ndarray]) -> float:
     return float(np.mean([binary_iou_f1(m >= 0.5, gt.contact_value[s] >= 0.5)[1] for s, m in maps.items()]))
 
 
-def visible_mask(capture: Capture, points: np.ndarray, frame: int) -> np.ndarray:
+class TrueDepths:
+    """Z-buffers of the true hands and object from every training camera, per
+    frame, rendered once and kept: several fits of one capture share them."""
+
+    def __init__(self, capture: Capture) -> None:
+        self.capture = capture
+        self._frames: dict[int, list[np.ndarray]] = {}
+
+    def at(self, frame: int) -> list[np.ndarray]:
+        """One (H, W) depth map per training camera (inf where nothing is)."""
+        if frame not in self._frames:
+            gt = _require_gt(self.capture)
+            verts = [gt.hand_vertices[s][frame] for s in sorted(gt.hand_vertices)] + [_true_object(self.capture, frame)]
+            faces = [gt.hand_faces[s] for s in sorted(gt.hand_vertices)] + [gt.object_faces]
+            offsets = np.cumsum([0] + [len(v) for v in verts[:-1]])
+            V = np.concatenate(verts)
+            F = np.concatenate([f + o for f, o in zip(faces, offsets)])
+            self._frames[frame] = [rasterize_mesh(V, F, cam).depth for cam in self.capture.cameras]
+        return self._frames[frame]
+
+
+def visible_mask(capture: Capture, points: np.ndarray, frame: int, depths: TrueDepths | None = None) -> np.ndarray:
     """(P,) bool: the point is seen by at least one training camera at `frame`,
-    judged against a z-buffer of the true hands and object."""
-    gt = _require_gt(capture)
-    verts = [gt.hand_vertices[s][frame] for s in sorted(gt.hand_vertices)] + [_true_object(capture, frame)]
-    faces = [gt.hand_faces[s] for s in sorted(gt.hand_vertices)] + [gt.object_faces]
-    offsets = np.cumsum([0] + [len(v) for v in verts[:-1]])
-    V = np.concatenate(verts)
-    F = np.concatenate([f + o for f, o in zip(faces, offsets)])
+    judged against a z-buffer of the true hands and object (`depths`: the
+    capture's cached z-buffers, else rendered here)."""
+    maps = (depths or TrueDepths(capture)).at(frame)
     seen = np.zeros(len(points), dtype=bool)
-    for cam in capture.cameras:
-        depth = rasterize_mesh(V, F, cam).depth
+    for cam, depth in zip(capture.cameras, maps):
         uv, z = cam.project(points)
         ij = np.floor(np.nan_to_num(uv, nan=-1.0)).astype(np.int64)
         inside = (z > 0) & (ij[:, 0] >= 0) & (ij[:, 0] < cam.width) & (ij[:, 1] >= 0) & (ij[:, 1] < cam.height)
@@ -254,16 +270,18 @@ def _quantiles(x: np.ndarray) -> dict[str, float]:
 
 
 def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameSurfels] | None = None,
-                      frames: list[int] | None = None) -> dict[str, float]:
+                      frames: list[int] | None = None, depths: TrueDepths | None = None) -> dict[str, float]:
     """Opacity and surface-error statistics of a fitted model (distances in mm,
     capped at STAT_DISTANCE_CAP).
 
     `frames` (default: every frame) are the frames whose surfels are measured;
     the visibility test renders the true scene from every training camera at
-    each of them, the slowest part.
+    each of them, the slowest part (`depths` keeps those renders for the next
+    fit of the same capture).
     """
     gt = _require_gt(capture)
     frames = list(range(capture.num_frames)) if frames is None else list(frames)
+    depths = depths or TrueDepths(capture)
     surfels = surfels or model_frames(model, range(capture.num_frames))
     obj_mesh = trimesh.Trimesh(gt.object_vertices, gt.object_faces, process=False)
     obj_dist = _object_distance(capture, STAT_DISTANCE_CAP)
@@ -272,7 +290,7 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
     for j in frames:
         fs = surfels[j]
         for side, (means, _, opac) in fs.hands.items():
-            seen = visible_mask(capture, means, j)
+            seen = visible_mask(capture, means, j, depths)
             hand = MeshDistance(gt.hand_vertices[side][j], gt.hand_faces[side], max_distance=STAT_DISTANCE_CAP)
             d = np.minimum(hand(means), STAT_DISTANCE_CAP) * 1e3
             vis_op.append(opac[seen])
@@ -358,4 +376,4 @@ def format_decomposition(result: dict) -> str:
 
 
 __all__ = ["READOUTS", "baseline_maps", "decomposition", "format_decomposition", "instant_f1", "model_frames", "oracle_maps",
-           "score_maps", "surfel_statistics", "visible_mask"]
+           "score_maps", "surfel_statistics", "TrueDepths", "visible_mask"]

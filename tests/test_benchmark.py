@@ -6,7 +6,8 @@ import json
 import numpy as np
 import pytest
 
-from dytact_core.benchmark import ROWS, BenchCase, ablation_lines, error_closed, rewrite_report, run_benchmark, targets
+from dytact_core.benchmark import (ROWS, BenchCase, ablation_lines, ablations, error_closed, rewrite_report,
+                                   row_names, run_benchmark, targets)
 from dytact_core.fit import preset
 from dytact_core.synth import SynthConfig
 
@@ -18,7 +19,10 @@ def _rows(base: float, f1: float, psnr: float = 31.0, surfels: int = 1000, mb: f
     low = worst if worst is not None else f1
     seeds = [dict(dytact), dict(dytact, **{"F1": low, "vertex F1": low})]
     return {"MANO baseline": {"F1": base, "vertex F1": base, "instant F1": 0.5},
-            "DyTact full": dict(dytact, seeds=seeds), **{name: dict(dytact) for name in ROWS[2:]}}
+            "DyTact full": dict(dytact, seeds=seeds), **{name: dict(dytact) for name in ABLATIONS}}
+
+
+ABLATIONS = ("w/o contact-guided density", "with refinement MLP")
 
 
 def _status(lines: list[str]) -> list[str]:
@@ -40,9 +44,9 @@ def test_targets_report_each_target_met_or_not():
 def test_ablation_lines_compare_with_the_full_row_and_its_spread():
     rows = _rows(0.4, 0.6)
     rows["DyTact full"]["F1 spread"] = 0.05
-    rows["w/o refinement"].update({"F1": 0.7, "vertex F1": 0.58, "instant F1": 0.6})
+    rows["with refinement MLP"].update({"F1": 0.7, "vertex F1": 0.58, "instant F1": 0.6})
     lines = ablation_lines({"a": rows})
-    assert "| a | w/o refinement | +0.100 | -0.020 | -0.100 | yes (spread 0.050) |" in lines
+    assert "| a | with refinement MLP | +0.100 | -0.020 | -0.100 | yes (spread 0.050) |" in lines
     assert "| a | w/o contact-guided density | +0.000 | +0.000 | +0.000 | no (spread 0.050) |" in lines
 
 
@@ -56,17 +60,24 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     cfg = preset("tiny", iterations=4)
     results = run_benchmark(tmp_path, cfg, [case], log=lambda s: None, seeds=(0, 1))
     rows = results["tiny grasp"]
-    assert set(ROWS) <= set(rows)
-    for name in ROWS[1:]:
+    assert row_names(rows) == ["MANO baseline", "DyTact full", *ABLATIONS]
+    for name in row_names(rows)[1:]:
         assert 0.0 <= rows[name]["F1"] <= 1.0 and rows[name]["surfels"] > 0 and rows[name]["fit s/frame"] > 0
         assert 0.0 <= rows[name]["instant F1"] <= 1.0 and 0.0 < rows[name]["opacity"] < 1.0
     assert [r["seed"] for r in rows["DyTact full"]["seeds"]] == [0, 1]
     assert rows["DyTact full"]["F1"] == pytest.approx(np.median([r["F1"] for r in rows["DyTact full"]["seeds"]]))
     report = (tmp_path / "report.md").read_text()
-    assert "| tiny grasp | w/o refinement |" in report and "## Targets" in report and "## Ablations" in report
+    assert "| tiny grasp | with refinement MLP |" in report and "## Targets" in report and "## Ablations" in report
     assert (tmp_path / "tiny_grasp_right_contact.png").stat().st_size > 0
     assert (tmp_path / "tiny_grasp_views.png").stat().st_size > 0
     assert json.loads((tmp_path / "results.json").read_text())["results"]["tiny grasp"]["_meta"]["frames"] == 5
     (tmp_path / "report.md").unlink()
     rewrite_report(tmp_path)
     assert (tmp_path / "report.md").read_text() == report
+
+
+def test_the_refinement_ablation_switches_the_mlp_against_the_config():
+    cpu, paper = preset("cpu"), preset("paper")
+    assert not cpu.use_refine and ablations(cpu)["with refinement MLP"].use_refine
+    assert paper.use_refine and not ablations(paper)["w/o refinement"].use_refine
+    assert ROWS == ("MANO baseline", "DyTact full")

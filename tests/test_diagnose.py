@@ -4,7 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dytact_core.diagnose import decomposition, format_decomposition, model_frames, oracle_maps, visible_mask
+from dytact_core.diagnose import (TrueDepths, decomposition, format_decomposition, model_frames, oracle_maps,
+                                  surfel_statistics, visible_mask)
 from dytact_core.errors import CaptureError
 from dytact_core.evaluate import mano_baseline
 from dytact_core.fit import init_state, preset
@@ -60,6 +61,15 @@ def test_visible_mask_sees_the_front_and_not_the_inside(capture):
     in_front = centre + 0.5 * (cam.center - centre)
     seen = visible_mask(capture, np.stack([in_front, centre]), 0)
     assert seen.tolist() == [True, False]
+
+
+def test_cached_true_depths_give_the_same_statistics(capture, model):
+    depths = TrueDepths(capture)
+    first = surfel_statistics(capture, model, frames=[0, 3], depths=depths)
+    assert sorted(depths._frames) == [0, 3]
+    again = surfel_statistics(capture, model, frames=[0, 3], depths=depths)  # from the cache
+    fresh = surfel_statistics(capture, model, frames=[0, 3])
+    assert first == again == fresh
 
 
 def test_decomposition_runs_and_formats(capture, model):

@@ -58,9 +58,10 @@ def test_windows_cover_every_frame():
         windows(10, 4, 5)
 
 
+# The paper's model (tracked MANO kept, refinement MLP) and the cpu default (pose correction, no MLP).
 @pytest.mark.parametrize("pose_refine", [False, True])
 def test_resumed_fit_continues_exactly(tiny_capture, tmp_path, pose_refine):
-    cfg = preset("tiny", iterations=8, threads=1, window=3, hand_pose_refine=pose_refine,
+    cfg = preset("tiny", iterations=8, threads=1, window=3, hand_pose_refine=pose_refine, use_refine=not pose_refine,
                  **{"density.refine_start_iter": 2, "density.refine_every": 3})
     data = FitData.from_capture(tiny_capture, cfg)
     straight = fit_window(tiny_capture, (0, 3), init_state(tiny_capture, cfg), data=data, progress=False)

@@ -75,7 +75,8 @@ class FitConfig:
         object surfels. 2DGS starts every splat at 0.1 because a point cloud
         says nothing about occupancy; surfels bound to a solid hand or sampled
         on an object's surface start opaque (0.9)
-    refine : the time-dependent refinement MLP; use_refine=False is the ablation
+    use_refine, refine : the time-dependent refinement MLP (paper; on in the
+        "paper" preset, off in "cpu": see :func:`preset`)
     shading : surfel colours are albedos lit by a learnt static SH irradiance of
         their world normals (dytact_core.surfels.shading; default True); False:
         one fixed colour per surfel, as in the paper
@@ -249,8 +250,10 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
 
     - "paper": the paper's architecture and schedules (3000 steps per window,
       8 x 256 refinement MLP); meant for a GPU.
-    - "cpu": sized for a 2-core CPU: a 4 x 64 refinement MLP with the paper's
-      encodings, fewer steps, densification compressed into them, 3 surfels
+    - "cpu": sized for a 2-core CPU: no refinement MLP (the per-frame hand
+      pose correction does its job: in 300 steps a 4 x 64 MLP with the
+      paper's encodings lowered the contact F1 on every benchmark capture,
+      3 seeds each; `use_refine=true` brings it back), fewer steps, densification compressed into them, 3 surfels
       per face (the procedural hand has 2336 faces against MANO's 1538, so
       this is the paper's surfel density per hand: 7k against 7.7k), and
       one torch thread: the numba kernel is the parallel part, and torch's
@@ -267,6 +270,7 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
             iterations=300,
             surfels_per_face=3,
             threads=1,
+            use_refine=False,
             refine=RefineConfig.preset("cpu"),
             cameras_per_step=2,
             density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
