@@ -90,14 +90,17 @@ class Inputs:
 
     def frame_topics(self) -> list[str]:
         """The per-frame topics that one synchronized frame needs."""
-        kinds = ("camera_info", "image_raw", "mask") if self.masks else ("camera_info", "image_raw")
+        kinds = ("image_raw", "mask") if self.masks else ("image_raw",)
         return [camera_topics(c)[k] for c in self.cameras for k in kinds] + [mano_topic(s) for s in self.sides]
 
-    def latched_topics(self) -> list[str]:
-        return [camera_topics(c)["extrinsics"] for c in self.cameras] + [INIT_CLOUD]
+    def sequence_topics(self) -> list[str]:
+        """The per-sequence inputs: each camera's calibration and extrinsics, the object cloud. One
+        message of each is enough (a bag repeats ``camera_info`` with every frame; the first counts)."""
+        return ([camera_topics(c)[k] for c in self.cameras for k in ("camera_info", "extrinsics")]
+                + [INIT_CLOUD])
 
     def all_topics(self) -> list[str]:
-        return self.frame_topics() + self.latched_topics()
+        return self.frame_topics() + self.sequence_topics()
 
 
 _TYPES = {
@@ -120,25 +123,39 @@ class FrameAssembler:
 
     Feed it CDR payloads with :meth:`add`; it returns the frames that became
     ready, as ``(Frame, mano)`` with ``mano`` side -> {global_orient,
-    hand_pose, betas, transl}. Frames wait until every camera's extrinsics
-    and the object cloud have arrived.
+    hand_pose, betas, transl}. Images, masks and MANO parameters are
+    synchronized by stamp; the per-sequence inputs (each camera's
+    ``camera_info`` and extrinsics, the object cloud: the first message of
+    each counts) may come at any time, and complete frames wait for them
+    in a buffer of `buffer_frames`. A frame pushed out of a full buffer is
+    dropped (counted) and `warn` is called with a line that says what the
+    frames wait for.
 
     Parameters
     ----------
     inputs : the cameras, sides and masks to synchronize
     epsilon_ns : 0 matches frames by exact stamp, > 0 within epsilon (ns)
     queue_size : incomplete frames held per topic
+    buffer_frames : complete frames held while a per-sequence input is missing (>= 1)
+    warn : called with a message when the buffer drops a frame
     """
 
-    def __init__(self, inputs: Inputs, epsilon_ns: int = 0, queue_size: int = 64) -> None:
+    def __init__(self, inputs: Inputs, epsilon_ns: int = 0, queue_size: int = 64, buffer_frames: int = 64,
+                 warn: Callable[[str], None] | None = None) -> None:
         if not inputs.cameras:
             raise ConfigError("FrameAssembler: no cameras to synchronize")
         if not inputs.sides:
             raise ConfigError("FrameAssembler: no tracked hand (/hand/<side>/mano) to synchronize")
+        if int(buffer_frames) < 1:
+            raise ConfigError(f"FrameAssembler: buffer_frames must be >= 1, got {buffer_frames}")
         self.inputs = inputs
+        self.buffer_frames = int(buffer_frames)
+        self.warn = warn
+        self.buffer_dropped = 0  # frames pushed out of a full buffer
         self.sync = Synchronizer(inputs.frame_topics(), policy="approximate" if epsilon_ns else "exact",
                                  epsilon_ns=epsilon_ns, queue_size=queue_size)
         self.extrinsics: dict[str, Any] = {}
+        self.infos: dict[str, Any] = {}  # camera -> its first CameraInfo
         self.cloud: np.ndarray | None = None
         self.cameras: list | None = None
         self.heard: Counter[str] = Counter()  # messages received per topic
@@ -147,13 +164,22 @@ class FrameAssembler:
         self._pending: set[int] = set()  # stamps seen but not in a frame yet
         self._last = -1  # stamp of the last frame out
         self._held: list = []  # synchronized sets waiting for calibration or the cloud
-        self._camera_of = {camera_topics(c)["extrinsics"]: c for c in inputs.cameras}
+        self._camera_of = {camera_topics(c)[k]: c for c in inputs.cameras for k in ("extrinsics", "camera_info")}
         self._classes = {t: message_class(input_type(t)) for t in inputs.all_topics()}
         self._frame_topics = set(inputs.frame_topics())
 
     def waiting_for(self) -> list[str]:
         """Input topics that have not delivered a single message yet."""
         return [t for t in self.inputs.all_topics() if not self.heard[t]]
+
+    def missing_sequence_inputs(self) -> list[str]:
+        """Per-sequence topics whose message has not arrived: what held frames wait for."""
+        return [t for t in self.inputs.sequence_topics() if not self.heard[t]]
+
+    @property
+    def held_frames(self) -> int:
+        """Complete frames waiting for a per-sequence input."""
+        return len(self._held)
 
     @property
     def dropped_messages(self) -> int:
@@ -182,10 +208,30 @@ class FrameAssembler:
                 self._pending.add(stamp)
             self._held += self.sync.add(topic, stamp, payload)
         elif topic == INIT_CLOUD:
-            self.cloud = pointcloud_from_msg(self._decode(topic, data), where=where)
-        else:
+            if self.cloud is None:
+                self.cloud = pointcloud_from_msg(self._decode(topic, data), where=where)
+        elif topic.endswith("/camera_info"):
+            # Calibration is per sequence: the first message of each camera counts (the fitter's cameras are fixed).
+            if self._camera_of[topic] not in self.infos:
+                self.infos[self._camera_of[topic]] = self._decode(topic, data)
+        elif self._camera_of[topic] not in self.extrinsics:
             self.extrinsics[self._camera_of[topic]] = self._decode(topic, data)
+        self._bound()
         return self._release()
+
+    def _bound(self) -> None:
+        """Drop the oldest complete frames beyond `buffer_frames` (they wait for a per-sequence input)."""
+        if self._ready():
+            return
+        while len(self._held) > self.buffer_frames:
+            s = self._held.pop(0)
+            self._pending.discard(s.stamp_ns)
+            self.dropped_frames += 1
+            self.buffer_dropped += 1
+            if self.warn:
+                self.warn(f"frame buffer full ({self.buffer_frames} frames wait for "
+                          f"{', '.join(self.missing_sequence_inputs())}): dropped the frame at {s.stamp_ns} ns "
+                          f"({self.buffer_dropped} so far; parameter buffer_frames holds more)")
 
     def finish(self) -> list[tuple[Any, dict]]:
         """End of stream: frames still incomplete count as dropped; returns what became ready."""
@@ -196,7 +242,7 @@ class FrameAssembler:
         return out
 
     def _ready(self) -> bool:
-        return self.cloud is not None and all(c in self.extrinsics for c in self.inputs.cameras)
+        return self.cloud is not None and all(c in self.extrinsics and c in self.infos for c in self.inputs.cameras)
 
     def _release(self) -> list[tuple[Any, dict]]:
         from dytact_core.capture import Frame
@@ -204,9 +250,8 @@ class FrameAssembler:
         if not self._held or not self._ready():
             return []
         if self.cameras is None:
-            first = self._held[0].messages
-            self.cameras = [camera_from_msgs(first[camera_topics(c)["camera_info"]].payload, self.extrinsics[c],
-                                             name=c, where=f"topic {camera_topics(c)['camera_info']!r}")
+            self.cameras = [camera_from_msgs(self.infos[c], self.extrinsics[c], name=c,
+                                             where=f"topic {camera_topics(c)['camera_info']!r}")
                             for c in self.inputs.cameras]
         out = []
         for s in self._held:

@@ -210,6 +210,52 @@ def test_assembler_waits_for_calibration(tmp_path, tiny_capture):
     assert frames == [] and a.waiting_for() == [camera_topics("cam0")["extrinsics"]]
 
 
+def _messages_sequence_inputs_last(bag, inputs):
+    """The bag's messages with every per-sequence input moved after all the frames (a late publisher)."""
+    with BagReader(bag) as r:
+        messages = [(m.topic, bytes(m.data)) for m in r.messages(inputs.all_topics())]
+    late = set(inputs.sequence_topics())
+    return [m for m in messages if m[0] not in late] + [m for m in messages if m[0] in late]
+
+
+def test_assembler_holds_frames_until_calibration_arrives(tmp_path, tiny_capture):
+    """camera_info, extrinsics and the object cloud after every image: no frame is lost."""
+    bag = _bag(tmp_path, tiny_capture)
+    with BagReader(bag) as r:
+        inputs = Inputs.from_topics(r.topics)
+    assert camera_topics("cam0")["camera_info"] in inputs.sequence_topics()
+    assert camera_topics("cam0")["camera_info"] not in inputs.frame_topics()
+    a = FrameAssembler(inputs)
+    frames = []
+    for topic, data in _messages_sequence_inputs_last(bag, inputs):
+        got = a.add(topic, data)
+        assert got == [] or a.missing_sequence_inputs() == []
+        frames += got
+    frames += a.finish()
+    assert [f.stamp_ns for f, _ in frames] == [int(s) for s in tiny_capture.stamps_ns]
+    assert a.dropped_frames == 0 and a.held_frames == 0
+
+
+def test_assembler_buffer_is_bounded_and_says_what_frames_wait_for(tmp_path, tiny_capture):
+    bag = _bag(tmp_path, tiny_capture)
+    with BagReader(bag) as r:
+        inputs = Inputs.from_topics(r.topics)
+    warnings = []
+    a = FrameAssembler(inputs, buffer_frames=2, warn=warnings.append)
+    frames = []
+    for topic, data in _messages_sequence_inputs_last(bag, inputs):
+        frames += a.add(topic, data)
+    frames += a.finish()
+    # 5 frames, 2 held: the 3 oldest were pushed out, each with a line naming the missing inputs.
+    assert [f.stamp_ns for f, _ in frames] == [int(s) for s in tiny_capture.stamps_ns[3:]]
+    assert a.dropped_frames == 3 and a.buffer_dropped == 3 and len(warnings) == 3
+    assert warnings[0].startswith("frame buffer full (2 frames wait for /capture/cam0/camera_info, "
+                                  "/capture/cam0/extrinsics, /capture/cam1/camera_info")
+    assert "/object/init_cloud): dropped the frame at" in warnings[0] and "buffer_frames" in warnings[0]
+    with pytest.raises(ConfigError, match=r"buffer_frames must be >= 1, got 0"):
+        FrameAssembler(inputs, buffer_frames=0)
+
+
 def test_inputs_from_topics():
     topics = ["/capture/cam10/image_raw", "/capture/cam2/image_raw", "/capture/cam2/mask", mano_topic("left")]
     inputs = Inputs.from_topics(topics)
