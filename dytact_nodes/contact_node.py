@@ -10,12 +10,19 @@ so a late subscriber gets the current map) and ``/dytact/contact/markers``.
 The hand cloud's ``face_id`` field attaches contacts to the template.
 
 When ``/dytact/fit/end_of_stream`` has arrived and the frame with its stamp
-is done (or ``end_grace`` seconds later), it publishes
+is done (or ``end_grace`` seconds after the signal and the last surfels), it publishes
 ``/dytact/contact/end_of_stream``.
+
+It says on ``/dytact/ready`` that it is ready once both surfel
+subscriptions have matched the fitting node (:mod:`dytact_nodes.ready`),
+and waits (at most ``output_wait`` seconds) before its first output until
+its publishers have matched the readers that said they are ready. A node
+that finishes with no frame, or lost any (unpaired surfel clouds, frames it
+could not read, the last frame missing), says so in an ERROR and exits 1.
 
 Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
 ``mano_dir``, ``readout`` (disks|centres), ``readout_extent``,
-``readout_min_opacity`` (as in ``FitConfig``), ``end_grace``.
+``readout_min_opacity`` (as in ``FitConfig``), ``end_grace``, ``output_wait``.
 """
 from __future__ import annotations
 
@@ -25,7 +32,7 @@ import time
 from typing import Any, Sequence
 
 from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, SURFELS_HAND, SURFELS_OBJECT
-from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
+from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
 PARAMS = (
@@ -36,7 +43,10 @@ PARAMS = (
           one_of("disks", "centres")),
     Param("readout_extent", 1.0, "disk radius in standard deviations of the surfel (>= 0)", at_least(0.0)),
     Param("readout_min_opacity", 0.0, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
-    Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream",
+    Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream and the "
+          "last surfels",
+          at_least(0.0)),
+    Param("output_wait", 10.0, "seconds to wait, before the first output, for the readers that said they are ready",
           at_least(0.0)),
 )
 
@@ -64,13 +74,20 @@ class ContactNode(DytactNode):
             CONTACT_MARKERS: self.create_publisher(MarkerArray, CONTACT_MARKERS, topic_qos(CONTACT_MARKERS)),
         }
         self.end_pub = self.create_publisher(Header, CONTACT_END_OF_STREAM, topic_qos(CONTACT_END_OF_STREAM))
-        for topic in (SURFELS_HAND, SURFELS_OBJECT):
-            self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
-                                     topic_qos(topic))
+        subs = {topic: self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
+                                                topic_qos(topic))
+                for topic in (SURFELS_HAND, SURFELS_OBJECT)}
         self.create_subscription(Header, FIT_END_OF_STREAM, self._on_end, topic_qos(FIT_END_OF_STREAM))
+        from .ready import ReadyWatcher
+
+        self.ready = ReadyWatcher(self)
+        self._outputs_matched = False
+        self.announce_ready(subs, listed=[FIT_END_OF_STREAM])
         self.end_stamp: int | None = None
         self.end_since = 0.0
         self.done_stamp = -1
+        self.skipped = 0  # frames whose clouds could not be read
+        self.last_input = time.monotonic()
         self._lock = threading.Lock()
         # Contacts of a frame take a KD-tree query: off the executor, in order.
         self._work: queue.Queue = queue.Queue()
@@ -81,6 +98,7 @@ class ContactNode(DytactNode):
     def _on_surfels(self, topic: str, msg: Any) -> None:
         from .convert import stamp_to_ns
 
+        self.last_input = time.monotonic()
         with self._lock:
             sets = self.sync.add(topic, stamp_to_ns(msg.header.stamp), msg)
         for s in sets:
@@ -95,7 +113,8 @@ class ContactNode(DytactNode):
     def _tick(self) -> None:
         if self.end_stamp is None or self.finished.is_set():
             return
-        if self.done_stamp >= self.end_stamp or time.monotonic() - self.end_since > self.param("end_grace"):
+        if self.done_stamp >= self.end_stamp or \
+                time.monotonic() - max(self.end_since, self.last_input) > self.param("end_grace"):
             self._work.put("end")
 
     def _run(self) -> None:
@@ -109,20 +128,48 @@ class ContactNode(DytactNode):
                 return
             if item == "end":
                 if not self.finished.is_set():
-                    self.get_logger().info(f"done: {self.stage.frames} frames")
-                    self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "contact"))
-                    self.finished.set()
+                    self._finish()
                 continue
             hand, obj, stamp = item
             try:
                 published, contacts = self.stage.add(hand, obj, stamp)
             except DytactError as exc:
+                self.skipped += 1
                 self.get_logger().error(f"frame at {stamp} ns skipped: {exc}")
                 continue
+            if not self._outputs_matched:
+                short = self.ready.wait_for_readers(self.pubs, self.param("output_wait"))
+                if short:
+                    self.get_logger().warning(f"publishing before every ready reader is matched: {', '.join(short)}")
+                self._outputs_matched = True
             for topic, msg, _ in published.messages:
                 self.pubs[topic].publish(msg)
             self.done_stamp = stamp
             self.get_logger().debug(f"frame {stamp}: " + ", ".join(f"{s} {len(c)}" for s, c in contacts.items()))
+
+    def _finish(self) -> None:
+        from .messages import end_of_stream_msg
+
+        with self._lock:
+            unpaired = int(sum(self.sync.drops.values())) + self.sync.held
+        late = self.wait_acked(self.pubs, ACK_TIMEOUT_S)
+        if late:
+            self.get_logger().warning(f"end of stream sent before every subscriber acknowledged {', '.join(late)} "
+                                      f"({ACK_TIMEOUT_S:g} s)")
+        self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "contact"))
+        done = f"done: {self.stage.frames} frames"
+        lost = []
+        if unpaired:
+            lost.append(f"{unpaired} surfel cloud(s) without their pair")
+        if self.skipped:
+            lost.append(f"{self.skipped} frame(s) that could not be read")
+        if self.stage.frames and self.done_stamp < self.end_stamp:
+            lost.append(f"the last frame ({self.end_stamp} ns) never came within end_grace")
+        if self.stage.frames and not lost:
+            self.get_logger().info(done)
+            self.finished.set()
+        else:
+            self.fail(done + (f", lost {'; '.join(lost)}" if lost else ""))
 
     def close(self) -> None:
         self._work.put(None)

@@ -2,29 +2,43 @@
 
 Subscribes (CDR bytes, decoded by :class:`dytact_nodes.pipeline.FrameAssembler`,
 the same code the offline ``dytact process`` runs) to every camera's
-``image_raw``, ``camera_info``, latched ``extrinsics`` and optional
-``mask``, to ``/hand/<side>/mano`` and the latched ``/object/init_cloud``.
-Frames synchronized by stamp go to a worker thread that fits each window
-(:class:`dytact_core.stream.StreamingFitter`, warm-started from the last)
-and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object`` and
-``/dytact/object/poses`` for every frame that became final, and one ``/diagnostics`` status per window
-(loss, PSNR, surfels, seconds, dropped frames and messages).
+``image_raw`` and optional ``mask``, to ``/hand/<side>/mano``, and to the
+per-sequence inputs: each camera's ``camera_info`` and ``extrinsics`` and
+the ``/object/init_cloud``, transient_local when their publishers offer it
+(the player does; :func:`dytact_nodes.qos.subscription_qos`). Frames
+synchronized by stamp wait, in a buffer of ``buffer_frames``, until the
+per-sequence inputs have arrived, then go to a worker thread that fits each
+window (:class:`dytact_core.stream.StreamingFitter`, warm-started from the
+last) and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object`` and
+``/dytact/object/poses`` for every frame that became final, and one
+``/diagnostics`` status per window (loss, PSNR, surfels, seconds, dropped
+frames and messages).
+
+Start-up: the node subscribes once every input topic has a publisher in the
+graph (with cameras or hands discovered, or masks ``auto``, once the
+graph's answer has not changed for ``discovery_settle`` seconds), and says
+on ``/dytact/ready`` that it is ready once each subscription has matched
+(:mod:`dytact_nodes.ready`). Until then it logs what it waits for. Before
+its first output it waits (at most ``output_wait`` seconds) until its
+publishers have matched the nodes that said they are ready to read them.
 
 End of stream: when ``/dytact/end_of_stream`` (std_msgs/Header from the
 player) has arrived and a frame with its stamp has been synchronized, or
-``end_grace`` seconds after the signal without one (its last frame was
-dropped), or ``idle_timeout`` seconds without any input (0: never), the node
+``end_grace`` seconds after the signal and the last input without one (its
+last frame was dropped), or ``idle_timeout`` seconds without any input (0: never), the node
 flushes the last, partial window and publishes ``/dytact/fit/end_of_stream``
-(stamp = the last frame it published). Until every input has delivered a
-message the node logs what it waits for.
+(stamp = the last frame it published). A node that got no frame, or
+dropped any, says so in an ERROR and exits 1.
 
 Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``window`` (>= 1), ``stride`` (0: = window), ``device``, ``mano_dir`` (''
 : the built-in hand), ``seed``, ``threads`` (0: torch's default),
 ``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
-``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off),
-``epsilon_ms`` (0: exact stamps), ``end_grace``, ``idle_timeout``. They are
-read when the first frame arrives.
+``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off;
+auto: on when every camera has a mask topic), ``epsilon_ms`` (0: exact
+stamps), ``end_grace``, ``idle_timeout``, ``discovery_settle``,
+``buffer_frames``, ``output_wait``. They are read when the inputs are
+subscribed.
 """
 from __future__ import annotations
 
@@ -37,7 +51,7 @@ from typing import Any, Callable, Sequence
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
 from .messages import DIAGNOSTICS, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, end_of_stream_msg
-from .node_base import DytactNode, Param, at_least, one_of, run_node
+from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
 PARAMS = (
@@ -54,9 +68,16 @@ PARAMS = (
     Param("hands", [], "hand sides (empty: discover /hand/<side>/mano)"),
     Param("masks", "auto", "use /capture/<cam>/mask: auto | on | off", one_of("auto", "on", "off")),
     Param("epsilon_ms", 0.0, "match stamps within this many ms (0: exact)", at_least(0.0)),
-    Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal", at_least(0.0)),
+    Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal and the last input",
+          at_least(0.0)),
     Param("idle_timeout", 0.0, "finish after this many seconds without input (0: never)", at_least(0.0)),
     Param("wait_log_period", 2.0, "seconds between 'waiting for' log lines", at_least(0.1)),
+    Param("discovery_settle", 1.0, "seconds the discovered inputs must stay the same before subscribing",
+          at_least(0.0)),
+    Param("buffer_frames", 64, "complete frames held while a per-sequence input (calibration, extrinsics, "
+          "object cloud) is missing", at_least(1)),
+    Param("output_wait", 10.0, "seconds to wait, before the first output, for the readers that said they are ready",
+          at_least(0.0)),
 )
 
 
@@ -79,8 +100,12 @@ class FitNode(DytactNode):
             DIAGNOSTICS: self.create_publisher(DiagnosticArray, DIAGNOSTICS, topic_qos(DIAGNOSTICS)),
         }
         self.end_pub = self.create_publisher(Header, FIT_END_OF_STREAM, topic_qos(FIT_END_OF_STREAM))
-        self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
-                                 callback_group=self.inputs_group)
+        self.end_sub = self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
+                                                callback_group=self.inputs_group)
+        from .ready import ReadyWatcher
+
+        self.ready = ReadyWatcher(self)
+        self._outputs_matched = False
         self.assembler = None
         self.stage = None
         self.end_stamp: int | None = None
@@ -88,6 +113,7 @@ class FitNode(DytactNode):
         self.last_input = time.monotonic()
         self.last_frame_stamp = -1
         self._discovered: tuple | None = None
+        self._discovered_at = 0.0
         self._last_wait_log = 0.0
         self._flushing = False
         self._closing = False
@@ -122,39 +148,56 @@ class FitNode(DytactNode):
         return preset(self.param("preset"), **changes)
 
     def _discover(self) -> Any | None:
-        """The inputs to subscribe to, from the parameters or the ROS graph once it is stable."""
+        """The inputs to subscribe to, from the parameters and the ROS graph, once every one has a publisher.
+
+        What is discovered (cameras, hands, masks ``auto``) is taken once the
+        graph's answer has stayed the same for ``discovery_settle`` seconds:
+        topics show up one by one.
+        """
         from .pipeline import Inputs
 
-        names = [n for n, _ in self.get_topic_names_and_types()]
+        names = {n for n, _ in self.get_topic_names_and_types()}
         found = Inputs.from_topics(names, self.param("masks"))
         cameras = tuple(self.param("cameras")) or found.cameras
         sides = tuple(self.param("hands")) or found.sides
-        masks = self.param("masks") == "on" or (self.param("masks") == "auto" and found.masks)
-        if self.param("cameras") and self.param("masks") == "auto":
-            masks = all(f"/capture/{c}/mask" in names for c in cameras)
-        inputs = Inputs(cameras, sides, masks)
-        explicit = bool(self.param("cameras")) and bool(self.param("hands"))
         if not cameras or not sides:
             self._log_wait(["/capture/<cam>/image_raw" if not cameras else "", "/hand/<side>/mano" if not sides
                             else ""])
             return None
-        # Topics show up one by one: take the graph's answer once it is the same twice in a row.
-        if not explicit and inputs != self._discovered:
-            self._discovered = inputs
+        masks = self.param("masks") == "on" or (
+            self.param("masks") == "auto" and all(f"/capture/{c}/mask" in names for c in cameras))
+        inputs = Inputs(cameras, sides, masks)
+        unpublished = [t for t in inputs.all_topics() if not self.count_publishers(t)]
+        if unpublished:
+            self._discovered = None
+            self._log_wait(unpublished)
+            return None
+        discovered = not (self.param("cameras") and self.param("hands") and self.param("masks") != "auto")
+        now = time.monotonic()
+        if discovered and inputs != self._discovered:
+            self._discovered, self._discovered_at = inputs, now
+            return None
+        if discovered and now - self._discovered_at < self.param("discovery_settle"):
             return None
         return inputs
 
     def _subscribe(self, inputs: Any) -> None:
-        from .pipeline import FrameAssembler, FitStage, input_type
         from .msgdefs import message_class
+        from .pipeline import FitStage, FrameAssembler, input_type
+        from .qos import subscription_qos
 
         cfg = self.config()
-        self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6))
+        self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
+                                        buffer_frames=self.param("buffer_frames"), warn=self.get_logger().error)
         self.stage = FitStage(cfg, on_window=self._window_done)
+        subs = {}
+        frame_topics = set(inputs.frame_topics())
         for topic in inputs.all_topics():
-            self.create_subscription(message_class(input_type(topic)), topic,
-                                     lambda data, t=topic: self._on_input(t, data), topic_qos(topic), raw=True,
-                                     callback_group=self.inputs_group)
+            qos = topic_qos(topic) if topic in frame_topics else subscription_qos(self, topic)
+            subs[topic] = self.create_subscription(message_class(input_type(topic)), topic,
+                                                   lambda data, t=topic: self._on_input(t, data), qos, raw=True,
+                                                   callback_group=self.inputs_group)
+        self.announce_ready(subs, listed=[END_OF_STREAM])
         self.get_logger().info(
             f"fitting {len(inputs.cameras)} cameras {list(inputs.cameras)}, hands {list(inputs.sides)}, masks "
             f"{'on' if inputs.masks else 'off'}; preset {cfg.preset}, {cfg.iterations} steps, window {cfg.window}, "
@@ -203,7 +246,8 @@ class FitNode(DytactNode):
             self._log_wait(waiting)
         now = time.monotonic()
         ended = self.end_stamp is not None and (self.last_frame_stamp >= self.end_stamp
-                                                or now - self.end_since > self.param("end_grace"))
+                                                or now - max(self.end_since, self.last_input)
+                                                > self.param("end_grace"))
         idle = self.param("idle_timeout") and self.assembler.frames_out and \
             now - self.last_input > self.param("idle_timeout")
         if ended or idle:
@@ -218,6 +262,12 @@ class FitNode(DytactNode):
             self.get_logger().info(text)
 
     def _send(self, published: Any) -> None:
+        if published.messages and not self._outputs_matched:
+            # The readers that said they are ready may not be matched on this side yet.
+            short = self.ready.wait_for_readers(self.pubs, self.param("output_wait"))
+            if short:
+                self.get_logger().warning(f"publishing before every ready reader is matched: {', '.join(short)}")
+            self._outputs_matched = True
         for topic, msg, _ in published.messages:
             self.pubs[topic].publish(msg)
 
@@ -234,11 +284,29 @@ class FitNode(DytactNode):
                     continue
                 for frame, mano in self.assembler.finish():
                     self._send(self.stage.add(frame, mano, self.assembler))
+                held = self.assembler.held_frames
+                missing = self.assembler.missing_sequence_inputs()
                 self._send(self.stage.finish(self.assembler))
-                self.get_logger().info(f"done: {self.stage.frames_published} frames, "
-                                       f"{self.assembler.dropped_frames} dropped")
+                late = self.wait_acked(self.pubs, ACK_TIMEOUT_S)
+                if late:
+                    self.get_logger().warning(f"end of stream sent before every subscriber acknowledged "
+                                              f"{', '.join(late)} ({ACK_TIMEOUT_S:g} s)")
                 self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "fit"))
-                self.finished.set()
+                done = f"done: {self.stage.frames_published} frames, {self.assembler.dropped_frames} dropped"
+                if self.stage.frames_published and not self.assembler.dropped_frames:
+                    self.get_logger().info(done)
+                    self.finished.set()
+                    continue
+                why = []
+                if held:
+                    why.append(f"{held} complete frame(s) never got {', '.join(missing)}")
+                waiting = self.assembler.waiting_for()
+                if waiting:
+                    why.append(f"nothing arrived on {', '.join(waiting)}")
+                if self.assembler.dropped_messages:
+                    why.append(f"{self.assembler.dropped_messages} message(s) could not be synchronized "
+                               f"({dict(self.assembler.sync.drops)})")
+                self.fail(done + (f": {'; '.join(why)}" if why else ""))
             except DytactError as exc:
                 if self._closing:
                     return

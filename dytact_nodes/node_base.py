@@ -9,7 +9,15 @@ start-up (an override) or on ``set_parameters`` alike.
 :func:`run_node` is the body of every node's ``main``: it removes ROS
 arguments before argparse, builds the node, spins a multi-threaded executor
 until Ctrl-C, SIGTERM or the node says it is finished, and always closes
-the node (flushing its output), destroys it and shuts rclpy down.
+the node (flushing its output), destroys it and shuts rclpy down. Exit
+codes: 0 done (or stopped with Ctrl-C / SIGTERM), 1 the node finished but
+lost data or could not start the stream (:meth:`DytactNode.fail`: no frame,
+dropped frames, nodes that never became ready; logged as an ERROR), 2 bad
+parameters or input.
+
+The start-up handshake (:mod:`dytact_nodes.ready`) is here too:
+:meth:`DytactNode.announce_ready` says on ``/dytact/ready`` that the node
+can take the stream once its subscriptions have matched their publishers.
 """
 from __future__ import annotations
 
@@ -18,7 +26,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import ParameterUninitializedException
@@ -26,6 +34,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 
 LINGER_S = 1.0  # seconds a finished node keeps serving before it exits
+ACK_TIMEOUT_S = 60.0  # seconds a node waits for its subscribers' acknowledgements before its end of stream
 
 
 @dataclass(frozen=True)
@@ -62,7 +71,9 @@ class DytactNode(Node):
         super().__init__(name, **kwargs)
         self._params = {p.name: p for p in params}
         self.finished = threading.Event()
-        self.error: str | None = None  # why the node gave up, if it did
+        self.error: str | None = None  # why the node gave up, if it did (exit 2)
+        self.failure: str | None = None  # why the node's result is incomplete, if it is (exit 1)
+        self.announcer = None
         self.add_on_set_parameters_callback(self._validate)
         for p in params:
             default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
@@ -110,6 +121,43 @@ class DytactNode(Node):
     def close(self) -> None:
         """Stop worker threads and flush outputs; called once before the node is destroyed."""
 
+    def wait_acked(self, publishers: Mapping[str, Any], timeout: float) -> list[str]:
+        """Block until every subscriber has acknowledged every message of `publishers` (topic -> Publisher),
+        at most `timeout` seconds in all; returns the topics still unacknowledged.
+
+        Nodes call this before their end-of-stream signal, so that the signal
+        never overtakes data that DDS is still repairing (a reliable message
+        lost on the way is sent again only at the writer's next heartbeat)."""
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + timeout
+        late = []
+        for topic, pub in publishers.items():
+            left = max(deadline - time.monotonic(), 0.0)
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                late.append(topic)
+        return late
+
+    def fail(self, reason: str) -> None:
+        """The node is done but its result is incomplete: log `reason` as an ERROR; ``main`` exits 1."""
+        self.get_logger().error(reason)
+        self.failure = reason
+        self.finished.set()
+
+    def announce_ready(self, required: Mapping[str, Any], listed: Sequence[str] = ()) -> None:
+        """Say on ``/dytact/ready`` that the node can take the stream, as soon as every subscription in
+        `required` (topic -> Subscription) has matched a publisher; `listed` are further subscribed topics."""
+        from .ready import ReadyAnnouncer
+
+        self.announcer = ReadyAnnouncer(self, required, listed)
+        timer = None
+
+        def poll() -> None:
+            if self.announcer.poll() and timer is not None:
+                timer.cancel()
+
+        timer = self.create_timer(0.1, poll)
+
 
 def run_node(
     factory: Callable[..., DytactNode],
@@ -149,7 +197,7 @@ def run_node(
         linger = time.monotonic() + LINGER_S
         while rclpy.ok() and time.monotonic() < linger:
             executor.spin_once(timeout_sec=0.1)
-        code = 2 if node.error else 0
+        code = 2 if node.error else 1 if node.failure else 0
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except DytactError as exc:

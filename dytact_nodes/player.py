@@ -11,10 +11,23 @@ transient_local. Parameters:
 ``start_offset``         seconds of the bag to skip (>= 0)
 ``topics``               only these topics (default: every topic whose type is installed)
 ``clock``                publish ``/clock`` (rosgraph_msgs/Clock) with each message's log time
-``wait_for_subscribers`` before playing, wait until every per-frame topic has this many subscribers
+``wait_for_nodes``       before playing, wait until each of these nodes (by name) has said on
+                         ``/dytact/ready`` that it is ready, and every publisher has matched the
+                         subscriptions those nodes announced (:mod:`dytact_nodes.ready`)
+``ready_timeout``        seconds to wait for that (0: no limit); then an error that names
+                         what is missing, and exit 1 without playing
+``wait_for_subscribers`` before playing, also wait until every per-frame topic has this many subscribers
 ``subscribers``          ``TOPIC=N`` entries: a different count for some topics
-``end_of_stream``        after the last message, publish ``/dytact/end_of_stream``
-                         (std_msgs/Header, stamp = the last log time, latched)
+``end_of_stream``        after the last message, once every subscriber has acknowledged
+                         everything, publish ``/dytact/end_of_stream`` (std_msgs/Header,
+                         stamp = the last log time, latched)
+``ack_timeout``          seconds to wait, after the last message, until every subscriber has
+                         acknowledged every message (an error and exit 1 if not)
+
+Calibration (``camera_info``) is published latched like the other
+per-sequence topics (:mod:`dytact_nodes.qos`). The player exits only when
+its subscribers have everything: a latched message dies with its
+publisher. Playing 0 messages is an error (exit 1).
 
 ``/tf_static`` (tf2_msgs/TFMessage) has no Python class in the wheels, so it
 is skipped with a log line. Playing runs in a worker thread so the executor
@@ -42,6 +55,10 @@ PARAMS = (
     Param("wait_for_subscribers", 0, "wait until every per-frame topic has this many subscribers", at_least(0)),
     Param("subscribers", [], "TOPIC=N: wait for N subscribers on TOPIC (overrides wait_for_subscribers)"),
     Param("end_of_stream", True, "publish /dytact/end_of_stream after the last message"),
+    Param("wait_for_nodes", [], "node names that must say they are ready on /dytact/ready before playing"),
+    Param("ready_timeout", 120.0, "seconds to wait for wait_for_nodes (0: no limit)", at_least(0.0)),
+    Param("ack_timeout", 60.0, "seconds to wait for subscribers to acknowledge everything at the end",
+          positive),
 )
 
 
@@ -81,6 +98,9 @@ class PlayerNode(DytactNode):
             self.end_pub = self.create_publisher(Header, END_OF_STREAM, topic_qos(END_OF_STREAM))
         self.published = 0
         self._want = self._wanted_subscribers()
+        from .ready import ReadyWatcher
+
+        self.ready = ReadyWatcher(self)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._play, name="dytact_player", daemon=True)
         self._thread.start()
@@ -97,16 +117,40 @@ class PlayerNode(DytactNode):
                 want[topic] = int(count)
         return {t: n for t, n in want.items() if n}
 
-    def _wait_for_subscribers(self) -> bool:
-        want = self._want
-        last_log = 0.0
+    def _all_publishers(self) -> dict[str, Any]:
+        pubs = dict(self.publishers_)
+        if self.end_pub is not None:
+            pubs[END_OF_STREAM] = self.end_pub
+        return pubs
+
+    def _wait_until_ready(self) -> bool:
+        """Wait for the nodes of `wait_for_nodes` and the subscriber counts; False when stopped or timed out."""
+        from .qos import READY
+
+        want, nodes = self._want, list(self.param("wait_for_nodes"))
+        timeout = float(self.param("ready_timeout"))
+        start = last_log = time.monotonic()
         while not self._stop.is_set():
-            short = [f"{t} ({n})" for t, n in want.items() if self.publishers_[t].get_subscription_count() < n]
-            if not short:
+            missing = self.ready.missing(nodes)
+            short = [] if missing else self.ready.unmatched(self._all_publishers(), nodes)
+            short += [f"{t} ({self.publishers_[t].get_subscription_count()} of {n} subscriptions)"
+                      for t, n in want.items() if self.publishers_[t].get_subscription_count() < n]
+            if not missing and not short:
+                if nodes:
+                    self.get_logger().info(f"{', '.join(nodes)} ready after {time.monotonic() - start:.1f} s: playing")
                 return True
-            if time.monotonic() - last_log > 2.0:
-                self.get_logger().info(f"waiting for subscribers on: {', '.join(short)}")
-                last_log = time.monotonic()
+            waiting = ([f"node(s) {', '.join(missing)} to say ready on {READY}"] if missing else []) + \
+                      ([f"subscriptions on {', '.join(short)}"] if short else [])
+            now = time.monotonic()
+            if timeout and now - start > timeout:
+                hint = (" (not running, in another ROS_DOMAIN_ID, or still waiting for its own inputs: see its "
+                        "log)") if missing else ""
+                self.fail(f"player: not ready after {timeout:g} s (ready_timeout): still waiting for "
+                          f"{'; '.join(waiting)}{hint}; nothing was played")
+                return False
+            if now - last_log > 2.0:
+                self.get_logger().info(f"waiting for {'; '.join(waiting)}")
+                last_log = now
             self._stop.wait(0.05)
         return False
 
@@ -115,7 +159,7 @@ class PlayerNode(DytactNode):
 
         from .convert import set_stamp
 
-        if not self._wait_for_subscribers():
+        if not self._wait_until_ready():
             return
         rate = float(self.param("rate"))
         start, _ = self.reader.time_range()
@@ -142,10 +186,22 @@ class PlayerNode(DytactNode):
                 last = max(last, m.log_time_ns)
             if not self.param("loop"):
                 break
-        if self.end_pub is not None and not self._stop.is_set():
+        if self._stop.is_set():
+            return
+        # The end signal goes out once everything before it has arrived: it must not overtake a repair.
+        timeout = float(self.param("ack_timeout"))
+        late = self.wait_acked(self.publishers_, timeout)
+        if self.end_pub is not None:
             self.end_pub.publish(end_of_stream_msg(last, "player"))
-        self.get_logger().info(f"played {self.published} messages")
-        self.finished.set()
+            late += self.wait_acked({END_OF_STREAM: self.end_pub}, timeout)
+        if late:
+            self.fail(f"player: after {self.param('ack_timeout'):g} s (ack_timeout) the subscribers of "
+                      f"{', '.join(late)} have not acknowledged every message; they may miss some")
+        elif not self.published:
+            self.fail(f"player: played 0 messages of {self.param('bag')} (start_offset past the end?)")
+        else:
+            self.get_logger().info(f"played {self.published} messages, every one acknowledged")
+            self.finished.set()
 
     def close(self) -> None:
         self._stop.set()

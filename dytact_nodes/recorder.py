@@ -15,6 +15,12 @@ the DyTact outputs, :data:`dytact_nodes.messages.OUTPUT_TOPICS`), ``types``
 up in the ROS graph), ``flush_period``, ``stamp`` (header|receive),
 ``stop_on_end`` (finish when ``/dytact/contact/end_of_stream`` has arrived,
 the last frame is recorded and ``settle`` seconds passed without a message).
+
+Once every topic is subscribed and each subscription has matched a
+publisher, the node says on ``/dytact/ready`` that it is ready
+(:mod:`dytact_nodes.ready`). Finishing at the end of stream with no
+message, or without the last frame (``end_grace`` ran out), is an ERROR
+and exit 1; the bag is closed and readable either way.
 """
 from __future__ import annotations
 
@@ -48,7 +54,8 @@ PARAMS = (
     Param("stamp", "header", "log time: header stamp or receive time", one_of("header", "receive")),
     Param("stop_on_end", False, "finish after /dytact/contact/end_of_stream"),
     Param("settle", 0.5, "seconds without a message before finishing at the end of stream", at_least(0.0)),
-    Param("end_grace", 5.0, "seconds after the end of stream to give up waiting for the last frame",
+    Param("end_grace", 5.0, "seconds after the end of stream and the last message to give up waiting for the "
+          "last frame",
           at_least(0.0)),
 )
 
@@ -89,12 +96,13 @@ class RecorderNode(DytactNode):
         self.done = self.finished
         self._lock = threading.Lock()
         self._subscribed: set[str] = set()
+        self._recorded: dict[str, Any] = {}
         self._pending = [t for t in self.topics]
-        self._subscribe_known()
         if self.param("stop_on_end"):
             from std_msgs.msg import Header
 
             self.create_subscription(Header, CONTACT_END_OF_STREAM, self._on_end, topic_qos(CONTACT_END_OF_STREAM))
+        self._subscribe_known()
         self.create_timer(self.param("flush_period"), self._flush)
         self.create_timer(0.1, self._tick)
 
@@ -108,11 +116,14 @@ class RecorderNode(DytactNode):
                 continue
             cls = message_class(type_name)
             self.writer.add_topic(topic, type_name, latched=is_latched(topic))
-            self.create_subscription(cls, topic, lambda data, t=topic, c=cls: self._on_message(t, c, data),
-                                     topic_qos(topic), raw=True)
+            self._recorded[topic] = self.create_subscription(
+                cls, topic, lambda data, t=topic, c=cls: self._on_message(t, c, data), topic_qos(topic), raw=True)
             self._pending.remove(topic)
             self._subscribed.add(topic)
             self.get_logger().info(f"recording {topic} ({type_name})")
+        if not self._pending and self.announcer is None:
+            self.announce_ready(self._recorded,
+                                listed=[CONTACT_END_OF_STREAM] if self.param("stop_on_end") else [])
 
     def _on_message(self, topic: str, cls: type, data: bytes) -> None:
         from rclpy.serialization import deserialize_message
@@ -150,10 +161,18 @@ class RecorderNode(DytactNode):
         frame_topics = [t for t in (CONTACT_INSTANT, CONTACT_ACCUMULATED) if t in self._subscribed]
         have_last = all(self.last_stamp.get(t, -1) >= self.end_stamp for t in frame_topics)
         quiet = now - max(self.last_message, self.end_since) >= self.param("settle")
-        if (have_last and quiet) or now - self.end_since > self.param("end_grace"):
+        if (have_last and quiet) or now - max(self.last_message, self.end_since) > self.param("end_grace"):
             self.close()
-            self.get_logger().info(f"recorded {self.count} messages to {self.writer.path}")
-            self.finished.set()
+            done = f"recorded {self.count} messages to {self.writer.path}"
+            if not self.count:
+                self.fail(done + ": nothing arrived")
+            elif not have_last:
+                missing = [t for t in frame_topics if self.last_stamp.get(t, -1) < self.end_stamp]
+                self.fail(done + f", but not the last frame ({self.end_stamp} ns) on {', '.join(missing)} "
+                          f"within end_grace ({self.param('end_grace'):g} s)")
+            else:
+                self.get_logger().info(done)
+                self.finished.set()
 
     def close(self) -> None:
         with self._lock:
