@@ -85,7 +85,8 @@ class MeshDistance:
         tri = self.vertices[self.faces]
         self.centroids = tri.mean(axis=1)
         circum = np.linalg.norm(tri - self.centroids[:, None], axis=2).max()
-        self.search_radius = self.max_distance + float(circum)
+        self.circumradius = float(circum)
+        self.search_radius = self.max_distance + self.circumradius
         self.tree = cKDTree(self.centroids)
 
     def __call__(self, points: np.ndarray) -> np.ndarray:  # (P, 3) -> (P,)
@@ -93,7 +94,12 @@ class MeshDistance:
         dist = np.full(len(points), np.inf)
         if len(points) == 0:
             return dist
-        near = self.tree.query_ball_point(points, self.search_radius)
+        # A centroid lies on the mesh, so the distance is at most the nearest
+        # centroid's d_c; a triangle closer than that has its centroid within
+        # d_c + its circumradius. Near the surface this radius is far smaller.
+        d_c, _ = self.tree.query(points, distance_upper_bound=self.max_distance)
+        radius = np.minimum(d_c, self.max_distance) + self.circumradius + 1e-12
+        near = self.tree.query_ball_point(points, radius)
         counts = np.fromiter((len(n) for n in near), dtype=np.int64, count=len(points))
         if counts.sum() == 0:
             return dist

@@ -47,13 +47,13 @@ def _all_faces_distance(mesh, pts):
     return np.array(out)
 
 
-def test_mesh_distance_matches_brute_force_and_trimesh_below_threshold():
+@pytest.mark.parametrize("tau", [0.006, 0.015])
+def test_mesh_distance_matches_brute_force_and_trimesh_below_threshold(tau):
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.05)
     rng = np.random.default_rng(1)
     dirs = rng.normal(size=(500, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     pts = dirs * rng.uniform(0.03, 0.07, size=(500, 1))
-    tau = 0.006
     ours = MeshDistance(mesh.vertices, mesh.faces, tau)(pts)
     brute = _all_faces_distance(mesh, pts)
     below = brute < tau
