@@ -110,9 +110,12 @@ def _print_summary(summary) -> None:
 def _finish(summary, args: argparse.Namespace) -> int:
     """Print the summary; a run that dropped frames fails (exit 1) unless --allow-drops."""
     _print_summary(summary)
-    if summary.dropped_frames and not args.allow_drops:
-        print(f"error: {summary.dropped_frames} input frame(s) of {args.bag} never reached {summary.out} "
-              "(--allow-drops accepts that)", file=sys.stderr)
+    reports = getattr(summary, "node_reports", {})
+    if (summary.dropped_frames or reports) and not args.allow_drops:
+        lost = (f"{summary.dropped_frames} input frame(s) of {args.bag} never reached {summary.out}"
+                if summary.dropped_frames else f"the stream into {summary.out} is incomplete")
+        nodes = f" ({'; '.join(f'{n} reported {w}' for n, w in sorted(reports.items()))})" if reports else ""
+        print(f"error: {lost}{nodes} (--allow-drops accepts that)", file=sys.stderr)
         return 1
     return 0
 

@@ -450,13 +450,16 @@ class RunSummary:
     windows: list[dict[str, str]]
     dropped_frames: int
     seconds: float
+    node_reports: dict[str, str] = field(default_factory=dict)  # node -> what it reported as lost (replay)
 
     def lines(self) -> list[str]:
         fit = [float(w["seconds"]) for w in self.windows]
         mean = f"{np.mean(fit):.1f}" if fit else "-"
-        return [f"{self.frames} frames, {len(self.windows)} windows (mean fit {mean} s per window), "
-                f"{sum(self.contact_points)} contact points, {self.dropped_frames} frames dropped, "
-                f"{self.seconds:.1f} s -> {self.out}"]
+        out = [f"{self.frames} frames, {len(self.windows)} windows (mean fit {mean} s per window), "
+               f"{sum(self.contact_points)} contact points, {self.dropped_frames} frames dropped, "
+               f"{self.seconds:.1f} s -> {self.out}"]
+        out += [f"{node} reported {what}" for node, what in sorted(self.node_reports.items())]
+        return out
 
 
 def input_frames(bag: str | Path) -> int:
@@ -570,14 +573,16 @@ def process(
 # ---------------------------------------------------------------------------
 # over DDS
 # ---------------------------------------------------------------------------
-def fit_parameters(config: Any, inputs: Inputs) -> dict[str, Any]:
-    """ROS parameters of the fitting node that reproduce `config` on `inputs`."""
+def replay_arguments(config: Any, bag: str | Path, out: str | Path, tau: float | None = None,
+                     rate: float = 1.0) -> dict[str, Any]:
+    """The launch arguments (:data:`dytact_nodes.wiring.ARGUMENTS`) that run `config` over `bag` into `out`."""
     return {
-        "preset": config.preset, "iterations": config.iterations, "window": config.window,
-        "stride": config.stride, "device": config.device, "mano_dir": config.mano_dir or "",
-        "seed": config.seed, "threads": config.threads, "cameras": list(inputs.cameras),
-        "hands": list(inputs.sides), "masks": "on" if inputs.masks else "off",
-        "overrides": _overrides_json(config),
+        "bag": str(bag), "out": str(out), "record": True, "rate": float(rate), "preset": config.preset,
+        "iterations": config.iterations, "window": config.window, "stride": config.stride, "device": config.device,
+        "mano_dir": config.mano_dir or "", "seed": config.seed, "threads": config.threads,
+        "overrides": _overrides_json(config), "tau": float(config.tau if tau is None else tau),
+        "readout": config.readout, "readout_extent": float(config.readout_extent),
+        "readout_min_opacity": float(config.readout_min_opacity),
     }
 
 
@@ -627,9 +632,14 @@ def replay(
     """Play `bag` to the fitting and contact nodes over DDS and record their outputs to `out`.
 
     One process with a MultiThreadedExecutor, or (``processes``) one
-    process per node. Returns when the recorder has the whole stream (the
-    end-of-stream signals have passed through every node) or raises
-    :class:`BagError` after `timeout` seconds. The recorder writes `out` as
+    process per node, with the parameters the launch file gives them
+    (:func:`dytact_nodes.wiring.node_parameters` of :func:`replay_arguments`):
+    the player starts once the other nodes have said they are ready
+    (:mod:`dytact_nodes.ready`). Returns when the recorder has the whole
+    stream (the end-of-stream signals have passed through every node) or
+    raises :class:`BagError` after `timeout` seconds, or as soon as a node
+    fails (a node that lost frames still passes the stream on; the summary
+    counts them and names the nodes that reported it). The recorder writes `out` as
     it goes; a run that fails or times out removes it, so nothing blocks a
     rerun, and one stopped with Ctrl-C keeps it, readable, with its summary.
 
@@ -646,28 +656,19 @@ def replay(
             raise ConfigError(f"replay: --{name} {value!r} must be a finite number > 0")
     out = Path(out)
     _refuse_output(out)
+    from .wiring import node_parameters
+
     with BagReader(bag) as reader:
         inputs = bag_inputs(reader)
-    tau = config.tau if tau is None else tau
-    params = {
-        # The fitting node takes every input; the recorder also takes the MANO topics.
-        "play": {"bag": str(bag), "rate": rate, "topics": inputs.all_topics(), "wait_for_subscribers": 1,
-                 "subscribers": [f"{mano_topic(side)}=2" for side in inputs.sides]},
-        "fit": fit_parameters(config, inputs),
-        "contact": {"tau": tau, "hand_model": config.hand_model, "mano_dir": config.mano_dir or "",
-                    "readout": config.readout, "readout_extent": config.readout_extent,
-                    "readout_min_opacity": config.readout_min_opacity},
-        "record": {"out": str(out), "stop_on_end": True,
-                   "topics": list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]},
-    }
+    params = node_parameters(replay_arguments(config, bag, out, tau, rate))
     log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
         f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
         f"{'one process per node' if processes else 'one process'}")
     try:
         if processes:
-            _replay_processes(params, timeout, log)
+            reported = _replay_processes(params, timeout, log)
         else:
-            _replay_one_process(params, timeout, log)
+            reported = _replay_one_process(params, timeout, log)
     except KeyboardInterrupt:
         raise  # stopped on purpose: the recorder closed the bag, what it has stays readable
     except Exception:
@@ -677,10 +678,12 @@ def replay(
         else:
             out.unlink(missing_ok=True)
         raise
-    return summarize(out, time.perf_counter() - t0, input_frames(bag))
+    summary = summarize(out, time.perf_counter() - t0, input_frames(bag))
+    summary.node_reports = reported
+    return summary
 
 
-def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> None:
+def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> dict[str, str]:
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
@@ -700,13 +703,14 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
         def overrides(p: dict) -> list:
             return [to_parameter(k, v) for k, v in p.items()]
 
-        # Consumers first, so the player finds its subscribers when it starts.
+        # In the launch file's order; the player waits until the others say they are ready.
         recorder = RecorderNode(context=context, parameter_overrides=overrides(params["record"]))
         nodes.append(recorder)
         nodes.append(ContactNode(context=context, parameter_overrides=overrides(params["contact"])))
         fit = FitNode(context=context, parameter_overrides=overrides(params["fit"]), on_window=log)
         nodes.append(fit)
-        nodes.append(PlayerNode(context=context, parameter_overrides=overrides(params["play"])))
+        player = PlayerNode(context=context, parameter_overrides=overrides(params["play"]))
+        nodes.append(player)
         executor = MultiThreadedExecutor(num_threads=4, context=context)
         for node in nodes:
             executor.add_node(node)
@@ -720,6 +724,9 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
             executor.spin_once(timeout_sec=0.1)
             if fit.error:
                 raise FitError(f"replay: the fitting node failed: {fit.error}")
+            if player.failure:
+                raise BagError(f"replay: {player.failure}")
+        return {node.get_name(): node.failure for node in nodes if node.failure}
     finally:
         # The recorder first: whatever happens to the others, its bag gets its summary.
         for node in nodes:
@@ -737,20 +744,50 @@ def node_command(name: str, params: dict[str, Any]) -> list[str]:
     return [sys.executable, "-m", "dytact_nodes.cli", "node", name, *_ros_args(params)]
 
 
-def _replay_processes(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> None:
+def _replay_processes(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> dict[str, str]:
+    """Start the nodes in the launch file's order, wait for the recorder; fail fast when a node fails.
+
+    Exit code 1 of the fitting or contact node means it lost frames but
+    passed the stream on: the run goes on, and the node is reported. Any
+    other failure (the player not getting the nodes ready, a node refusing
+    its parameters) ends the run with a BagError naming the node."""
+    from .wiring import NODE_NAMES, START_ORDER
+
     procs: dict[str, subprocess.Popen] = {}
+    reported: dict[str, str] = {}
     try:
-        for name in ("record", "contact", "fit", "play"):
+        for name in START_ORDER:
             procs[name] = subprocess.Popen(node_command(name, params[name]))
-        try:
-            code = procs["record"].wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            raise BagError(f"replay --processes: the recorder saw no end of stream after {timeout:.0f} s") from None
-        if code != 0:
+        deadline = time.monotonic() + timeout
+        while procs["record"].poll() is None:
+            for name, p in procs.items():
+                code = p.poll()
+                if code in (None, 0) or name in reported:
+                    continue
+                if code == 1 and name in ("fit", "contact"):
+                    reported[NODE_NAMES[name]] = "lost frames (exit 1; its log says which)"
+                    continue
+                raise BagError(f"replay --processes: the {NODE_NAMES[name]} node exited with code {code} "
+                               "(its log is above)")
+            if time.monotonic() > deadline:
+                raise BagError(f"replay --processes: the recorder saw no end of stream after {timeout:.0f} s")
+            time.sleep(0.1)
+        code = procs["record"].returncode
+        if code not in (0, 1):
             raise BagError(f"replay --processes: the recorder exited with code {code}")
-        failed = {n: p.poll() for n, p in procs.items() if p.poll() not in (None, 0)}
-        if failed:
-            raise BagError(f"replay --processes: node(s) exited with errors {failed}")
+        if code == 1:
+            reported[NODE_NAMES["record"]] = "an incomplete stream (exit 1; its log says what)"
+        for name, p in procs.items():
+            try:
+                code = p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                raise BagError(f"replay --processes: the {NODE_NAMES[name]} node did not exit after the stream "
+                               "ended") from None
+            if code == 1 and name in ("fit", "contact"):
+                reported.setdefault(NODE_NAMES[name], "lost frames (exit 1; its log says which)")
+            elif code != 0 and name != "record":
+                raise BagError(f"replay --processes: the {NODE_NAMES[name]} node exited with code {code}")
+        return reported
     finally:
         _stop(procs.values())
 
@@ -771,4 +808,4 @@ def _stop(procs: Iterable[subprocess.Popen], grace: float = 5.0) -> None:
 
 
 __all__ = ["ContactStage", "FitStage", "FrameAssembler", "Inputs", "RunSummary", "bag_inputs", "node_command",
-           "process", "replay", "summarize"]
+           "process", "replay", "replay_arguments", "summarize"]

@@ -98,6 +98,7 @@ class RecorderNode(DytactNode):
         self._subscribed: set[str] = set()
         self._recorded: dict[str, Any] = {}
         self._pending = [t for t in self.topics]
+        self._pending_log = time.monotonic()
         if self.param("stop_on_end"):
             from std_msgs.msg import Header
 
@@ -155,6 +156,11 @@ class RecorderNode(DytactNode):
     def _tick(self) -> None:
         if self._pending:
             self._subscribe_known()
+            now = time.monotonic()
+            if self._pending and now - self._pending_log >= 5.0:
+                self._pending_log = now
+                self.get_logger().info(f"not recording yet (no type known; give it in 'types' or start its "
+                                       f"publisher): {', '.join(self._pending)}")
         if self.end_stamp is None or self.finished.is_set():
             return
         now = time.monotonic()

@@ -15,6 +15,7 @@ from dytact_nodes.bag import BagReader
 from dytact_nodes.demo import synthetic_bag
 from dytact_nodes.messages import CONTACT_INSTANT
 from dytact_nodes.pipeline import node_command
+from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
 
 pytestmark = pytest.mark.ros
 ROOT = Path(__file__).resolve().parent.parent

@@ -18,6 +18,7 @@ from dytact_nodes.messages import (
     instant_from_msg,
 )
 from dytact_nodes.pipeline import process, replay
+from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
 
 pytestmark = pytest.mark.ros
 TIMEOUT = 240.0  # seconds: a replay that has not ended by then has hung
