@@ -169,18 +169,19 @@ def contact_values(distance: np.ndarray, tau: float = DEFAULT_TAU) -> np.ndarray
 
 @dataclass(frozen=True)
 class InstantContact:
-    """The hand surfels in contact (d < tau) at one frame.
+    """The hand's readout points in contact (d < tau) at one frame: hand surfels,
+    or samples of the fitted hand mesh (six per face), by FitConfig.hand_readout.
 
     Attributes
     ----------
-    positions : (P, 3) float64 world positions of the contact surfels
+    positions : (P, 3) float64 world positions of the contact points
     normals : (P, 3) float64 their unit normals
-    distance : (P,) float64 distance to the nearest object surfel centre, metres
+    distance : (P,) float64 distance to the object surfels (disks or centres), metres
     value : (P,) float64 contact value c in (0, 1]
     side : "left" or "right"
-    face_id : (P,) int64 parent face of each surfel
+    face_id : (P,) int64 template face of each point
     stamp_ns : int time stamp, nanoseconds
-    surfel_index : (P,) int64 index of each surfel in its hand group
+    surfel_index : (P,) int64 index of each point among the hand's readout points
     """
 
     positions: np.ndarray

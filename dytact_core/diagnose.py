@@ -7,10 +7,16 @@ half of DyTact's contact readout can be swapped for the truth:
   benchmark's baseline);
 - ``MANO vs fitted object``: the tracked mesh against the fitted object
   surfels (the comparison MANUS's own code makes);
-- ``DyTact``: the fitted hand surfels against the fitted object surfels;
-- ``fitted hand vs true object``: what the hand fit alone is worth;
+- ``DyTact``: the fit's readout (FitConfig.hand_readout: the corrected hand
+  mesh or the hand surfels) against the fitted object surfels, and both of
+  them apart (``fitted surfels vs fitted object``, ``fitted mesh vs fitted
+  object``);
+- ``fitted hand vs true object``: what the hand surfels alone are worth;
 - ``true hand vs fitted object``: what the object fit and reading distance
-  to surfel centres cost on their own.
+  to surfel centres cost on their own;
+- ``fitted mesh vs true object``: the same for the mesh the hand surfels are
+  bound to (tracked pose plus the fit's pose and shape corrections), which
+  tells the rigging's share of the hand error from the surfel offsets'.
 
 Every readout gives per-frame per-vertex contact values c in [0, 1] by the
 same rule (a face's value is the mean c of its points, a vertex's the mean
@@ -59,12 +65,15 @@ class FrameSurfels:
     hands : side -> (means (N, 3), face_ids (N,), opacities (N,))
     objects : (M, 3) every object surfel centre; object_opacities : (M,)
     surface : the object surfels as the fit's readout sees them
+    meshes : side -> (V, 3) the hand mesh the surfels are bound to (the tracked
+        pose with the fit's corrections)
     """
 
     hands: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]
     objects: np.ndarray
     object_opacities: np.ndarray
     surface: ObjectSurface
+    meshes: dict[str, np.ndarray]
 
     def object_distance(self, points: np.ndarray) -> np.ndarray:  # (P, 3) -> (P,)
         """Distance of `points` to the fitted object, by the fit's readout."""
@@ -93,6 +102,7 @@ def model_frames(model: DyTactModel, frames: range | list[int], config: FitConfi
             objects=np.concatenate([means[g.start:g.stop] for g in obj]),
             object_opacities=np.concatenate([opac[g.start:g.stop] for g in obj]),
             surface=scene_object_surface(scene, config),
+            meshes={s: scene.hand_vertices[f"hand_{s}"].double().cpu().numpy() for s in model.sides},
         ))
     return out
 
@@ -154,13 +164,19 @@ def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
         for j, fs in enumerate(surfels):
             means, fid, _ = fs.hands[side]
             fitted_obj = fs.object_distance
+            surfel_readout = lambda: _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V)
+            mesh_readout = lambda: mesh_contact_map(fs.meshes[side], faces, fitted_obj, tau)
             readout = {
-                "DyTact": lambda: _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V),
+                "DyTact": mesh_readout if config.hand_readout == "mesh" else surfel_readout,
+                "fitted surfels vs fitted object": surfel_readout,
                 "fitted hand vs true object": lambda: _surfel_vertex_map(
                     fid, contact_values(true_dist(means, j), tau), faces, V),
                 "true hand vs fitted object": lambda: mesh_contact_map(gt.hand_vertices[side][j], faces,
                                                                        fitted_obj, tau),
                 "MANO vs fitted object": lambda: mesh_contact_map(tracked[j], faces, fitted_obj, tau),
+                "fitted mesh vs fitted object": mesh_readout,
+                "fitted mesh vs true object": lambda: mesh_contact_map(fs.meshes[side], faces,
+                                                                       lambda p: true_dist(p, j), tau),
             }
             for k in wanted:
                 if k != "MANO baseline":
@@ -188,7 +204,8 @@ def baseline_maps(capture: Capture, tau: float, hand_model: str = "procedural",
     return out
 
 
-READOUTS = ("MANO baseline", "MANO vs fitted object", "DyTact", "fitted hand vs true object",
+READOUTS = ("MANO baseline", "MANO vs fitted object", "DyTact", "fitted surfels vs fitted object",
+            "fitted mesh vs fitted object", "fitted hand vs true object", "fitted mesh vs true object",
             "true hand vs fitted object")
 
 

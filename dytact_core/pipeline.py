@@ -30,7 +30,7 @@ from dytact_core.fit.model import DyTactModel
 class ContactResult:
     """Contacts of a whole capture and the model they came from.
 
-    instant : T dicts side -> InstantContact (the surfels with d < tau)
+    instant : T dicts side -> InstantContact (the readout points with d < tau)
     accumulated : side -> AccumulatedContact (sum of c over frames, per face and template vertex)
     state : the final FitState (model, optimisers; checkpoint it to resume)
     stamps_ns : (T,) int64 frame stamps, nanoseconds
@@ -124,6 +124,33 @@ def scene_object_surface(scene, config: FitConfig, normals: torch.Tensor | None 
                           min_opacity=config.readout_min_opacity)
 
 
+# Each face of the hand mesh is read at its corners and edge midpoints (the
+# once-subdivided mesh), the rule the MANO baseline uses too.
+_FACE_SAMPLES = 6
+
+
+def mesh_samples(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Readout points of a posed hand mesh (V, 3) with faces (F, 3): positions (6F, 3),
+    unit face normals (6F, 3) and face ids (6F,), each face's corners then its edge midpoints."""
+    tri = vertices[faces]  # [F, 3, 3]
+    pts = torch.cat([tri, 0.5 * (tri + tri[:, [1, 2, 0]])], dim=1)
+    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    fid = torch.arange(faces.shape[0], device=faces.device).repeat_interleave(_FACE_SAMPLES)
+    return pts.reshape(-1, 3), n.repeat_interleave(_FACE_SAMPLES, dim=0), fid
+
+
+def hand_readout_points(model: DyTactModel, scene, side: str, config: FitConfig,
+                        normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """What one hand's contacts are read from at a frame, by `config.hand_readout`:
+    (positions (P, 3), normals (P, 3), face ids (P,)) of the mesh samples or the surfels."""
+    if config.hand_readout == "mesh":
+        return mesh_samples(scene.hand_vertices[f"hand_{side}"], model.hands[side].faces)
+    sl = scene.slice(f"hand_{side}")
+    normals = scene.normals() if normals is None else normals
+    return scene.means[sl], normals[sl], model.hands[side].params["face_ids"]
+
+
 @torch.no_grad()
 def model_contacts(
     model: DyTactModel,
@@ -135,7 +162,8 @@ def model_contacts(
 ) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
     """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None).
 
-    `config` picks the readout (default: FitConfig's, the object surfels' disks)."""
+    `config` picks the readout (default: FitConfig's, the corrected hand mesh against
+    the object surfels' disks)."""
     config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
@@ -149,13 +177,13 @@ def model_contacts(
         surface = scene_object_surface(scene, config, normals)
         per_side = {}
         for side in model.sides:
-            sl = scene.slice(f"hand_{side}")
+            points, point_normals, face_ids = hand_readout_points(model, scene, side, config, normals)
             contact, values = instant_contacts(
-                scene.means[sl], normals[sl], model.hands[side].params["face_ids"], surface.centres,
+                points, point_normals, face_ids, surface.centres,
                 side=side, stamp_ns=int(stamps_ns[j]), tau=tau,
                 object_normals=surface.normals, object_radii=surface.radii,
             )
-            accumulators[side].add(model.hands[side].params["face_ids"], values)
+            accumulators[side].add(face_ids, values)
             per_side[side] = contact
         instant.append(per_side)
     return instant, accumulators

@@ -1,8 +1,11 @@
 """The contact diagnosis: its oracle readouts agree with the benchmark's definitions."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
+import torch
 
 from dytact_core.diagnose import (TrueDepths, decomposition, format_decomposition, model_frames, oracle_maps,
                                   surfel_statistics, visible_mask)
@@ -43,7 +46,8 @@ def test_true_hand_against_true_object_would_be_perfect(capture, model):
     for j, fs in enumerate(surfels):
         pose = gt.object_poses[j]
         world = dense @ pose[:3, :3].T + pose[:3, 3]
-        surfels[j] = fs.__class__(fs.hands, world, np.ones(len(world)), ObjectSurface(world, None, None))
+        surfels[j] = replace(fs, objects=world, object_opacities=np.ones(len(world)),
+                             surface=ObjectSurface(world, None, None))
     maps = oracle_maps(capture, model, preset("tiny"), surfels)
     for side, per_frame in maps["true hand vs fitted object"].items():
         truth = gt.contact_value[side]
@@ -61,6 +65,40 @@ def test_visible_mask_sees_the_front_and_not_the_inside(capture):
     in_front = centre + 0.5 * (cam.center - centre)
     seen = visible_mask(capture, np.stack([in_front, centre]), 0)
     assert seen.tolist() == [True, False]
+
+
+@pytest.mark.parametrize("hand_readout,oracle", [("mesh", "fitted mesh vs fitted object"),
+                                                 ("surfels", "fitted surfels vs fitted object")])
+def test_the_pipeline_readout_is_the_diagnosis_readout(capture, model, hand_readout, oracle):
+    # Two codes for one rule: the pipeline's accumulator over the readout points,
+    # and the diagnosis's per-frame maps (mesh_contact_map for the mesh).
+    from dytact_core.pipeline import model_contacts
+
+    cfg = preset("tiny", hand_readout=hand_readout)
+    instant, acc = model_contacts(model, range(capture.num_frames), capture.stamps_ns, cfg.tau, config=cfg)
+    maps = oracle_maps(capture, model, cfg, readouts=(oracle, "DyTact"))
+    for side, a in acc.items():
+        expected = maps[oracle][side].sum(axis=0)
+        assert expected.max() > 0  # the tracked hand touches the object at the start
+        # The pipeline reads float32 positions, the diagnosis float64 copies of them.
+        np.testing.assert_allclose(a.result().per_vertex, expected, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(maps["DyTact"][side], maps[oracle][side])
+    n_points = 6 * model.hands["right"].num_faces if hand_readout == "mesh" else model.hands["right"].num_surfels
+    assert all(c["right"].surfel_index.max() < n_points for c in instant if len(c["right"]))
+
+
+def test_mesh_samples_are_the_baselines_face_samples(capture, model):
+    from dytact_core.evaluate import _face_samples
+    from dytact_core.pipeline import mesh_samples
+
+    verts = model.scene(0).hand_vertices["hand_right"].detach().double()
+    faces = model.hands["right"].faces
+    pts, normals, fid = mesh_samples(verts, faces)
+    np.testing.assert_allclose(pts.numpy(), _face_samples(verts.numpy(), faces.numpy()).reshape(-1, 3), atol=1e-15)
+    assert fid.tolist() == np.repeat(np.arange(len(faces)), 6).tolist()
+    tri = verts[faces]
+    expected = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
+    torch.testing.assert_close(normals[::6], expected / expected.norm(dim=-1, keepdim=True))
 
 
 def test_cached_true_depths_give_the_same_statistics(capture, model):

@@ -103,6 +103,12 @@ class FitConfig:
         spacing of the object surfels
     readout_min_opacity : object surfels fainter than this are left out of the
         readout (floaters); 0 keeps every surfel
+    hand_readout : where the hand side of d is measured from: "mesh" (default),
+        six points per face (corners and edge midpoints) of the hand mesh the
+        surfels are bound to, posed with the fit's pose and shape corrections;
+        or "surfels", every hand surfel centre (the paper). The contact surface
+        faces the object, so cameras rarely see it: there the corrected mesh
+        is the better estimate, and the surfels' free offsets only add noise
     backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
     device : torch device string
     seed : seeds the initialisation, the frame/camera sampling and the splits
@@ -135,6 +141,7 @@ class FitConfig:
     readout: str = "disks"
     readout_extent: float = 1.0
     readout_min_opacity: float = 0.0
+    hand_readout: str = "mesh"
     lr: LearningRates = field(default_factory=LearningRates)
     losses: LossWeights = field(default_factory=LossWeights)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -164,6 +171,8 @@ class FitConfig:
             raise ConfigError(f"FitConfig: field 'hand_model' must be 'procedural' or 'mano', got {self.hand_model!r}")
         if self.readout not in ("centres", "disks"):
             raise ConfigError(f"FitConfig: field 'readout' must be 'centres' or 'disks', got {self.readout!r}")
+        if self.hand_readout not in ("mesh", "surfels"):
+            raise ConfigError(f"FitConfig: field 'hand_readout' must be 'mesh' or 'surfels', got {self.hand_readout!r}")
         if not (0.0 <= self.readout_extent < float("inf")):
             raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
         if not 0.0 <= self.readout_min_opacity < 1.0:
