@@ -44,7 +44,6 @@ from .messages import (
     CONTACT_MARKERS,
     DIAGNOSTICS,
     OBJECT_POSES,
-    OUTPUT_TOPICS,
     SURFELS_HAND,
     SURFELS_OBJECT,
     accumulated_msg,
