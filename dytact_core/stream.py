@@ -40,12 +40,15 @@ class FrameResult:
     contacts : side -> InstantContact
     surfels : group name ("hand_right", "object0", ...) -> arrays
         positions (N, 3), normals (N, 3), scales (N, 2), opacity (N,), rgb (N, 3) in [0, 1]
+    meshes : side -> (V, 3) the hand mesh the surfels are bound to (the
+        corrected pose), what the mesh readout reads contacts from
     """
 
     index: int
     stamp_ns: int
     contacts: dict[str, InstantContact]
     surfels: dict[str, dict[str, np.ndarray]]
+    meshes: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 @dataclass
@@ -191,9 +194,17 @@ class StreamingFitter:
         frames = range(self.emitted, until)
         contacts, self.accumulators = model_contacts(model, frames, stamps, self.config.tau,
                                                      self.accumulators or None, self.config)
-        out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j)) for j, c in zip(frames, contacts)]
+        out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j), hand_meshes(model, j))
+               for j, c in zip(frames, contacts)]
         self.emitted = until
         return out
+
+
+@torch.no_grad()
+def hand_meshes(model, frame: int) -> dict[str, np.ndarray]:
+    """side -> (V, 3) float64 posed hand mesh at `frame` (what /dytact/hand/mesh carries)."""
+    scene = model.scene(frame)
+    return {side: scene.hand_vertices[f"hand_{side}"].double().numpy() for side in model.sides}
 
 
 @torch.no_grad()

@@ -1,10 +1,11 @@
 """The contact node: surfels in, instant and accumulated contact out.
 
-Subscribes to ``/dytact/surfels/hand`` and ``/dytact/surfels/object``,
-pairs them by stamp (:class:`dytact_nodes.sync.Synchronizer`, exact) and,
-for every frame, finds each hand surfel's nearest object surfel
+Subscribes to ``/dytact/surfels/hand``, ``/dytact/surfels/object`` and
+(with ``hand_readout`` mesh, the default) ``/dytact/hand/mesh``, pairs them
+by stamp (:class:`dytact_nodes.sync.Synchronizer`, exact) and, for every
+frame, measures each hand readout point's distance to the object surfels
 (:class:`dytact_nodes.pipeline.ContactStage`, the same code ``dytact
-process`` runs). Publishes ``/dytact/contact/instant`` (the surfels with d
+process`` runs). Publishes ``/dytact/contact/instant`` (the points with d
 < tau), ``/dytact/contact/accumulated`` (per template vertex; transient_local,
 so a late subscriber gets the current map) and ``/dytact/contact/markers``.
 The hand cloud's ``face_id`` field attaches contacts to the template.
@@ -22,7 +23,8 @@ could not read, the last frame missing), says so in an ERROR and exits 1.
 
 Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
 ``mano_dir``, ``readout`` (disks|centres), ``readout_extent``,
-``readout_min_opacity`` (as in ``FitConfig``), ``end_grace``, ``output_wait``.
+``readout_min_opacity``, ``hand_readout`` (mesh|surfels) (as in ``FitConfig``),
+``end_grace``, ``output_wait``.
 """
 from __future__ import annotations
 
@@ -31,7 +33,7 @@ import threading
 import time
 from typing import Any, Sequence
 
-from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, SURFELS_HAND, SURFELS_OBJECT
+from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, HAND_MESH, SURFELS_HAND, SURFELS_OBJECT
 from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -43,6 +45,8 @@ PARAMS = (
           one_of("disks", "centres")),
     Param("readout_extent", 1.0, "disk radius in standard deviations of the surfel (>= 0)", at_least(0.0)),
     Param("readout_min_opacity", 0.0, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
+    Param("hand_readout", "mesh", "hand side of the readout: the fitted hand mesh or the hand surfels",
+          one_of("mesh", "surfels")),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream and the "
           "last surfels",
           at_least(0.0)),
@@ -65,8 +69,8 @@ class ContactNode(DytactNode):
 
         self.stage = ContactStage(self.param("tau"), self.param("hand_model"), self.param("mano_dir") or None,
                                   self.param("readout"), self.param("readout_extent"),
-                                  self.param("readout_min_opacity"))
-        self.sync = Synchronizer([SURFELS_HAND, SURFELS_OBJECT], queue_size=64)
+                                  self.param("readout_min_opacity"), self.param("hand_readout"))
+        self.sync = Synchronizer(list(self.stage.inputs), queue_size=64)
         self.pubs = {
             CONTACT_INSTANT: self.create_publisher(PointCloud2, CONTACT_INSTANT, topic_qos(CONTACT_INSTANT)),
             CONTACT_ACCUMULATED: self.create_publisher(PointCloud2, CONTACT_ACCUMULATED,
@@ -76,7 +80,7 @@ class ContactNode(DytactNode):
         self.end_pub = self.create_publisher(Header, CONTACT_END_OF_STREAM, topic_qos(CONTACT_END_OF_STREAM))
         subs = {topic: self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
                                                 topic_qos(topic))
-                for topic in (SURFELS_HAND, SURFELS_OBJECT)}
+                for topic in self.stage.inputs}
         self.create_subscription(Header, FIT_END_OF_STREAM, self._on_end, topic_qos(FIT_END_OF_STREAM))
         from .ready import ReadyWatcher
 
@@ -102,7 +106,8 @@ class ContactNode(DytactNode):
         with self._lock:
             sets = self.sync.add(topic, stamp_to_ns(msg.header.stamp), msg)
         for s in sets:
-            self._work.put((s.messages[SURFELS_HAND].payload, s.messages[SURFELS_OBJECT].payload, s.stamp_ns))
+            mesh = s.messages[HAND_MESH].payload if HAND_MESH in s.messages else None
+            self._work.put((s.messages[SURFELS_HAND].payload, s.messages[SURFELS_OBJECT].payload, s.stamp_ns, mesh))
 
     def _on_end(self, msg: Any) -> None:
         from .convert import stamp_to_ns
@@ -130,9 +135,9 @@ class ContactNode(DytactNode):
                 if not self.finished.is_set():
                     self._finish()
                 continue
-            hand, obj, stamp = item
+            hand, obj, stamp, mesh = item
             try:
-                published, contacts = self.stage.add(hand, obj, stamp)
+                published, contacts = self.stage.add(hand, obj, stamp, mesh)
             except DytactError as exc:
                 self.skipped += 1
                 self.get_logger().error(f"frame at {stamp} ns skipped: {exc}")

@@ -9,8 +9,8 @@ the ``/object/init_cloud``, transient_local when their publishers offer it
 synchronized by stamp wait, in a buffer of ``buffer_frames``, until the
 per-sequence inputs have arrived, then go to a worker thread that fits each
 window (:class:`dytact_core.stream.StreamingFitter`, warm-started from the
-last) and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object`` and
-``/dytact/object/poses`` for every frame that became final, and one
+last) and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object``,
+``/dytact/hand/mesh`` and ``/dytact/object/poses`` for every frame that became final, and one
 ``/diagnostics`` status per window (loss, PSNR, surfels, seconds, dropped
 frames and messages).
 
@@ -50,7 +50,7 @@ from typing import Any, Callable, Sequence
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
-from .messages import DIAGNOSTICS, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, end_of_stream_msg
+from .messages import DIAGNOSTICS, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, end_of_stream_msg
 from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -96,6 +96,7 @@ class FitNode(DytactNode):
         self.pubs = {
             SURFELS_HAND: self.create_publisher(PointCloud2, SURFELS_HAND, topic_qos(SURFELS_HAND)),
             SURFELS_OBJECT: self.create_publisher(PointCloud2, SURFELS_OBJECT, topic_qos(SURFELS_OBJECT)),
+            HAND_MESH: self.create_publisher(PointCloud2, HAND_MESH, topic_qos(HAND_MESH)),
             OBJECT_POSES: self.create_publisher(PoseArray, OBJECT_POSES, topic_qos(OBJECT_POSES)),
             DIAGNOSTICS: self.create_publisher(DiagnosticArray, DIAGNOSTICS, topic_qos(DIAGNOSTICS)),
         }

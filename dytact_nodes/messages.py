@@ -10,6 +10,10 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
     face_id (int32: the template face the surfel is bound to)
 ``/dytact/surfels/object``
     the same minus side and face_id, plus object (uint8: object group index)
+``/dytact/hand/mesh`` (both hands in one cloud)
+    x y z (float32: the vertices of the hand mesh the surfels are bound to,
+    posed with the fit's corrections, in template vertex order), side (uint8);
+    what the contact node reads contacts from with ``hand_readout: mesh``
 ``/dytact/object/poses`` (geometry_msgs/PoseArray)
     the fitted pose (object -> world) of every object at the frame, by object index
 ``/dytact/contact/instant``
@@ -48,12 +52,13 @@ WORLD = "world"
 CANONICAL = "hand_canonical"
 SURFELS_HAND = "/dytact/surfels/hand"
 SURFELS_OBJECT = "/dytact/surfels/object"
+HAND_MESH = "/dytact/hand/mesh"
 CONTACT_INSTANT = "/dytact/contact/instant"
 CONTACT_ACCUMULATED = "/dytact/contact/accumulated"
 CONTACT_MARKERS = "/dytact/contact/markers"
 DIAGNOSTICS = "/diagnostics"
 OBJECT_POSES = "/dytact/object/poses"
-OUTPUT_TOPICS = (SURFELS_HAND, SURFELS_OBJECT, OBJECT_POSES, CONTACT_INSTANT, CONTACT_ACCUMULATED, CONTACT_MARKERS,
+OUTPUT_TOPICS = (SURFELS_HAND, SURFELS_OBJECT, HAND_MESH, OBJECT_POSES, CONTACT_INSTANT, CONTACT_ACCUMULATED, CONTACT_MARKERS,
                  DIAGNOSTICS)
 WINDOW_KEYS = ("window", "start", "stop", "seconds", "iterations", "surfels", "loss", "psnr",
                "frames", "dropped_frames", "dropped_messages")
@@ -65,6 +70,7 @@ HAND_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("side", "u1"), ("face_id", "<i4")]
 OBJECT_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("object", "u1")])
 INSTANT_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("normal_x", _F), ("normal_y", _F), ("normal_z", _F),
                           ("distance", _F), ("value", _F), ("side", "u1"), ("face_id", "<i4")])
+HAND_MESH_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("side", "u1")])
 ACCUMULATED_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("value", "<f8"), ("frames_in_contact", "<u4"),
                               ("rgb", _F), ("side", "u1")])
 
@@ -147,6 +153,30 @@ def hand_surfels_from_msg(msg: Any, where: str = SURFELS_HAND) -> dict[str, dict
             out[side] = {"positions": _xyz(sel), "normals": _xyz(sel, "normal"),
                          "face_id": sel["face_id"].astype(np.int64)}
     return out
+
+
+def hand_mesh_msg(meshes: Mapping[str, np.ndarray], stamp_ns: int) -> Any:
+    """``/dytact/hand/mesh`` of one frame from side -> (V, 3) vertices (left first)."""
+    parts = []
+    for side in sorted(meshes, key=SIDE_CODES.__getitem__):
+        v = np.asarray(meshes[side])
+        arr = np.zeros(len(v), HAND_MESH_DTYPE)
+        arr["x"], arr["y"], arr["z"] = v[:, 0], v[:, 1], v[:, 2]
+        arr["side"] = SIDE_CODES[side]
+        parts.append(arr)
+    cloud = np.concatenate(parts) if parts else np.zeros(0, HAND_MESH_DTYPE)
+    return pointcloud_to_msg(cloud, stamp_ns, WORLD)
+
+
+def hand_meshes_from_msg(msg: Any, where: str = HAND_MESH) -> dict[str, np.ndarray]:
+    """``/dytact/hand/mesh`` -> side -> (V, 3) float64 vertices."""
+    cloud = pointcloud_from_msg(msg, where)
+    _require(cloud, HAND_MESH_DTYPE, where)
+    unknown = sorted(set(np.unique(cloud["side"]).tolist()) - set(SIDE_NAMES))
+    if unknown:
+        raise BagError(f"{where}: field 'side' has value(s) {unknown}, expected 0 (left) or 1 (right)")
+    return {side: _xyz(cloud[cloud["side"] == code]) for code, side in SIDE_NAMES.items()
+            if np.any(cloud["side"] == code)}
 
 
 def object_points_from_msg(msg: Any, where: str = SURFELS_OBJECT) -> np.ndarray:  # -> [M, 3]

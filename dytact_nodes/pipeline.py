@@ -43,11 +43,14 @@ from .messages import (
     CONTACT_INSTANT,
     CONTACT_MARKERS,
     DIAGNOSTICS,
+    HAND_MESH,
     OBJECT_POSES,
     SURFELS_HAND,
     SURFELS_OBJECT,
     accumulated_msg,
     diagnostics_msg,
+    hand_mesh_msg,
+    hand_meshes_from_msg,
     hand_surfels_from_msg,
     instant_msg,
     object_surfels_from_msg,
@@ -356,6 +359,7 @@ class FitStage:
             hand, obj = surfel_msgs(r.surfels, r.stamp_ns)
             out.add(SURFELS_HAND, hand, r.stamp_ns)
             out.add(SURFELS_OBJECT, obj, r.stamp_ns)
+            out.add(HAND_MESH, hand_mesh_msg(r.meshes, r.stamp_ns), r.stamp_ns)
             with torch.no_grad():
                 poses = np.stack([o.pose_matrix(r.index).double().numpy() for o in model.objects])
             out.add(OBJECT_POSES, poses_msg(poses, r.stamp_ns), r.stamp_ns)
@@ -377,20 +381,28 @@ class ContactStage:
     ----------
     tau : contact threshold, metres
     hand_model, mano_dir : which template the fitting node bound the surfels to
+    readout, readout_extent, readout_min_opacity, hand_readout : as in FitConfig;
+        hand_readout "mesh" reads the hand side from ``/dytact/hand/mesh``
+        (six samples per template face), "surfels" from the hand surfel cloud
     """
 
     def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
-                 readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.0) -> None:
+                 readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.0,
+                 hand_readout: str = "mesh") -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
         if readout not in ("centres", "disks"):
             raise ConfigError(f"contact stage: readout must be 'centres' or 'disks', got {readout!r}")
+        if hand_readout not in ("mesh", "surfels"):
+            raise ConfigError(f"contact stage: hand_readout must be 'mesh' or 'surfels', got {hand_readout!r}")
+        self.hand_readout = hand_readout
         self.tau = float(tau)
         self.readout = (readout, float(readout_extent), float(readout_min_opacity))
         self.hand_model = hand_model
         self.mano_dir = mano_dir
         self.accumulators: dict = {}
         self.canonical: dict[str, np.ndarray] = {}
+        self._faces: dict[str, np.ndarray] = {}
         self.frames = 0
         self.last_stamp = 0
 
@@ -401,15 +413,45 @@ class ContactStage:
         if side not in self.accumulators:
             verts, faces = canonical_hand(side, self.hand_model, self.mano_dir)
             self.canonical[side] = verts
+            self._faces[side] = np.asarray(faces, dtype=np.int64)
             self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side)
         return self.accumulators[side]
 
-    def add(self, hand_msg: Any, object_msg: Any, stamp_ns: int) -> tuple[Published, dict]:
-        """One frame; returns the messages to publish and side -> InstantContact."""
+    @property
+    def inputs(self) -> tuple[str, ...]:
+        """The topics one frame's contacts need."""
+        return (SURFELS_HAND, SURFELS_OBJECT) + ((HAND_MESH,) if self.hand_readout == "mesh" else ())
+
+    def _mesh_points(self, meshes: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
+        import torch
+
+        from dytact_core.pipeline import mesh_samples
+
+        out = {}
+        for side, verts in meshes.items():
+            self._accumulator(side)
+            faces = self._faces[side]
+            if len(verts) != self.canonical[side].shape[0]:
+                raise BagError(f"{HAND_MESH}: hand {side!r} has {len(verts)} vertices, the {self.hand_model} "
+                               f"template {self.canonical[side].shape[0]}")
+            # float32 like the model's mesh, so the samples are the ones the library reads.
+            pts, normals, fid = mesh_samples(torch.from_numpy(verts.astype(np.float32)), torch.from_numpy(faces))
+            out[side] = {"positions": pts.double().numpy(), "normals": normals.double().numpy(),
+                         "face_id": fid.numpy()}
+        return out
+
+    def add(self, hand_msg: Any, object_msg: Any, stamp_ns: int, mesh_msg: Any = None) -> tuple[Published, dict]:
+        """One frame; returns the messages to publish and side -> InstantContact.
+        `mesh_msg` (``/dytact/hand/mesh``) is needed with hand_readout "mesh"."""
         from dytact_core.contact import instant_contacts
         from dytact_core.pipeline import object_surface
 
-        hands = hand_surfels_from_msg(hand_msg)
+        if self.hand_readout == "mesh":
+            if mesh_msg is None:
+                raise BagError(f"contact stage: hand_readout 'mesh' needs {HAND_MESH} at {stamp_ns} ns")
+            hands = self._mesh_points(hand_meshes_from_msg(mesh_msg))
+        else:
+            hands = hand_surfels_from_msg(hand_msg)
         o = object_surfels_from_msg(object_msg)
         readout, extent, min_opacity = self.readout
         surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout, extent, min_opacity)
@@ -532,7 +574,7 @@ def process(
     out = Path(out)
     _refuse_output(out)
     contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir,
-                           config.readout, config.readout_extent, config.readout_min_opacity)
+                           config.readout, config.readout_extent, config.readout_min_opacity, config.hand_readout)
     fit = FitStage(config, on_window=log)
     with atomic_output(out, inputs=[bag]) as staged, BagReader(bag) as reader, BagWriter(staged) as writer:
         inputs = bag_inputs(reader)
@@ -545,10 +587,11 @@ def process(
             pending = {}
             for topic, msg, stamp in published.messages:
                 writer.write(topic, msg, stamp)
-                if topic in (SURFELS_HAND, SURFELS_OBJECT):
+                if topic in (SURFELS_HAND, SURFELS_OBJECT, HAND_MESH):
                     pending[topic] = msg
-                    if len(pending) == 2:
-                        more, _ = contact.add(pending[SURFELS_HAND], pending[SURFELS_OBJECT], stamp)
+                    if len(pending) == 3:
+                        more, _ = contact.add(pending[SURFELS_HAND], pending[SURFELS_OBJECT], stamp,
+                                              pending[HAND_MESH])
                         for t, m, s in more.messages:
                             writer.write(t, m, s)
                         pending = {}
@@ -581,7 +624,7 @@ def replay_arguments(config: Any, bag: str | Path, out: str | Path, tau: float |
         "mano_dir": config.mano_dir or "", "seed": config.seed, "threads": config.threads,
         "overrides": _overrides_json(config), "tau": float(config.tau if tau is None else tau),
         "readout": config.readout, "readout_extent": float(config.readout_extent),
-        "readout_min_opacity": float(config.readout_min_opacity),
+        "readout_min_opacity": float(config.readout_min_opacity), "hand_readout": config.hand_readout,
     }
 
 

@@ -73,11 +73,50 @@ def test_surfel_cloud_errors(surfels):
         hand_surfels_from_msg(obj)
 
 
+@pytest.mark.parametrize("hand_readout", ["mesh", "surfels"])
+def test_contact_stage_from_messages_equals_the_library(tiny_capture, hand_readout):
+    """Clouds of a model's frames through the contact stage give the contacts the
+    library reads off the model itself (dytact_core.pipeline.model_contacts)."""
+    from dytact_core.fit import init_state, preset
+    from dytact_core.pipeline import model_contacts
+    from dytact_core.stream import hand_meshes, surfel_arrays
+    from dytact_nodes.messages import hand_mesh_msg
+
+    cfg = preset("tiny", hand_readout=hand_readout)
+    model = init_state(tiny_capture, cfg).model
+    frames = range(tiny_capture.num_frames)
+    instant, acc = model_contacts(model, frames, tiny_capture.stamps_ns, cfg.tau, config=cfg)
+    stage = ContactStage(cfg.tau, readout=cfg.readout, hand_readout=hand_readout)
+    assert stage.inputs[-1] == ("/dytact/hand/mesh" if hand_readout == "mesh" else "/dytact/surfels/object")
+    for j in frames:
+        stamp = int(tiny_capture.stamps_ns[j])
+        hand, obj = surfel_msgs(surfel_arrays(model, j), stamp)
+        _, contacts = stage.add(hand, obj, stamp, hand_mesh_msg(hand_meshes(model, j), stamp))
+        for side, c in contacts.items():
+            np.testing.assert_array_equal(c.surfel_index, instant[j][side].surfel_index)
+            np.testing.assert_allclose(c.distance, instant[j][side].distance, rtol=0, atol=1e-7)
+    assert sum(len(c) for f in instant for c in f.values()) > 0
+    for side, a in acc.items():
+        np.testing.assert_allclose(stage.accumulated[side].per_vertex, a.result().per_vertex, rtol=0, atol=1e-6)
+
+
+def test_contact_stage_mesh_readout_needs_the_mesh(surfels):
+    hand, obj = surfel_msgs(surfels, 5)
+    with pytest.raises(BagError, match=r"hand_readout 'mesh' needs /dytact/hand/mesh at 5 ns"):
+        ContactStage(hand_readout="mesh").add(hand, obj, 5)
+    from dytact_nodes.messages import hand_mesh_msg
+
+    with pytest.raises(BagError, match=r"/dytact/hand/mesh: hand 'right' has 3 vertices, the procedural template"):
+        ContactStage(hand_readout="mesh").add(hand, obj, 5, hand_mesh_msg({"right": np.zeros((3, 3))}, 5))
+    with pytest.raises(ConfigError, match=r"hand_readout must be 'mesh' or 'surfels', got 'x'"):
+        ContactStage(hand_readout="x")
+
+
 @pytest.mark.parametrize("readout", ["centres", "disks"])
 def test_contact_stage_matches_direct_computation(surfels, readout):
     """The contact node's contacts from clouds equal instant_contacts on the model's arrays."""
     rng = np.random.default_rng(1)
-    stage = ContactStage(tau=0.004, readout=readout)
+    stage = ContactStage(tau=0.004, readout=readout, hand_readout="surfels")
     verts, faces = canonical_hand("right")
     acc = {s: ContactAccumulator(faces, len(verts), s) for s in ("left", "right")}
     objects = np.concatenate([surfels["object0"]["positions"], surfels["object1"]["positions"]])
