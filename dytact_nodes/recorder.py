@@ -37,6 +37,7 @@ from .qos import CONTACT_END_OF_STREAM, topic_qos
 OUTPUT_TYPES = {
     "/dytact/surfels/hand": "sensor_msgs/msg/PointCloud2",
     "/dytact/surfels/object": "sensor_msgs/msg/PointCloud2",
+    "/dytact/hand/mesh": "sensor_msgs/msg/PointCloud2",
     "/dytact/object/poses": "geometry_msgs/msg/PoseArray",
     "/hand/left/mano": "sensor_msgs/msg/JointState",
     "/hand/right/mano": "sensor_msgs/msg/JointState",

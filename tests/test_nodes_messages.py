@@ -328,3 +328,11 @@ def test_streaming_fit_can_be_cancelled(tiny_capture):
         fitter.add_frame(cap.frames[1], mano[1])
     timer.join()
     assert fitter.state.window_step < 10_000  # stopped long before the window was done
+
+
+def test_the_recorder_knows_the_type_of_every_output_topic():
+    from dytact_nodes.messages import OUTPUT_TOPICS
+    from dytact_nodes.recorder import OUTPUT_TYPES
+
+    assert "/dytact/hand/mesh" in OUTPUT_TOPICS
+    assert set(OUTPUT_TOPICS) <= set(OUTPUT_TYPES)
