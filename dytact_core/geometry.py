@@ -9,6 +9,7 @@ is below `max_distance` and reports `inf` elsewhere.
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 from dytact_core.errors import ConfigError
@@ -62,6 +63,11 @@ def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", x, y)
 
 
+# Meshes with a triangle of larger circumradius (metres) are searched on a
+# subdivision into edges of at most _INDEX_EDGE (the same surface).
+_INDEX_CIRCUMRADIUS, _INDEX_EDGE = 0.005, 0.004
+
+
 class MeshDistance:
     """Distances from query points to one triangle mesh, exact below `max_distance`.
 
@@ -83,6 +89,12 @@ class MeshDistance:
             raise ConfigError(f"MeshDistance: max_distance must be positive, got {max_distance}")
         self.max_distance = float(max_distance)
         tri = self.vertices[self.faces]
+        if np.linalg.norm(tri - tri.mean(axis=1)[:, None], axis=2).max() > _INDEX_CIRCUMRADIUS:
+            # Long triangles (a fan-triangulated cap) would widen every query to the
+            # longest one: index an exact subdivision of the same surface instead.
+            self.vertices, self.faces = trimesh.remesh.subdivide_to_size(self.vertices, self.faces,
+                                                                         max_edge=_INDEX_EDGE)
+            tri = self.vertices[self.faces]
         self.centroids = tri.mean(axis=1)
         circum = np.linalg.norm(tri - self.centroids[:, None], axis=2).max()
         self.circumradius = float(circum)

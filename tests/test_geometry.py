@@ -68,6 +68,21 @@ def test_mesh_distance_matches_brute_force_and_trimesh_below_threshold(tau):
     assert np.all(ours[below] <= ref[below] + 1e-12)
 
 
+def test_mesh_distance_with_long_triangles_matches_brute_force():
+    # A cylinder's caps are fans of 4 cm triangles: the index subdivides them.
+    mesh = trimesh.creation.cylinder(radius=0.04, height=0.03, sections=24)
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(-0.05, 0.05, size=(400, 3))
+    pts[:, 2] = rng.choice([-1, 1], 400) * rng.uniform(0.012, 0.02, 400)  # near the caps
+    md = MeshDistance(mesh.vertices, mesh.faces, 0.006)
+    assert len(md.faces) > len(mesh.faces)
+    brute = _all_faces_distance(mesh, pts)
+    below = brute < 0.006
+    assert below.sum() > 50
+    np.testing.assert_allclose(md(pts)[below], brute[below], rtol=0, atol=1e-12)
+    assert np.all(np.isinf(md(pts)[~below]))
+
+
 def test_mesh_distance_invariant_under_rigid_motion():
     mesh = trimesh.creation.box(extents=(0.04, 0.03, 0.02))
     rng = np.random.default_rng(2)
