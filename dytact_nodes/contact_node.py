@@ -123,6 +123,16 @@ class ContactNode(DytactNode):
             self._work.put("end")
 
     def _run(self) -> None:
+        try:
+            self._work_loop()
+        except Exception as exc:  # a bug, not bad input: stop with an error rather than hang with a dead worker
+            import traceback
+
+            self.error = f"the contact worker crashed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
+            self.finished.set()
+
+    def _work_loop(self) -> None:
         from dytact_core.errors import DytactError
 
         from .messages import end_of_stream_msg

@@ -273,6 +273,16 @@ class FitNode(DytactNode):
             self.pubs[topic].publish(msg)
 
     def _run(self) -> None:
+        try:
+            self._work_loop()
+        except Exception as exc:  # a bug, not bad input: stop with an error rather than hang with a dead worker
+            import traceback
+
+            self.error = f"the fitting worker crashed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
+            self.finished.set()
+
+    def _work_loop(self) -> None:
         from dytact_core.errors import DytactError
 
         while True:

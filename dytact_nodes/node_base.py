@@ -13,7 +13,7 @@ the node (flushing its output), destroys it and shuts rclpy down. Exit
 codes: 0 done (or stopped with Ctrl-C / SIGTERM), 1 the node finished but
 lost data or could not start the stream (:meth:`DytactNode.fail`: no frame,
 dropped frames, nodes that never became ready; logged as an ERROR), 2 bad
-parameters or input.
+parameters or input, or the node failed (:attr:`DytactNode.error`).
 
 The start-up handshake (:mod:`dytact_nodes.ready`) is here too:
 :meth:`DytactNode.announce_ready` says on ``/dytact/ready`` that the node

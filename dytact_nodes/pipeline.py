@@ -766,6 +766,9 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
             executor.spin_once(timeout_sec=0.1)
             if fit.error:
                 raise FitError(f"replay: the fitting node failed: {fit.error}")
+            failed = [node for node in nodes if node.error]
+            if failed:
+                raise BagError(f"replay: the {failed[0].get_name()} node failed: {failed[0].error}")
             if player.failure:
                 raise BagError(f"replay: {player.failure}")
         return {node.get_name(): node.failure for node in nodes if node.failure}

@@ -169,6 +169,24 @@ def test_readiness_message_round_trip_and_malformed_ones():
         assert parse_ready(bad) is None, bad
 
 
+def test_a_crashed_worker_ends_the_node_with_an_error_instead_of_hanging(ros_domain):
+    import rclpy
+
+    from dytact_nodes.contact_node import ContactNode
+
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = ContactNode(context=context)
+    try:
+        node._work.put(("not", "a frame"))  # what a bug would hand the worker
+        assert node.finished.wait(30)
+        assert node.error.startswith("the contact worker crashed: ValueError")
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 # -- separate processes --------------------------------------------------------------------------
 def test_nodes_started_as_the_launch_file_does_get_every_frame(tmp_path, tiny_bag, ros_domain):
     out = tmp_path / "out.mcap"
