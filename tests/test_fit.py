@@ -345,29 +345,6 @@ def test_retracking_keeps_a_good_pose_and_replaces_a_bad_one(tiny_capture, truth
     torch.testing.assert_close(obj.pose_matrix(1), expected, atol=1e-6, rtol=0)
 
 
-def test_retracking_backwards_mends_the_first_frame_of_a_fast_motion(tiny_capture):
-    """Frame 1 drifted 3 cm and frame 0 is 2 cm off its pose, but frame 2 holds it:
-    the backward pass carries frame 2's pose back."""
-    from dytact_core.fit.window import init_object_pose, render_views, retrack_objects
-
-    cfg = preset("tiny", hand_pose_refine=False)
-    state = init_state(tiny_capture, cfg)
-    model, obj = state.model, state.model.objects[0]
-    data = FitData.from_capture(tiny_capture, cfg)
-    with torch.no_grad():
-        model.vertices_right[:] += 1.0  # hands a metre away: only copies and the current pose compete
-        obj.pose_trans[1] = obj.pose_trans[2] = obj.pose_trans[0] + torch.tensor([0.0, 0.02, 0.0])
-        expected = obj.pose_matrix(1).detach().clone()
-        for j in (1, 2):
-            data.images[j] = render_views(model, j, data.viewmats, data.Ks, data.width, data.height)
-        obj.pose_trans[1] += torch.tensor([0.03, 0.0, 0.0])
-    retrack_objects(state, data, 1, 3)
-    torch.testing.assert_close(obj.pose_matrix(1), expected, atol=1e-6, rtol=0)
-    torch.testing.assert_close(obj.pose_matrix(2), expected, atol=1e-6, rtol=0)
-    with pytest.raises(ConfigError, match=r"frame 0 cannot take its pose from frame -1"):
-        init_object_pose(model, obj, 0, 0.01)
-
-
 def test_paper_preset_runs_a_few_steps(tiny_capture):
     # The GPU preset (8 x 256 refinement MLP, 5 surfels per face) must not rot on CPU-only CI.
     cfg = preset("paper", iterations=3, log_every=1, threads=1)

@@ -337,29 +337,21 @@ def _clear_pose_moments(state: FitState) -> None:
 
 @torch.no_grad()
 def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> None:
-    """Pick every window frame's object pose again with the model as fitted so far:
-    its current pose, or one carried from a neighbouring frame (copied, or moved
-    with a hand that holds the object). A forward pass carries poses from the
-    previous frame, then a backward pass from the next one.
+    """Pick every window frame's object pose again, in frame order, with the model
+    as fitted so far: its current pose, or one carried from the previous frame
+    (copied, or moved with a hand that holds the object).
 
     A window's poses are first chosen before any step, from an untrained
     model and the tracked hands; an error there grows frame after frame and
     is too large for the photometric gradients to undo (they move a pose by
     a few millimetres in a fit). With opaque, aligned hands the images tell
-    the candidates apart much better. The backward pass mends the first
-    frame of a fast motion (a handover moves the object 5 cm a frame): its
-    previous frame is far, but its successor, once re-tracked, is close.
+    the candidates apart much better.
     """
     cfg = state.config
     for j in range(max(start, 1), stop):
         score = _image_error(state.model, data, j, cfg)
         for obj in state.model.objects:
             init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True)
-    for j in range(stop - 2, max(start, 1) - 1, -1):
-        score = _image_error(state.model, data, j, cfg)
-        for obj in state.model.objects:
-            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True,
-                             source=j + 1)
     _clear_pose_moments(state)
 
 
@@ -391,11 +383,9 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
 
 @torch.no_grad()
 def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float,
-                     score: Callable[[], float] | None = None, keep_current: bool = False,
-                     source: int | None = None) -> None:
+                     score: Callable[[], float] | None = None, keep_current: bool = False) -> None:
     """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
-    carried along by a tracked hand that holds it (`source`: carry from this frame
-    instead of frame - 1).
+    carried along by a tracked hand that holds it.
 
     Within a window no frame has been fitted yet, so a plain copy would put
     every frame at the first one's pose, and photometric gradients cannot
@@ -417,19 +407,16 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     too: re-tracking a frame that has been fitted keeps its pose unless a
     pose carried from the previous frame renders closer.
     """
-    source = frame - 1 if source is None else int(source)
-    if not (0 <= source < model.num_frames and source != frame):
-        raise ConfigError(f"init_object_pose: frame {frame} cannot take its pose from frame {source}")
     current = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
-    obj.pose_quats[frame], obj.pose_trans[frame] = obj.pose_quats[source], obj.pose_trans[source]
+    obj.init_pose_from_previous(frame)
     if follow_distance <= 0:
         return
-    surfels = obj.world(source)[0].double().numpy()
+    surfels = obj.world(frame - 1)[0].double().numpy()
     centre = surfels.mean(0)
     tree = cKDTree(surfels)
     candidates = []
     for side in model.sides:
-        prev = model.hand_vertices(side, source).double().numpy()
+        prev = model.hand_vertices(side, frame - 1).double().numpy()
         cur = model.hand_vertices(side, frame).double().numpy()
         near = tree.query(prev)[0] < follow_distance
         if near.sum() < 3:
@@ -447,7 +434,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     keep_current = keep_current and score is not None
     if not candidates and not keep_current:
         return
-    pose = obj.pose_matrix(source).double().numpy()
+    pose = obj.pose_matrix(frame - 1).double().numpy()
     copied = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
     moved_poses = []
     for _, R, t in sorted(candidates, key=lambda c: -c[0]):
