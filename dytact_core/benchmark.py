@@ -326,11 +326,13 @@ def rewrite_report(out: Path) -> None:
 
 
 def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path) -> str:
+    mlp = f"refinement MLP {config.refine.depth}x{config.refine.width}" if config.use_refine else "no refinement MLP"
+    readout = "corrected hand mesh" if config.hand_readout == "mesh" else "hand surfels"
     lines = [
         "# DyTact contact benchmark", "",
         f"Preset `{config.preset}`: {config.iterations} steps per window, {config.cameras_per_step or 'all'} "
-        f"cameras per step, refinement MLP {config.refine.depth}x{config.refine.width}, "
-        f"{config.surfels_per_face} surfels per face, tau = {config.tau * 1e3:.1f} mm. "
+        f"cameras per step, {mlp}, {config.surfels_per_face} surfels per face, "
+        f"contacts read on the {readout}, tau = {config.tau * 1e3:.1f} mm. "
         f"Total time {seconds / 60:.1f} min on this machine.", "",
     ]
     for case, rows in results.items():

@@ -67,6 +67,7 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     assert [r["seed"] for r in rows["DyTact full"]["seeds"]] == [0, 1]
     assert rows["DyTact full"]["F1"] == pytest.approx(np.median([r["F1"] for r in rows["DyTact full"]["seeds"]]))
     report = (tmp_path / "report.md").read_text()
+    assert "no refinement MLP" in report and "contacts read on the corrected hand mesh" in report
     assert "| tiny grasp | with refinement MLP |" in report and "## Targets" in report and "## Ablations" in report
     assert (tmp_path / "tiny_grasp_right_contact.png").stat().st_size > 0
     assert (tmp_path / "tiny_grasp_views.png").stat().st_size > 0
