@@ -34,7 +34,7 @@ import time
 from typing import Any, Sequence
 
 from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, HAND_MESH, SURFELS_HAND, SURFELS_OBJECT
-from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, positive, run_node
+from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
 PARAMS = (
@@ -123,19 +123,10 @@ class ContactNode(DytactNode):
             self._work.put("end")
 
     def _run(self) -> None:
-        try:
-            self._work_loop()
-        except Exception as exc:  # a bug, not bad input: stop with an error rather than hang with a dead worker
-            import traceback
-
-            self.error = f"the contact worker crashed: {type(exc).__name__}: {exc}"
-            self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
-            self.finished.set()
+        self.run_worker(self._work_loop, "contact")
 
     def _work_loop(self) -> None:
         from dytact_core.errors import DytactError
-
-        from .messages import end_of_stream_msg
 
         while True:
             item = self._work.get()
@@ -163,15 +154,9 @@ class ContactNode(DytactNode):
             self.get_logger().debug(f"frame {stamp}: " + ", ".join(f"{s} {len(c)}" for s, c in contacts.items()))
 
     def _finish(self) -> None:
-        from .messages import end_of_stream_msg
-
         with self._lock:
             unpaired = int(sum(self.sync.drops.values())) + self.sync.held
-        late = self.wait_acked(self.pubs, ACK_TIMEOUT_S)
-        if late:
-            self.get_logger().warning(f"end of stream sent before every subscriber acknowledged {', '.join(late)} "
-                                      f"({ACK_TIMEOUT_S:g} s)")
-        self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "contact"))
+        self.end_stream(self.pubs, self.end_pub, self.stage.last_stamp, "contact")
         done = f"done: {self.stage.frames} frames"
         lost = []
         if unpaired:

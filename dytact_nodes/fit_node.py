@@ -50,8 +50,8 @@ from typing import Any, Callable, Sequence
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
-from .messages import DIAGNOSTICS, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, end_of_stream_msg
-from .node_base import ACK_TIMEOUT_S, DytactNode, Param, at_least, one_of, run_node
+from .messages import DIAGNOSTICS, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT
+from .node_base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
 PARAMS = (
@@ -273,14 +273,7 @@ class FitNode(DytactNode):
             self.pubs[topic].publish(msg)
 
     def _run(self) -> None:
-        try:
-            self._work_loop()
-        except Exception as exc:  # a bug, not bad input: stop with an error rather than hang with a dead worker
-            import traceback
-
-            self.error = f"the fitting worker crashed: {type(exc).__name__}: {exc}"
-            self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
-            self.finished.set()
+        self.run_worker(self._work_loop, "fitting")
 
     def _work_loop(self) -> None:
         from dytact_core.errors import DytactError
@@ -298,11 +291,7 @@ class FitNode(DytactNode):
                 held = self.assembler.held_frames
                 missing = self.assembler.missing_sequence_inputs()
                 self._send(self.stage.finish(self.assembler))
-                late = self.wait_acked(self.pubs, ACK_TIMEOUT_S)
-                if late:
-                    self.get_logger().warning(f"end of stream sent before every subscriber acknowledged "
-                                              f"{', '.join(late)} ({ACK_TIMEOUT_S:g} s)")
-                self.end_pub.publish(end_of_stream_msg(self.stage.last_stamp, "fit"))
+                self.end_stream(self.pubs, self.end_pub, self.stage.last_stamp, "fit")
                 done = f"done: {self.stage.frames_published} frames, {self.assembler.dropped_frames} dropped"
                 if self.stage.frames_published and not self.assembler.dropped_frames:
                     self.get_logger().info(done)

@@ -144,6 +144,30 @@ class DytactNode(Node):
         self.failure = reason
         self.finished.set()
 
+    def end_stream(self, publishers: Mapping[str, Any], end_pub: Any, stamp_ns: int, sender: str) -> None:
+        """Publish this node's end of stream on `end_pub` once the subscribers of `publishers`
+        acknowledged everything (at most ACK_TIMEOUT_S, then a warning naming the topics)."""
+        from .messages import end_of_stream_msg
+
+        late = self.wait_acked(publishers, ACK_TIMEOUT_S)
+        if late:
+            self.get_logger().warning(f"end of stream sent before every subscriber acknowledged {', '.join(late)} "
+                                      f"({ACK_TIMEOUT_S:g} s)")
+        end_pub.publish(end_of_stream_msg(stamp_ns, sender))
+
+    def run_worker(self, loop: Any, what: str) -> None:
+        """Run a worker thread's `loop`; an exception there is a bug, not bad input: log it
+        with its traceback, set :attr:`error` and finish (``main`` exits 2) rather than hang
+        with a dead worker."""
+        try:
+            loop()
+        except Exception as exc:
+            import traceback
+
+            self.error = f"the {what} worker crashed: {type(exc).__name__}: {exc}"
+            self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
+            self.finished.set()
+
     def announce_ready(self, required: Mapping[str, Any], listed: Sequence[str] = ()) -> None:
         """Say on ``/dytact/ready`` that the node can take the stream, as soon as every subscription in
         `required` (topic -> Subscription) has matched a publisher; `listed` are further subscribed topics."""
