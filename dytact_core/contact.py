@@ -277,6 +277,21 @@ def instant_contacts(
     return contact, values
 
 
+# A mesh is read at each face's corners and edge midpoints (the once-subdivided mesh).
+FACE_SAMPLES = 6
+
+
+def face_samples(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Readout points of a mesh (V, 3) with faces (F, 3), float64: positions (6F, 3), each
+    face's corners then its edge midpoints; their unit face normals (6F, 3); face ids (6F,)."""
+    tri = _np(vertices).astype(np.float64)[_np(faces).astype(np.int64)]  # [F, 3, 3]
+    pts = np.concatenate([tri, 0.5 * (tri + tri[:, [1, 2, 0]])], axis=1)
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True).clip(1e-12)
+    fid = np.repeat(np.arange(len(tri)), FACE_SAMPLES)
+    return pts.reshape(-1, 3), np.repeat(n, FACE_SAMPLES, axis=0), fid
+
+
 def frame_maps(
     face_ids: Any,  # [N]
     values: Any,  # [N]

@@ -21,7 +21,7 @@ import torch
 
 from dytact_core.cameras import Camera, intrinsics, look_at
 from dytact_core.capture import Capture
-from dytact_core.contact import contact_values, frame_maps
+from dytact_core.contact import FACE_SAMPLES, contact_values, face_samples, frame_maps
 from dytact_core.errors import CaptureError
 from dytact_core.fit.model import DyTactModel, posed_vertices
 from dytact_core.fit.window import render_views
@@ -86,19 +86,12 @@ def mean_over_sides(metrics: dict[str, dict], key: str) -> float:
 
 
 # -- the MANO-only baseline ------------------------------------------------------------
-def _face_samples(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(F, 6, 3): each face's corners and edge midpoints (the once-subdivided mesh)."""
-    tri = vertices[faces]
-    mids = 0.5 * (tri + tri[:, [1, 2, 0]])
-    return np.concatenate([tri, mids], axis=1)
-
-
 def mesh_contact_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float) -> np.ndarray:
     """One frame's per-vertex contact (V,) of a hand mesh (V, 3): each face's value is the
     mean c of its six samples (corners and edge midpoints) at `distance` (P, 3) -> (P,),
     and a vertex takes the mean of its faces, as DyTact's surfels do."""
-    pts = _face_samples(vertices, faces).reshape(-1, 3)
-    per_face = contact_values(distance(pts), tau).reshape(-1, 6).mean(axis=1)
+    pts = face_samples(vertices, faces)[0]
+    per_face = contact_values(distance(pts), tau).reshape(-1, FACE_SAMPLES).mean(axis=1)
     return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0])[1]
 
 

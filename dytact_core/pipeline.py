@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from dytact_core.capture import Capture
-from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact, instant_contacts
+from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact, face_samples, instant_contacts
 from dytact_core.errors import ConfigError
 from dytact_core.fit import FitConfig, FitData, FitState, fit_window, init_state, preset
 from dytact_core.fit.model import DyTactModel
@@ -124,28 +124,13 @@ def scene_object_surface(scene, config: FitConfig, normals: torch.Tensor | None 
                           min_opacity=config.readout_min_opacity)
 
 
-# Each face of the hand mesh is read at its corners and edge midpoints (the
-# once-subdivided mesh), the rule the MANO baseline uses too.
-_FACE_SAMPLES = 6
-
-
-def mesh_samples(vertices: torch.Tensor, faces: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Readout points of a posed hand mesh (V, 3) with faces (F, 3): positions (6F, 3),
-    unit face normals (6F, 3) and face ids (6F,), each face's corners then its edge midpoints."""
-    tri = vertices[faces]  # [F, 3, 3]
-    pts = torch.cat([tri, 0.5 * (tri + tri[:, [1, 2, 0]])], dim=1)
-    n = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
-    n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    fid = torch.arange(faces.shape[0], device=faces.device).repeat_interleave(_FACE_SAMPLES)
-    return pts.reshape(-1, 3), n.repeat_interleave(_FACE_SAMPLES, dim=0), fid
-
-
 def hand_readout_points(model: DyTactModel, scene, side: str, config: FitConfig,
-                        normals: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                        normals: torch.Tensor | None = None) -> tuple:
     """What one hand's contacts are read from at a frame, by `config.hand_readout`:
-    (positions (P, 3), normals (P, 3), face ids (P,)) of the mesh samples or the surfels."""
+    (positions (P, 3), normals (P, 3), face ids (P,)) of the hand mesh's samples
+    (:func:`dytact_core.contact.face_samples`, the baseline's rule) or of the surfels."""
     if config.hand_readout == "mesh":
-        return mesh_samples(scene.hand_vertices[f"hand_{side}"], model.hands[side].faces)
+        return face_samples(scene.hand_vertices[f"hand_{side}"], model.hands[side].faces)
     sl = scene.slice(f"hand_{side}")
     normals = scene.normals() if normals is None else normals
     return scene.means[sl], normals[sl], model.hands[side].params["face_ids"]

@@ -194,23 +194,27 @@ class StreamingFitter:
         frames = range(self.emitted, until)
         contacts, self.accumulators = model_contacts(model, frames, stamps, self.config.tau,
                                                      self.accumulators or None, self.config)
-        out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j), hand_meshes(model, j))
-               for j, c in zip(frames, contacts)]
+        out = []
+        for j, c in zip(frames, contacts):
+            scene = model.scene(j)
+            out.append(FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j, scene), hand_meshes(model, j, scene)))
         self.emitted = until
         return out
 
 
 @torch.no_grad()
-def hand_meshes(model, frame: int) -> dict[str, np.ndarray]:
-    """side -> (V, 3) float64 posed hand mesh at `frame` (what /dytact/hand/mesh carries)."""
-    scene = model.scene(frame)
+def hand_meshes(model, frame: int, scene=None) -> dict[str, np.ndarray]:
+    """side -> (V, 3) float64 posed hand mesh at `frame` (what /dytact/hand/mesh carries;
+    `scene`: the model's scene at `frame`, when already built)."""
+    scene = model.scene(frame) if scene is None else scene
     return {side: scene.hand_vertices[f"hand_{side}"].double().numpy() for side in model.sides}
 
 
 @torch.no_grad()
-def surfel_arrays(model, frame: int) -> dict[str, dict[str, np.ndarray]]:
-    """Every group's surfels at `frame` as numpy arrays (what /dytact/surfels/* carry)."""
-    scene = model.scene(frame)
+def surfel_arrays(model, frame: int, scene=None) -> dict[str, dict[str, np.ndarray]]:
+    """Every group's surfels at `frame` as numpy arrays (what /dytact/surfels/* carry;
+    `scene`: the model's scene at `frame`, when already built)."""
+    scene = model.scene(frame) if scene is None else scene
     normals = scene.normals()
     out = {}
     for g in scene.groups:

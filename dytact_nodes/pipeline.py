@@ -402,7 +402,6 @@ class ContactStage:
         self.mano_dir = mano_dir
         self.accumulators: dict = {}
         self.canonical: dict[str, np.ndarray] = {}
-        self._faces: dict[str, np.ndarray] = {}
         self.frames = 0
         self.last_stamp = 0
 
@@ -413,7 +412,6 @@ class ContactStage:
         if side not in self.accumulators:
             verts, faces = canonical_hand(side, self.hand_model, self.mano_dir)
             self.canonical[side] = verts
-            self._faces[side] = np.asarray(faces, dtype=np.int64)
             self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side)
         return self.accumulators[side]
 
@@ -423,21 +421,16 @@ class ContactStage:
         return (SURFELS_HAND, SURFELS_OBJECT) + ((HAND_MESH,) if self.hand_readout == "mesh" else ())
 
     def _mesh_points(self, meshes: dict[str, np.ndarray]) -> dict[str, dict[str, np.ndarray]]:
-        import torch
-
-        from dytact_core.pipeline import mesh_samples
+        from dytact_core.contact import face_samples
 
         out = {}
         for side, verts in meshes.items():
-            self._accumulator(side)
-            faces = self._faces[side]
+            faces = self._accumulator(side).faces
             if len(verts) != self.canonical[side].shape[0]:
                 raise BagError(f"{HAND_MESH}: hand {side!r} has {len(verts)} vertices, the {self.hand_model} "
                                f"template {self.canonical[side].shape[0]}")
-            # float32 like the model's mesh, so the samples are the ones the library reads.
-            pts, normals, fid = mesh_samples(torch.from_numpy(verts.astype(np.float32)), torch.from_numpy(faces))
-            out[side] = {"positions": pts.double().numpy(), "normals": normals.double().numpy(),
-                         "face_id": fid.numpy()}
+            pts, normals, fid = face_samples(verts, faces)
+            out[side] = {"positions": pts, "normals": normals, "face_id": fid}
         return out
 
     def add(self, hand_msg: Any, object_msg: Any, stamp_ns: int, mesh_msg: Any = None) -> tuple[Published, dict]:
@@ -587,11 +580,11 @@ def process(
             pending = {}
             for topic, msg, stamp in published.messages:
                 writer.write(topic, msg, stamp)
-                if topic in (SURFELS_HAND, SURFELS_OBJECT, HAND_MESH):
+                if topic in contact.inputs:
                     pending[topic] = msg
-                    if len(pending) == 3:
+                    if len(pending) == len(contact.inputs):
                         more, _ = contact.add(pending[SURFELS_HAND], pending[SURFELS_OBJECT], stamp,
-                                              pending[HAND_MESH])
+                                              pending.get(HAND_MESH))
                         for t, m, s in more.messages:
                             writer.write(t, m, s)
                         pending = {}

@@ -96,7 +96,6 @@ class RecorderNode(DytactNode):
         self.end_since = 0.0
         self.done = self.finished
         self._lock = threading.Lock()
-        self._subscribed: set[str] = set()
         self._recorded: dict[str, Any] = {}
         self._pending = [t for t in self.topics]
         self._pending_log = time.monotonic()
@@ -121,7 +120,6 @@ class RecorderNode(DytactNode):
             self._recorded[topic] = self.create_subscription(
                 cls, topic, lambda data, t=topic, c=cls: self._on_message(t, c, data), topic_qos(topic), raw=True)
             self._pending.remove(topic)
-            self._subscribed.add(topic)
             self.get_logger().info(f"recording {topic} ({type_name})")
         if not self._pending and self.announcer is None:
             self.announce_ready(self._recorded,
@@ -165,7 +163,7 @@ class RecorderNode(DytactNode):
         if self.end_stamp is None or self.finished.is_set():
             return
         now = time.monotonic()
-        frame_topics = [t for t in (CONTACT_INSTANT, CONTACT_ACCUMULATED) if t in self._subscribed]
+        frame_topics = [t for t in (CONTACT_INSTANT, CONTACT_ACCUMULATED) if t in self._recorded]
         have_last = all(self.last_stamp.get(t, -1) >= self.end_stamp for t in frame_topics)
         quiet = now - max(self.last_message, self.end_since) >= self.param("settle")
         if (have_last and quiet) or now - max(self.last_message, self.end_since) > self.param("end_grace"):

@@ -87,18 +87,22 @@ def test_the_pipeline_readout_is_the_diagnosis_readout(capture, model, hand_read
     assert all(c["right"].surfel_index.max() < n_points for c in instant if len(c["right"]))
 
 
-def test_mesh_samples_are_the_baselines_face_samples(capture, model):
-    from dytact_core.evaluate import _face_samples
-    from dytact_core.pipeline import mesh_samples
+def test_face_samples_are_corners_and_edge_midpoints(capture, model):
+    from dytact_core.contact import face_samples
 
     verts = model.scene(0).hand_vertices["hand_right"].detach().double()
     faces = model.hands["right"].faces
-    pts, normals, fid = mesh_samples(verts, faces)
-    np.testing.assert_allclose(pts.numpy(), _face_samples(verts.numpy(), faces.numpy()).reshape(-1, 3), atol=1e-15)
+    pts, normals, fid = face_samples(verts, faces)
+    # One face at a time, by hand.
+    expected = []
+    for a, b, c in faces.tolist():
+        va, vb, vc = (verts[i].numpy() for i in (a, b, c))
+        expected += [va, vb, vc, (va + vb) / 2, (vb + vc) / 2, (vc + va) / 2]
+    np.testing.assert_allclose(pts, np.array(expected), atol=1e-15)
     assert fid.tolist() == np.repeat(np.arange(len(faces)), 6).tolist()
     tri = verts[faces]
     expected = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], dim=-1)
-    torch.testing.assert_close(normals[::6], expected / expected.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(torch.from_numpy(normals[::6]), expected / expected.norm(dim=-1, keepdim=True))
 
 
 def test_cached_true_depths_give_the_same_statistics(capture, model):
