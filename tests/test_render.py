@@ -351,6 +351,27 @@ def test_bbox_culling_never_changes_the_image():
             torch.testing.assert_close(x, y, rtol=0, atol=1e-12, msg=f"{kind}: {name}")
 
 
+@pytest.mark.parametrize("kind", SCENES)
+def test_kernel_tile_size_never_changes_maps_or_gradients(kind, monkeypatch):
+    """Every pixel composites the same surfels in the same order whatever the tile
+    side, so 4, 8 and 16 pixel tiles give the same maps and gradients."""
+    from dytact_core.render import _cpu
+
+    scene = make_scene(kind, seed=3)
+    results = []
+    for tile in (16, 8, 4):
+        monkeypatch.setattr(_cpu, "TILE", tile)
+        params, out = _render(scene, "cpu")
+        _contract(out).backward()
+        results.append((out, {k: p.grad for k, p in params.items()}))
+    (ref, ref_grads), others = results[0], results[1:]
+    for out, grads in others:
+        for name, x, y in zip(ref._fields, ref, out):
+            torch.testing.assert_close(y, x, rtol=0, atol=1e-12, msg=f"{kind}: {name}")
+        for k in PARAMS:
+            torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-10, atol=1e-12, msg=f"{kind}: d{k}")
+
+
 def test_means2d_gradient_is_projected_centre_gradient():
     """means2d.grad equals a finite difference that shifts one splat in the image."""
     scene = make_scene("overlap")

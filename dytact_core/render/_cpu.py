@@ -1,7 +1,7 @@
 """Fast CPU twin of ``_torch._rasterize_torch``: tiled numba kernels.
 
 Pipeline per call (all cameras at once):
-1. bin: every visible surfel is listed in each 16 x 16 tile its bounding box
+1. bin: every visible surfel is listed in each TILE x TILE tile (8 x 8) its bounding box
    touches (one intersection per surfel and tile);
 2. sort: each tile's list by centre depth, stable, so ties keep index order
    exactly like the reference's stable sort;
@@ -31,7 +31,10 @@ from torch import Tensor
 from dytact_core.render._project import ALPHA_MIN, Projection
 from dytact_core.render._torch import ALPHA_MAX, MEDIAN_T, T_MIN, RasterMaps
 
-TILE = 16
+# Tile side in pixels, read at each call (bench/fit_step.py --tiles compares sizes).
+# 8 against 16: the same images (every pixel composites the same surfels in
+# the same order), and each pixel walks a shorter list.
+TILE = 8
 # Columns of the per-intersection gradient buffer (colour channels follow).
 _G_MU, _G_MV, _G_M2, _G_Z, _G_N, _G_O, _G_COL = 0, 3, 6, 8, 9, 12, 13
 
@@ -50,7 +53,7 @@ def _jit(**options):
 
 
 @_jit()
-def _bin_tiles(bbox, tiles_x, tiles_y):
+def _bin_tiles(bbox, tiles_x, tiles_y, tile):
     """Tile lists: offsets [C * tiles + 1] and surfel ids, in index order per tile."""
     C, N = bbox.shape[0], bbox.shape[1]
     n_tiles = tiles_x * tiles_y
@@ -60,8 +63,8 @@ def _bin_tiles(bbox, tiles_x, tiles_y):
             x0, x1, y0, y1 = bbox[c, n, 0], bbox[c, n, 1], bbox[c, n, 2], bbox[c, n, 3]
             if x0 >= x1 or y0 >= y1:
                 continue
-            for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
-                for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
+            for ty in range(y0 // tile, (y1 - 1) // tile + 1):
+                for tx in range(x0 // tile, (x1 - 1) // tile + 1):
                     counts[c * n_tiles + ty * tiles_x + tx + 1] += 1
     offsets = np.cumsum(counts)
     ids = np.empty(offsets[-1], np.int64)
@@ -71,8 +74,8 @@ def _bin_tiles(bbox, tiles_x, tiles_y):
             x0, x1, y0, y1 = bbox[c, n, 0], bbox[c, n, 1], bbox[c, n, 2], bbox[c, n, 3]
             if x0 >= x1 or y0 >= y1:
                 continue
-            for ty in range(y0 // TILE, (y1 - 1) // TILE + 1):
-                for tx in range(x0 // TILE, (x1 - 1) // TILE + 1):
+            for ty in range(y0 // tile, (y1 - 1) // tile + 1):
+                for tx in range(x0 // tile, (x1 - 1) // tile + 1):
                     job = c * n_tiles + ty * tiles_x + tx
                     ids[cursor[job]] = n
                     cursor[job] += 1
@@ -132,7 +135,7 @@ def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):
 
 @_jit(parallel=True)
 def _forward(
-    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x,
+    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
     near, far, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
 ):
     C = depths.shape[0]
@@ -144,8 +147,8 @@ def _forward(
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start, end = offsets[job], offsets[job + 1]
-        for y in range(ty * TILE, min(ty * TILE + TILE, height)):
-            for x in range(tx * TILE, min(tx * TILE + TILE, width)):
+        for y in range(ty * tile, min(ty * tile + tile, height)):
+            for x in range(tx * tile, min(tx * tile + tile, width)):
                 px, py = x + 0.5, y + 0.5
                 T = 1.0
                 d1 = 0.0
@@ -192,7 +195,7 @@ def _forward(
 
 @_jit(parallel=True)
 def _backward(
-    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x,
+    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
     near, far, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
 ):
@@ -205,8 +208,8 @@ def _backward(
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start = offsets[job]
-        for y in range(ty * TILE, min(ty * TILE + TILE, height)):
-            for x in range(tx * TILE, min(tx * TILE + TILE, width)):
+        for y in range(ty * tile, min(ty * tile + tile, height)):
+            for x in range(tx * tile, min(tx * tile + tile, width)):
                 px, py = x + 0.5, y + 0.5
                 T_final = trans[c, y, x]
                 T = T_final
@@ -294,8 +297,9 @@ class _RasterizeCPU(torch.autograd.Function):
         D = colors.shape[1]
         arrays = tuple(_numpy64(t) for t in (Mu, Mv, means2d, depths, normals, opacities, colors))
         bbox_np = np.ascontiguousarray(bbox.detach().cpu().numpy().astype(np.int64))
-        tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
-        offsets, ids = _bin_tiles(bbox_np, tiles_x, tiles_y)
+        tile = TILE
+        tiles_x, tiles_y = -(-width // tile), -(-height // tile)
+        offsets, ids = _bin_tiles(bbox_np, tiles_x, tiles_y, tile)
         _sort_tiles(offsets, ids, arrays[3], tiles_x * tiles_y)
         features = np.zeros((C, height, width, D + 4))
         trans = np.empty((C, height, width))
@@ -306,10 +310,10 @@ class _RasterizeCPU(torch.autograd.Function):
         sum_wm = np.empty((C, height, width))
         sum_wm2 = np.empty((C, height, width))
         _forward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, near, far,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far,
             features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
         )
-        ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, trans, last, median_at, sum_wm, sum_wm2)
+        ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
         ctx.config = (width, height, near, far)
         # Copies: the outputs must not alias the arrays saved for backward.
         out = (features, trans, median, distortion)
@@ -317,13 +321,13 @@ class _RasterizeCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_features, g_trans, g_median, g_distortion):
-        arrays, bbox_np, offsets, ids, tiles_x, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
+        arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
         width, height, near, far = ctx.config
         C, N = arrays[3].shape
         D = arrays[6].shape[1]
         g_isect = np.zeros((ids.shape[0], _G_COL + D))
         _backward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, near, far,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far,
             trans, last, median_at, sum_wm, sum_wm2,
             _numpy64(g_features), _numpy64(g_trans), _numpy64(g_median), _numpy64(g_distortion),
             g_isect,
