@@ -85,7 +85,6 @@ class ContactNode(DytactNode):
         from .ready import ReadyWatcher
 
         self.ready = ReadyWatcher(self)
-        self._outputs_matched = False
         self.announce_ready(subs, listed=[FIT_END_OF_STREAM])
         self.end_stamp: int | None = None
         self.end_since = 0.0
@@ -143,13 +142,7 @@ class ContactNode(DytactNode):
                 self.skipped += 1
                 self.get_logger().error(f"frame at {stamp} ns skipped: {exc}")
                 continue
-            if not self._outputs_matched:
-                short = self.ready.wait_for_readers(self.pubs, self.param("output_wait"))
-                if short:
-                    self.get_logger().warning(f"publishing before every ready reader is matched: {', '.join(short)}")
-                self._outputs_matched = True
-            for topic, msg, _ in published.messages:
-                self.pubs[topic].publish(msg)
+            self.publish_outputs(self.pubs, published.messages)
             self.done_stamp = stamp
             self.get_logger().debug(f"frame {stamp}: " + ", ".join(f"{s} {len(c)}" for s, c in contacts.items()))
 

@@ -106,7 +106,6 @@ class FitNode(DytactNode):
         from .ready import ReadyWatcher
 
         self.ready = ReadyWatcher(self)
-        self._outputs_matched = False
         self.assembler = None
         self.stage = None
         self.end_stamp: int | None = None
@@ -263,14 +262,7 @@ class FitNode(DytactNode):
             self.get_logger().info(text)
 
     def _send(self, published: Any) -> None:
-        if published.messages and not self._outputs_matched:
-            # The readers that said they are ready may not be matched on this side yet.
-            short = self.ready.wait_for_readers(self.pubs, self.param("output_wait"))
-            if short:
-                self.get_logger().warning(f"publishing before every ready reader is matched: {', '.join(short)}")
-            self._outputs_matched = True
-        for topic, msg, _ in published.messages:
-            self.pubs[topic].publish(msg)
+        self.publish_outputs(self.pubs, published.messages)
 
     def _run(self) -> None:
         self.run_worker(self._work_loop, "fitting")

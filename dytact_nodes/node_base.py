@@ -74,6 +74,7 @@ class DytactNode(Node):
         self.error: str | None = None  # why the node gave up, if it did (exit 2)
         self.failure: str | None = None  # why the node's result is incomplete, if it is (exit 1)
         self.announcer = None
+        self._outputs_matched = False  # see publish_outputs
         self.add_on_set_parameters_callback(self._validate)
         for p in params:
             default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
@@ -167,6 +168,21 @@ class DytactNode(Node):
             self.error = f"the {what} worker crashed: {type(exc).__name__}: {exc}"
             self.get_logger().error(f"{self.error}\n{traceback.format_exc()}")
             self.finished.set()
+
+    def publish_outputs(self, publishers: Mapping[str, Any], messages: Sequence[tuple]) -> None:
+        """Publish `messages` ((topic, msg, ...) each) on `publishers` (topic -> Publisher).
+
+        Before the first message the node waits, up to its ``output_wait``
+        parameter, until every reader that said it is ready (``self.ready``, a
+        :class:`dytact_nodes.ready.ReadyWatcher`) has matched these publishers on
+        this side too; a warning names the topics still short."""
+        if messages and not self._outputs_matched:
+            short = self.ready.wait_for_readers(publishers, self.param("output_wait"))
+            if short:
+                self.get_logger().warning(f"publishing before every ready reader is matched: {', '.join(short)}")
+            self._outputs_matched = True
+        for topic, msg, *_ in messages:
+            publishers[topic].publish(msg)
 
     def announce_ready(self, required: Mapping[str, Any], listed: Sequence[str] = ()) -> None:
         """Say on ``/dytact/ready`` that the node can take the stream, as soon as every subscription in
