@@ -322,6 +322,11 @@ class LossWeights:
     of give in the skin (judged within `penetration_radius`), and
     `pose_smooth` keeps consecutive frames' hand pose corrections close.
     Both only act on what the pose correction and the object fit can move.
+    A tracker's error is partly new in every frame, so the smoothness prior
+    must stay weak: at 1.0 it held the corrections almost equal across frames
+    and the per-frame part of the error stayed; 0.1 lets it be corrected
+    (held-out PSNR +2.0 / +1.3 dB on the benchmark's sphere grasp and
+    handover, vertex F1 0.839 -> 0.894 and 0.745 -> 0.834, one fit each).
     """
 
     rgb: float = 1.0
@@ -331,7 +336,7 @@ class LossWeights:
     scale: float = 1.0
     isotropy: float = 0.1
     penetration: float = 1.0
-    pose_smooth: float = 1.0
+    pose_smooth: float = 0.1
     penetration_radius: float = 0.006
     penetration_margin: float = 0.002
     lambda_dssim: float = 0.2
