@@ -2,8 +2,9 @@
 
 Synthesizes a capture (or loads one with ground truth), fits it (or loads a
 checkpoint of a fit of it) and prints which half of the contact readout
-loses F1: the fitted hand, the fitted object, or reading distances between
-surfel centres; plus opacity and surface-error statistics of the surfels.
+loses F1: the fitted hand (its surfels, or the corrected mesh they are bound
+to) or the fitted object; plus opacity, surface-error and object pose-error
+statistics of the surfels.
 
     .venv/bin/python bench/contact_oracles.py [--object cylinder] [--scenario grasp] [--frames 16]
         [--seed 0] [--fit-seed 0] [--preset cpu] [--set KEY=VALUE ...] [--save fit.pt] [--load fit.pt]

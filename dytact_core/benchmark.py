@@ -1,8 +1,9 @@
 """The contact benchmark: DyTact against the MANO-only baseline and its ablations.
 
 For each synthetic capture (sphere grasp, mug grasp, two-hand handover) it
-fits the full method and two ablations (no contact-guided density control,
-no refinement module), evaluates every row under the MANUS protocol and on
+fits the full method and two ablations (no contact-guided density control;
+the refinement MLP switched against the preset: added to "cpu", removed
+from "paper"), evaluates every row under the MANUS protocol and on
 held-out views, and writes a Markdown report with heatmaps and renders.
 `bench/contact_benchmark.py` and `dytact eval` both run it.
 """

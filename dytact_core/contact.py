@@ -1,17 +1,21 @@
 """Hand-object contacts from surfels (DyTact section 3.4, MANUS).
 
-Per frame, every hand surfel's nearest object surfel centre gives a
-distance d and a contact value c = 1 - min(d, tau) / tau (tau = 4 mm); a
-surfel is in contact when d < tau. The nearest-neighbour search is a
-KD-tree (:func:`nearest_kdtree`) with an exact chunked brute-force twin
-(:func:`nearest_bruteforce`) that the tests compare it to.
+Per frame, every hand readout point gets a distance d to the object and a
+contact value c = 1 - min(d, tau) / tau (tau = 4 mm); a point is in contact
+when d < tau. The paper reads d between hand and object surfel centres;
+the library's default (see FitConfig.readout and hand_readout) reads it
+from six samples per face of the corrected hand mesh (:func:`face_samples`)
+to the nearest object surfel's disk (:func:`surface_distance_kdtree`). The
+nearest-neighbour search is a KD-tree (:func:`nearest_kdtree`) with an exact
+chunked brute-force twin (:func:`nearest_bruteforce`) that the tests compare
+it to.
 
 Accumulated contact attaches the per-frame values to the canonical hand
-through the binding: a surfel belongs to one face, and a face to its three
-template vertices. Per frame, with `reduce="mean"` (default), a face's
-value is the mean c of its surfels and a vertex's value the mean c of the
-surfels of all faces around it (each surfel counts once for each of its
-face's three vertices, normalised by how many surfels touch the vertex);
+through the binding: a readout point (a surfel or a mesh sample) belongs to
+one face, and a face to its three template vertices. Per frame, with
+`reduce="mean"` (default), a face's value is the mean c of its points and a
+vertex's value the mean c of the points of all faces around it (each point counts once for each of its
+face's three vertices, normalised by how many points touch the vertex);
 `reduce="max"` takes the maximum instead. The mean keeps a vertex's value
 close to the contact of the skin right at it; the max dilates contact by
 one ring of faces. Accumulated maps are the sums of these over frames.

@@ -12,8 +12,8 @@ half of DyTact's contact readout can be swapped for the truth:
   them apart (``fitted surfels vs fitted object``, ``fitted mesh vs fitted
   object``);
 - ``fitted hand vs true object``: what the hand surfels alone are worth;
-- ``true hand vs fitted object``: what the object fit and reading distance
-  to surfel centres cost on their own;
+- ``true hand vs fitted object``: what the object fit and the object side of
+  the readout (distance to its surfels, FitConfig.readout) cost on their own;
 - ``fitted mesh vs true object``: the same for the mesh the hand surfels are
   bound to (tracked pose plus the fit's pose and shape corrections), which
   tells the rigging's share of the hand error from the surfel offsets'.

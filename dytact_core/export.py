@@ -12,7 +12,8 @@ all frames, T the frames, V and F the hand template's vertices and faces):
   - ``{s}/frame`` (P_s,) int64: frame index of each contact point
   - ``{s}/positions`` (P_s, 3), ``{s}/normals`` (P_s, 3) float64, world
   - ``{s}/distance`` (P_s,) float64 metres, ``{s}/value`` (P_s,) float64 in (0, 1]
-  - ``{s}/face_id`` (P_s,) int64: template face the point's surfel is bound to
+  - ``{s}/face_id`` (P_s,) int64: template face of the readout point (the face
+    its surfel is bound to, or the mesh face it samples)
 
     data = np.load("contacts.npz")
     in_frame_5 = data["right/frame"] == 5

@@ -17,10 +17,10 @@ key                             shape, dtype  meaning
 ``{s}/contact_offsets``         (T + 1,)      frame t's points are rows offsets[t]:offsets[t+1]
 ``{s}/contact_frame``           (P_s,) int64  frame index of each contact point
 ``{s}/contact_positions``       (P_s, 3)      world positions (float32)
-``{s}/contact_normals``         (P_s, 3)      unit surfel normals (float32)
+``{s}/contact_normals``         (P_s, 3)      unit normals of the readout points (float32)
 ``{s}/contact_distance``        (P_s,)        distance to the object, metres (float32)
 ``{s}/contact_value``           (P_s,)        contact value c = 1 - d / tau in (0, 1] (float32)
-``{s}/contact_face_id``         (P_s,) int64  template face of the contact surfel
+``{s}/contact_face_id``         (P_s,) int64  template face of the readout point
 ``{s}/vertex_contact``          (T, V)        per-frame contact per template vertex (float32)
 ``{s}/accumulated``             (V,) float64  sum of vertex_contact over frames
 ``{s}/frames_in_contact``       (V,) int64    frames in which the vertex had contact

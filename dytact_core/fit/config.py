@@ -267,7 +267,7 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
       this is the paper's surfel density per hand: 7k against 7.7k), and
       one torch thread: the numba kernel is the parallel part, and torch's
       thread pool spends more time waking threads for the many small
-      tensor ops than it saves (7x slower per step with 2 threads on a
+      tensor ops than it saves (6x slower per step with 2 threads on a
       loaded 2-core machine, bench/fit_step.py).
     - "tiny": seconds-long fits for tests and smoke runs.
     """
