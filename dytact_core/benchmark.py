@@ -80,18 +80,49 @@ def _heat(values: np.ndarray, coverage: np.ndarray) -> np.ndarray:
     return (img * 255).astype(np.uint8)
 
 
-def heatmap_panel(side: str, gt: np.ndarray, pred: np.ndarray, hand_model: str = "procedural") -> np.ndarray:
-    """Ground truth (top row) and predicted (bottom row) accumulated contact, four views."""
+# Heatmap panel layout: a title strip above each row, a colour bar on the right.
+_TITLE_H, _BAR_W = 22, 64
+
+
+def _title_strip(text: str, width: int) -> np.ndarray:
+    strip = np.full((_TITLE_H, width, 3), 255, np.uint8)
+    cv2.putText(strip, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
+def colour_bar(height: int, width: int = _BAR_W) -> np.ndarray:
+    """(height, width, 3) uint8: the heatmap's colours from contact 1 (top) to 0 (bottom),
+    exactly as :func:`_heat` draws them (grey below 0.05), labelled 1, 0.5 and 0."""
+    bar = np.full((height, width, 3), 255, np.uint8)
+    top, bottom = _TITLE_H + 8, height - 8
+    values = np.linspace(1.0, 0.0, bottom - top)[:, None].repeat(14, axis=1)
+    bar[top:bottom, 6:20] = _heat(values, np.ones_like(values))
+    for v in (1.0, 0.5, 0.0):
+        y = int(round(top + (1.0 - v) * (bottom - top - 1)))
+        cv2.line(bar, (20, y), (24, y), (0, 0, 0), 1)
+        cv2.putText(bar, f"{v:g}", (27, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(bar, "contact", (2, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    return bar
+
+
+def heatmap_panel(side: str, gt: np.ndarray, pred: np.ndarray, hand_model: str = "procedural",
+                  f1: float | None = None) -> np.ndarray:
+    """Ground truth (top row) and predicted (bottom row) accumulated contact, four views,
+    each row under its title ("ground truth", "DyTact" with `f1` when given), with a
+    colour bar on the right. RGB uint8."""
     verts, faces = canonical_hand(side, hand_model)
     cams = evaluation_cameras(verts, n=4, size=192)
+    titles = (f"ground truth ({side} hand)", "DyTact" + ("" if f1 is None else f"  (F1 {f1:.3f})"))
     rows = []
-    for values in (gt, pred):
+    for title, values in zip(titles, (gt, pred)):
         tiles = []
         for cam in cams:
             img, cov = render_vertex_values(verts, faces, np.clip(values, 0, 1), cam, return_coverage=True)
             tiles.append(_heat(img, cov))
-        rows.append(np.concatenate(tiles, axis=1))
-    return np.concatenate(rows, axis=0)
+        row = np.concatenate(tiles, axis=1)
+        rows += [_title_strip(title, row.shape[1]), row]
+    maps = np.concatenate(rows, axis=0)
+    return np.concatenate([maps, colour_bar(maps.shape[0])], axis=1)
 
 
 def view_panel(state, capture: Capture, frame: int) -> np.ndarray:
@@ -161,7 +192,8 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tu
             per_seed.append(row)
             if len(per_seed) == 1:
                 for side in pred:
-                    panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model)
+                    panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model,
+                                          f1=m[side]["f1"])
                     _write_png(out / f"{slug}_{side}_contact.png", panel)
                 grasp = int(np.argmax([c.sum() for c in capture.gt.contact["right" if "right" in pred else "left"]]))
                 _write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))

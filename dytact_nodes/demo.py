@@ -107,7 +107,7 @@ def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool
             for side, m in metrics.items():
                 print(f"accumulated contact ({side} hand): F1 {m['f1']:.3f}  IoU {m['iou']:.3f}  "
                       f"(per vertex F1 {m['vertex_f1']:.3f})")
-                panels.append(heatmap_panel(side, capture.gt.accumulated[side], predicted[side]))
+                panels.append(heatmap_panel(side, capture.gt.accumulated[side], predicted[side], f1=m["f1"]))
                 record[f"{side}_f1"], record[f"{side}_iou"] = float(m["f1"]), float(m["iou"])
             heat = np.concatenate(panels, axis=0)
             cv2.imwrite(str(out_dir / "heatmap.png"), np.ascontiguousarray(heat[..., ::-1]))

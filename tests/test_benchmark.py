@@ -82,3 +82,28 @@ def test_the_refinement_ablation_switches_the_mlp_against_the_config():
     assert not cpu.use_refine and ablations(cpu)["with refinement MLP"].use_refine
     assert paper.use_refine and not ablations(paper)["w/o refinement"].use_refine
     assert ROWS == ("MANO baseline", "DyTact full")
+
+
+def test_heatmap_panel_has_row_titles_and_a_colour_bar_in_the_map_colours():
+    from dytact_core.benchmark import _BAR_W, _TITLE_H, _heat, colour_bar, heatmap_panel
+    from dytact_core.evaluate import canonical_hand
+
+    V = canonical_hand("right")[0].shape[0]
+    gt, pred = np.zeros(V), np.linspace(0.0, 1.0, V)
+    with_f1 = heatmap_panel("right", gt, pred, f1=0.5)
+    without = heatmap_panel("right", gt, pred)
+    tile = 192
+    assert with_f1.shape == (2 * (_TITLE_H + tile), 4 * tile + _BAR_W, 3) and with_f1.dtype == np.uint8
+    for y0 in (0, _TITLE_H + tile):  # white strips with dark text
+        strip = with_f1[y0:y0 + _TITLE_H, :4 * tile]
+        assert (strip == 255).mean() > 0.7 and (strip.astype(int).sum(-1) < 200).any()
+    # The F1 is written in the prediction's title only.
+    differs = np.any(with_f1 != without, axis=-1)
+    in_title = differs[_TITLE_H + tile:2 * _TITLE_H + tile]
+    assert in_title.any() and differs.sum() == in_title.sum()
+    # The bar runs from the colour of contact 1 at the top to that of 0 at the bottom.
+    bar = colour_bar(300)
+    top, bottom = _TITLE_H + 8, 300 - 8
+    one, zero = (_heat(np.full((1, 1), v), np.ones((1, 1)))[0, 0] for v in (1.0, 0.0))
+    np.testing.assert_array_equal(bar[top, 10], one)
+    np.testing.assert_array_equal(bar[bottom - 1, 10], zero)
