@@ -15,8 +15,8 @@ import statistics
 import time
 
 from dytact_core.fit import fit_window, init_state, preset
-from dytact_core.render import _cpu
 from dytact_core.fit.window import FitData
+from dytact_core.render import _cpu
 from dytact_core.synth import SynthConfig, generate_capture
 
 

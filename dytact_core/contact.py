@@ -14,8 +14,9 @@ Accumulated contact attaches the per-frame values to the canonical hand
 through the binding: a readout point (a surfel or a mesh sample) belongs to
 one face, and a face to its three template vertices. Per frame, with
 `reduce="mean"` (default), a face's value is the mean c of its points and a
-vertex's value the mean c of the points of all faces around it (each point counts once for each of its
-face's three vertices, normalised by how many points touch the vertex);
+vertex's value the mean c of the points of all faces around it (each point
+counts once for each of its face's three vertices, normalised by how many
+points touch the vertex);
 `reduce="max"` takes the maximum instead. The mean keeps a vertex's value
 close to the contact of the skin right at it; the max dilates contact by
 one ring of faces. Accumulated maps are the sums of these over frames.

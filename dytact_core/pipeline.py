@@ -144,11 +144,13 @@ def model_contacts(
     tau: float = 0.004,
     accumulators: dict[str, ContactAccumulator] | None = None,
     config: FitConfig | None = None,
+    scenes: list | None = None,
 ) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
     """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None).
 
     `config` picks the readout (default: FitConfig's, the corrected hand mesh against
-    the object surfels' disks)."""
+    the object surfels' disks); `scenes`: the model's scene at each of `frames`, when
+    the caller has built them already."""
     config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
@@ -156,8 +158,8 @@ def model_contacts(
             for side in model.sides
         }
     instant = []
-    for j in frames:
-        scene = model.scene(j)
+    for i, j in enumerate(frames):
+        scene = model.scene(j) if scenes is None else scenes[i]
         normals = scene.normals()
         surface = scene_object_surface(scene, config, normals)
         per_side = {}

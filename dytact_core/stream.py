@@ -192,12 +192,11 @@ class StreamingFitter:
         model = self.state.model
         stamps = np.array([f.stamp_ns for f in self.frames], dtype=np.int64)
         frames = range(self.emitted, until)
+        scenes = [model.scene(j) for j in frames]  # one per frame, for the contacts and the arrays
         contacts, self.accumulators = model_contacts(model, frames, stamps, self.config.tau,
-                                                     self.accumulators or None, self.config)
-        out = []
-        for j, c in zip(frames, contacts):
-            scene = model.scene(j)
-            out.append(FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j, scene), hand_meshes(model, j, scene)))
+                                                     self.accumulators or None, self.config, scenes)
+        out = [FrameResult(j, int(stamps[j]), c, surfel_arrays(model, j, scene), hand_meshes(model, j, scene))
+               for j, c, scene in zip(frames, contacts, scenes)]
         self.emitted = until
         return out
 

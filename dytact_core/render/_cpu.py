@@ -1,8 +1,8 @@
 """Fast CPU twin of ``_torch._rasterize_torch``: tiled numba kernels.
 
 Pipeline per call (all cameras at once):
-1. bin: every visible surfel is listed in each TILE x TILE tile (8 x 8) its bounding box
-   touches (one intersection per surfel and tile);
+1. bin: every visible surfel is listed in each tile (TILE x TILE pixels, 8 x 8)
+   its bounding box touches (one intersection per surfel and tile);
 2. sort: each tile's list by centre depth, stable, so ties keep index order
    exactly like the reference's stable sort;
 3. forward: parallel over (camera, tile); each pixel composites its tile's
