@@ -17,6 +17,7 @@ from dytact_core.errors import DytactError
 COMMAND_MODULES = [
     "dytact_core.synth.cli",
     "dytact_core.fit.cli",
+    "dytact_core.importers.cli",
     "dytact_nodes.bag_cli",
     "dytact_nodes.node_cli",
 ]
