@@ -49,8 +49,8 @@ def write_textured_obj(path: Path, vertices: np.ndarray, faces: np.ndarray, rgb=
     tex = np.zeros((4, 4, 3), np.uint8)
     tex[:] = rgb
     cv2.imwrite(str(path.parent / "texture_map.png"), tex[..., ::-1])
-    (path.parent / "textured_simple.mtl").write_text("newmtl material_0\nKd 1 1 1\nmap_Kd texture_map.png\n")
-    lines = ["mtllib textured_simple.mtl", "usemtl material_0"]
+    (path.with_suffix(".mtl")).write_text("newmtl material_0\nKd 1 1 1\nmap_Kd texture_map.png\n")
+    lines = [f"mtllib {path.with_suffix('.mtl').name}", "usemtl material_0"]
     lines += [f"v {float(x)!r} {float(y)!r} {float(z)!r}" for x, y, z in vertices]
     lines += ["vt 0.5 0.5"]
     lines += [f"f {a + 1}/1 {b + 1}/1 {c + 1}/1" for a, b, c in faces]
@@ -168,3 +168,68 @@ def hand_vertices(mano_dir: Path, side: str, go, pose, betas, transl) -> np.ndar
 def write_json(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(data, indent=1))
+
+
+HOCAP_SERIALS = ["037522251142", "043422252387", "046122250168"]
+
+
+def write_hocap(root: Path, mano_dir: Path, cap: Capture | None = None) -> tuple[Path, Expected]:
+    """The synthetic capture as HO-Cap: <root>/subject_1/<date>, calibration/, models/.
+
+    The synthetic world is the tag_1 frame; the master is camera 0, so the
+    extrinsics are camera-to-master and tag_1 is world-to-master.
+    """
+    from dytact_core.hands.mano import load_mano_data
+
+    cap = cap or synthetic_capture()
+    c0 = cap.cameras[0]
+    w2m = c0.viewmat
+    seq = root / "subject_1" / "20231025_165502"
+    seq.mkdir(parents=True)
+    calib = root / "calibration"
+    W, H = c0.width, c0.height
+    extr = {}
+    for serial, cam in zip(HOCAP_SERIALS, cap.cameras):
+        Kcv = opencv_matrix(cam.K)
+        write_json(calib / "intrinsics" / f"{serial}_{W}x{H}.json",
+                   {"serial": serial, "color": {"width": W, "height": H, "fx": float(Kcv[0, 0]),
+                                                "fy": float(Kcv[1, 1]), "ppx": float(Kcv[0, 2]),
+                                                "ppy": float(Kcv[1, 2]), "coeffs": [0.0] * 5}})
+        c2m = w2m @ np.linalg.inv(cam.viewmat)
+        extr[serial] = [float(v) for v in c2m[:3].reshape(12)]
+    extr["tag_0"] = [float(v) for v in w2m[:3].reshape(12)]
+    extr["tag_1"] = [float(v) for v in w2m[:3].reshape(12)]
+    write_json(calib / "extrinsics" / "extrinsics_20231014" / "extrinsics.json",
+               {"rs_master": HOCAP_SERIALS[0], "extrinsics": extr})
+    seqm = cap.hands["right"]
+    write_json(calib / "mano" / "subject_1" / "mano.json", {"betas": [float(b) for b in seqm.betas[0]]})
+    T = cap.num_frames
+    write_json(seq / "meta.json", {
+        "num_frames": T, "object_ids": ["G01_1", "G01_2"], "mano_sides": ["right"], "task_id": 1,
+        "realsense": {"serials": HOCAP_SERIALS, "width": W, "height": H},
+        "hololens": {"serials": ["hl00"], "depth_mode": "AHAT", "pv_width": 640, "pv_height": 360,
+                     "depth_width": 512, "depth_height": 512},
+        "calibration": {"mano": "subject_1", "extrinsics": "extrinsics_20231014"}})
+    comps = load_mano_data(mano_dir / "MANO_RIGHT.pkl", "right").hands_components
+    poses_m = -np.ones((2, T, 51), np.float32)  # the left hand: not in the sequence
+    poses_m[0] = np.concatenate([seqm.global_orient, axis_angle_to_pca(seqm.hand_pose, comps, None),
+                                 seqm.transl], axis=1)
+    np.save(seq / "poses_m.npy", poses_m)
+    obj = cap.gt.object_poses
+    poses_o = np.zeros((2, T, 7), np.float32)
+    poses_o[0, :, 3:] = [1.0, 1.0, 1.0, 0.0]  # a second object that stays put, far from the hand
+    poses_o[1, :, :4] = Rotation.from_matrix(obj[:, :3, :3]).as_quat()
+    poses_o[1, :, 4:] = obj[:, :3, 3]
+    np.save(seq / "poses_o.npy", poses_o)
+    for c, serial in enumerate(HOCAP_SERIALS):
+        (seq / serial).mkdir()
+        for t in range(T):
+            cv2.imwrite(str(seq / serial / f"color_{t:06d}.jpg"), cap.frames[t].images[c][..., ::-1],
+                        [cv2.IMWRITE_JPEG_QUALITY, 95])
+            cv2.imwrite(str(seq / serial / f"mask_{t:06d}.png"), np.where(cap.frames[t].masks[c] > 0, 2, 0)
+                        .astype(np.uint8))
+    write_textured_obj(root / "models" / "G01_2" / "textured_mesh.obj", cap.gt.object_vertices,
+                       cap.gt.object_faces)
+    return seq, Expected(cameras=cap.cameras, global_orient=seqm.global_orient, hand_pose=seqm.hand_pose,
+                         betas=seqm.betas, transl=seqm.transl, object_poses=obj,
+                         images=[f.images for f in cap.frames], masks=[f.masks for f in cap.frames])

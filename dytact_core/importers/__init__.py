@@ -15,7 +15,7 @@ from pathlib import Path
 from dytact_core.errors import ConfigError
 from dytact_core.importers.base import Imported, ImportOptions, load_object_track, save_imported
 
-FORMATS = ("dexycb",)
+FORMATS = ("dexycb", "hocap")
 
 
 def read_source(fmt: str, src: str | Path, options: ImportOptions = ImportOptions()) -> Imported:
@@ -24,6 +24,10 @@ def read_source(fmt: str, src: str | Path, options: ImportOptions = ImportOption
         from dytact_core.importers.dexycb import read_dexycb
 
         return read_dexycb(src, options)
+    if fmt == "hocap":
+        from dytact_core.importers.hocap import read_hocap
+
+        return read_hocap(src, options)
     raise ConfigError(f"import: format {fmt!r} is not one of {FORMATS}")
 
 

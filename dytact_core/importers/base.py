@@ -35,6 +35,7 @@ class ImportOptions:
     fps : frame rate for the stamps, where the dataset does not give one
     object_points : points sampled on the object mesh for object_init.ply
     seed : seed of that sampling
+    object : which object, where a sequence has several and no grasp index (HO-Cap)
     """
 
     sequence: str | None = None
@@ -47,6 +48,7 @@ class ImportOptions:
     fps: float | None = None
     object_points: int = 3000
     seed: int = 0
+    object: str | None = None
 
 
 @dataclass

@@ -25,7 +25,7 @@ def _resolution(text: str) -> tuple[int, int]:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "import",
-        help="convert a dataset sequence (DexYCB, ...) into a capture folder",
+        help="convert a dataset sequence (DexYCB, HO-Cap) into a capture folder",
         description="Read one sequence of a multi-view hand-object dataset and write it as a capture "
                     "folder (the format `dytact fit` and `dytact bag from-capture` take). The official "
                     "MANO files are needed (--mano-dir) to turn the datasets' PCA hand poses into "
@@ -56,6 +56,9 @@ def register(subparsers) -> None:
         f.add_argument("--object-points", type=int, default=3000,
                        help="points sampled on the object mesh for object_init.ply (default 3000)")
         f.add_argument("--seed", type=int, default=0, help="seed of that sampling")
+        if fmt == "hocap":
+            f.add_argument("--object", default=None,
+                           help="object id to import (default: the one nearest the hands)")
         f.set_defaults(func=run)
 
 
@@ -72,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     options = ImportOptions(sequence=args.sequence, frames=args.frames, cameras=args.cameras,
                             mano_dir=args.mano_dir, scale=args.scale, resolution=args.resolution,
                             masks=not args.no_masks, fps=args.fps, object_points=args.object_points,
-                            seed=args.seed)
+                            seed=args.seed, object=getattr(args, "object", None))
     t0 = time.perf_counter()
     imported = import_capture(args.format, args.src, args.out, options, overwrite=args.overwrite)
     cap = imported.capture
