@@ -26,13 +26,20 @@ $(VENV)/.installed: $(VENV)/.torch pyproject.toml
 	$(PIP) install -e ".[test,hdf5]" 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import dytact_core, dytact_nodes, rclpy, numba, smplx" && touch $@
 
+# gsplat 1.5.3 for tests/test_gsplat_parity.py, which runs its PyTorch
+# reference on CPU. --no-deps: its torch requirement is unpinned, and the
+# reference needs none of its other dependencies; nothing is compiled.
+$(VENV)/.gsplat: $(VENV)/.installed
+	$(PIP) install --no-deps gsplat==1.5.3 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "import gsplat.cuda._torch_impl_2dgs" && touch $@
+
 demo: $(VENV)/.installed
 	$(VENV)/bin/dytact demo
 
-test: $(VENV)/.installed
+test: $(VENV)/.gsplat
 	$(PY) -m pytest -q
 
-test-slow: $(VENV)/.installed
+test-slow: $(VENV)/.gsplat
 	$(PY) -m pytest -q -m slow
 
 bench: $(VENV)/.installed
