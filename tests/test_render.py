@@ -22,7 +22,7 @@ import torch
 
 from dytact_core.cameras import intrinsics, look_at
 from dytact_core.errors import KernelUnavailable, RenderError
-from dytact_core.render import RenderOutput, normals_to_world, rasterize
+from dytact_core.render import CONVENTIONS, RenderOutput, normals_to_world, rasterize
 from dytact_core.render._cpu import rasterize_cpu
 from dytact_core.render._project import Projection, project_surfels
 from dytact_core.render._torch import _rasterize_torch
@@ -138,12 +138,12 @@ def make_scene(kind: str, seed: int = 0) -> dict:
 SCENES = ("overlap", "grazing", "behind_offscreen", "tiny_huge", "deep", "multicam")
 
 
-def _render(scene: dict, backend: str, dtype=torch.float64):
+def _render(scene: dict, backend: str, dtype=torch.float64, convention: str | None = None):
     params = {k: scene[k].to(dtype).clone().requires_grad_(True) for k in PARAMS}
     out = rasterize(
         **params, viewmats=scene["viewmats"].to(dtype), Ks=scene["Ks"].to(dtype),
         width=scene["width"], height=scene["height"], background=scene["background"].to(dtype),
-        far=scene["far"], backend=backend,
+        far=scene["far"], backend=backend, convention=convention,
     )
     return params, out
 
@@ -262,11 +262,12 @@ def test_reference_gradcheck(kind):
 # ---------------------------------------------------------------- kernel vs reference
 
 
+@pytest.mark.parametrize("convention", CONVENTIONS)
 @pytest.mark.parametrize("kind", SCENES)
-def test_kernel_matches_reference_float64(kind):
+def test_kernel_matches_reference_float64(kind, convention):
     scene = make_scene(kind)
-    ref_params, ref = _render(scene, "torch")
-    cpu_params, cpu = _render(scene, "cpu")
+    ref_params, ref = _render(scene, "torch", convention=convention)
+    cpu_params, cpu = _render(scene, "cpu", convention=convention)
     # Same float64 arithmetic up to summation order: 1e-10 is ~1e5 ulps of O(1) maps.
     for m in MAPS:
         torch.testing.assert_close(getattr(cpu, m), getattr(ref, m), rtol=1e-10, atol=1e-10, msg=m)
@@ -280,42 +281,50 @@ def test_kernel_matches_reference_float64(kind):
     assert _rel_err(ref.means2d.grad, cpu.means2d.grad) < 1e-8
 
 
-def _projection_leaves(scene: dict, dtype) -> tuple[Projection, torch.Tensor, torch.Tensor]:
+LEAVES = Projection._fields[:6]  # the differentiable fields
+
+
+def _projection_leaves(
+    scene: dict, dtype, convention: str = "projected"
+) -> tuple[Projection, torch.Tensor, torch.Tensor]:
     with torch.no_grad():
         proj = project_surfels(
             scene["means"].to(dtype), scene["quats"].to(dtype), scene["scales"].to(dtype),
             scene["opacities"].to(dtype), scene["viewmats"].to(dtype), scene["Ks"].to(dtype),
-            scene["width"], scene["height"], 0.01, scene["far"],
+            scene["width"], scene["height"], 0.01, scene["far"], convention,
         )
-    leaves = [t.clone().requires_grad_(True) for t in proj[:5]]
+    leaves = {k: getattr(proj, k).clone().requires_grad_(True) for k in LEAVES}
+    if convention == "projected":  # the filter centre is the projected centre itself
+        leaves["centres2d"] = leaves["means2d"]
     opac = scene["opacities"].to(dtype).clone().requires_grad_(True)
     colors = scene["colors"].to(dtype).clone().requires_grad_(True)
-    return Projection(*leaves, proj.bbox, proj.radii), opac, colors
+    return proj._replace(**leaves), opac, colors
 
 
+@pytest.mark.parametrize("convention", CONVENTIONS)
 @pytest.mark.parametrize("kind", SCENES)
-def test_kernel_matches_reference_float32(kind):
+def test_kernel_matches_reference_float32(kind, convention):
     scene = make_scene(kind)
-    proj, opac, colors = _projection_leaves(scene, torch.float32)
+    proj, opac, colors = _projection_leaves(scene, torch.float32, convention)
     W, H, far = scene["width"], scene["height"], scene["far"]
-    cpu = rasterize_cpu(proj, opac, colors, W, H, 0.01, far)
-    proj64 = Projection(*(t.double() for t in proj[:5]), proj.bbox, proj.radii)
-    ref = _rasterize_torch(proj64, opac.double(), colors.double(), W, H, 0.01, far)
+    cpu = rasterize_cpu(proj, opac, colors, W, H, 0.01, far, convention)
+    proj64 = proj._replace(**{k: getattr(proj, k).double() for k in LEAVES})
+    ref = _rasterize_torch(proj64, opac.double(), colors.double(), W, H, 0.01, far, convention=convention)
     assert all(m.dtype == torch.float32 for m in cpu)
     # The kernel computes in float64 and rounds its outputs to float32 (6e-8
     # relative on O(1) maps); 1e-5 leaves room for that and nothing else.
     for name, a, b in zip(ref._fields, cpu, ref):
         torch.testing.assert_close(a.double(), b, rtol=1e-5, atol=1e-5, msg=name)
+    inputs = {**{k: getattr(proj, k) for k in LEAVES}, "opacities": opac, "colors": colors}
     _contract(cpu).backward()
-    grads_cpu = [t.grad.clone() for t in (*proj[:5], opac, colors)]
-    for t in (*proj[:5], opac, colors):
+    grads_cpu = {k: t.grad.clone() for k, t in inputs.items()}
+    for t in inputs.values():
         t.grad = None
     _contract(ref).backward()
     # Gradients are also float64 internally, rounded to float32 once: 1e-4 relative.
-    for name, g_cpu, t in zip(Projection._fields[:5] + ("opacities", "colors"), grads_cpu,
-                              (*proj[:5], opac, colors)):
-        assert g_cpu.dtype == torch.float32
-        assert _rel_err(t.grad, g_cpu) < 1e-4, name
+    for name, t in inputs.items():
+        assert grads_cpu[name].dtype == torch.float32
+        assert _rel_err(t.grad, grads_cpu[name]) < 1e-4, name
 
 
 def test_deep_scene_terminates_early(monkeypatch):
@@ -335,18 +344,19 @@ def test_deep_scene_terminates_early(monkeypatch):
     assert int(stopped.sum()) > T.numel() // 2
 
 
-def test_bbox_culling_never_changes_the_image():
+@pytest.mark.parametrize("convention", CONVENTIONS)
+def test_bbox_culling_never_changes_the_image(convention):
     """Giving every surfel a full-image box (no culling) renders the same maps."""
     for kind in ("overlap", "grazing", "tiny_huge", "behind_offscreen"):
         scene = make_scene(kind, seed=5)
-        proj, opac, colors = _projection_leaves(scene, torch.float64)
+        proj, opac, colors = _projection_leaves(scene, torch.float64, convention)
         W, H = scene["width"], scene["height"]
         visible = proj.radii > 0
         full = torch.tensor([0, W, 0, H], dtype=torch.int32).expand_as(proj.bbox)
         unculled = proj._replace(bbox=torch.where(visible[..., None], full, proj.bbox))
         with torch.no_grad():
-            a = _rasterize_torch(proj, opac, colors, W, H, 0.01, scene["far"])
-            b = _rasterize_torch(unculled, opac, colors, W, H, 0.01, scene["far"])
+            a = _rasterize_torch(proj, opac, colors, W, H, 0.01, scene["far"], convention=convention)
+            b = _rasterize_torch(unculled, opac, colors, W, H, 0.01, scene["far"], convention=convention)
         for name, x, y in zip(a._fields, a, b):
             torch.testing.assert_close(x, y, rtol=0, atol=1e-12, msg=f"{kind}: {name}")
 
@@ -386,8 +396,8 @@ def test_means2d_gradient_is_projected_centre_gradient():
     def shifted(delta):
         m2 = proj.means2d.detach().clone()
         m2[0, n, 0] += delta
-        maps = rasterize_cpu(proj._replace(means2d=m2), opac, colors, scene["width"], scene["height"],
-                             0.01, scene["far"])
+        maps = rasterize_cpu(proj._replace(means2d=m2, centres2d=m2), opac, colors, scene["width"],
+                             scene["height"], 0.01, scene["far"])
         T = maps.transmittance[..., None]
         return _contract([maps.features[..., :3] + T * scene["background"]])
 
@@ -462,6 +472,7 @@ def _good_args():
         (dict(near=1.0, far=0.5), r"near/far: expected 0 < near < far"),
         (dict(background=torch.ones(4, dtype=torch.float64)), r"background: shape \(4,\), expected \[3\] or \[1, 3\]"),
         (dict(backend="vulkan"), r"backend 'vulkan' is not one of"),
+        (dict(convention="centre"), r"convention 'centre' is not one of \('projected', 'gsplat'\)"),
         (dict(means=np.zeros((40, 3))), r"means: expected a torch.Tensor, got ndarray"),
     ],
 )
@@ -486,17 +497,33 @@ def test_gsplat_backend_without_cuda_is_unavailable():
         rasterize(**_good_args(), backend="gsplat")
 
 
+def test_gsplat_backend_refuses_the_projected_convention():
+    with pytest.raises(KernelUnavailable, match="computes convention 'gsplat' only, not 'projected'"):
+        rasterize(**_good_args(), backend="gsplat", convention="projected")
+
+
+def test_conventions_differ_only_where_documented():
+    """Far from edges, the conventions agree where the filter centre does not
+    matter: fronto-parallel surfels (the two centres coincide) with o < 0.99."""
+    scene = make_scene("deep")
+    _, a = _render(scene, "cpu", convention="projected")
+    _, b = _render(scene, "cpu", convention="gsplat")
+    for m in ("colors", "alphas", "normals"):
+        torch.testing.assert_close(getattr(a, m), getattr(b, m), rtol=0, atol=1e-6, msg=m)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="the gsplat backend needs CUDA")
 def test_gsplat_backend_matches_cpu_kernel_on_colour_and_alpha():
     pytest.importorskip("gsplat")
     scene = make_scene("overlap")
-    _, cpu = _render(scene, "cpu", torch.float32)
+    _, cpu = _render(scene, "cpu", torch.float32, convention="gsplat")
     params = {k: scene[k].float().cuda() for k in PARAMS}
     out = rasterize(**params, viewmats=scene["viewmats"].float().cuda(), Ks=scene["Ks"].float().cuda(),
                     width=scene["width"], height=scene["height"], background=scene["background"].float().cuda(),
                     backend="gsplat")
-    # gsplat clamps alpha at 0.999 (not 0.99) and filters differently at grazing
-    # angles: colour and alpha agree to a few 1e-2 on this smooth scene.
+    # The same function (convention "gsplat") except gsplat's tile culling,
+    # which can drop a fringe of a few 1/255 (see _gsplat); bench/gpu_check.py
+    # measures the whole difference.
     torch.testing.assert_close(out.alphas.cpu(), cpu.alphas.detach(), atol=3e-2, rtol=0)
     torch.testing.assert_close(out.colors.cpu(), cpu.colors.detach(), atol=3e-2, rtol=0)
 

@@ -9,8 +9,14 @@ per pixel with the chosen backend and assembles the maps:
 - ``"gsplat"``: ``gsplat.rasterization_2dgs`` on CUDA (``_gsplat``);
 - ``"auto"``: gsplat for CUDA tensors when it is installed, else the CPU kernel.
 
-The conventions are those of gsplat's ``rasterization_2dgs``;
-the module docstrings of ``_project`` and ``_torch`` give the exact formulas.
+``convention`` picks the rendering function. ``"gsplat"`` is exactly what
+gsplat's ``rasterization_2dgs`` computes (filter centre, alpha clamp, centre
+depth, distortion); ``"projected"`` is this project's original function: the
+screen-space filter around the projected centre K mu / z, alpha clamped at
+0.99, ray-splat intersection depths and 2DGS's distortion. The CPU backends
+compute either and default to ``DEFAULT_CONVENTION``; the gsplat backend only
+``"gsplat"``. The module docstrings of ``_project`` and ``_torch`` give the
+exact formulas and every difference.
 """
 from __future__ import annotations
 
@@ -21,12 +27,14 @@ import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable, RenderError
-from dytact_core.render._project import Projection, project_surfels
+from dytact_core.render._project import CONVENTIONS, Projection, project_surfels
 from dytact_core.render._torch import RasterMaps, _rasterize_torch
 
-__all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS"]
+__all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS", "CONVENTIONS", "DEFAULT_CONVENTION"]
 
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
+# What the CPU backends compute when no convention is given.
+DEFAULT_CONVENTION = "projected"
 
 
 class RenderOutput(NamedTuple):
@@ -36,13 +44,15 @@ class RenderOutput(NamedTuple):
     ----------
     colors : [C, H, W, D] composited colour plus ``T * background``.
     alphas : [C, H, W, 1] accumulated opacity 1 - T.
-    depth_expected : [C, H, W, 1] sum_i w_i z_i / max(alpha, 1e-10), z_i the
-        ray-splat intersection depth (camera z, metres).
+    depth_expected : [C, H, W, 1] sum_i w_i z_i / max(alpha, 1e-10), z_i camera
+        z in metres: the ray-splat intersection depth, or the centre depth with
+        convention "gsplat" (see ``_torch``).
     depth_median : [C, H, W, 1] depth of the last contributor while T > 0.5, 0 if none.
     normals : [C, H, W, 3] sum_i w_i n_i in the CAMERA frame (OpenCV axes), each
         n_i a unit normal facing the camera; not renormalised. Use
         ``normals_to_world`` for the world frame.
-    distortion : [C, H, W, 1] 2DGS depth distortion (see ``_torch.RasterMaps``).
+    distortion : [C, H, W, 1] depth distortion, 2DGS's or gsplat's by convention
+        (see ``_torch``).
     radii : [C, N] int32 screen radius in pixels; 0 where culled (not visible).
     means2d : [C, N, 2] projected surfel centres in pixels. After ``backward``
         its ``.grad`` holds the densification proxy: the gradient of the loss
@@ -90,6 +100,7 @@ def rasterize(
     near: float = 0.01,
     far: float = 100.0,
     backend: str = "auto",
+    convention: str | None = None,
 ) -> RenderOutput:
     """Render N surfels into C cameras of size height x width.
 
@@ -107,6 +118,8 @@ def rasterize(
     near, far : surfels whose centre depth is outside (near, far) are culled;
         they also set the depth mapping of the distortion term.
     backend : one of ``BACKENDS``.
+    convention : one of ``CONVENTIONS`` (see the module docstring); None gives
+        ``DEFAULT_CONVENTION`` on the CPU backends and "gsplat" on gsplat's.
 
     Returns
     -------
@@ -119,11 +132,15 @@ def rasterize(
     """
     bg = _check_inputs(
         means, quats, scales, opacities, colors, viewmats, Ks, width, height, background,
-        near, far, backend,
+        near, far, backend, convention,
     )
     if backend == "auto":
         backend = _auto_backend(means)
     if backend == "gsplat":
+        if convention not in (None, "gsplat"):
+            raise KernelUnavailable(
+                f"backend 'gsplat' computes convention 'gsplat' only, not {convention!r}"
+            )
         from dytact_core.render._gsplat import rasterize_gsplat
 
         return rasterize_gsplat(
@@ -133,18 +150,21 @@ def rasterize(
         raise KernelUnavailable(
             f"backend {backend!r} runs on CPU tensors; got device {means.device}"
         )
-    proj = project_surfels(means, quats, scales, opacities, viewmats, Ks, width, height, near, far)
+    convention = convention or DEFAULT_CONVENTION
+    proj = project_surfels(
+        means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention
+    )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     C, N = proj.depths.shape
     if N == 0:
         maps = _empty_maps(C, height, width, colors)
     elif backend == "torch":
-        maps = _rasterize_torch(proj, opacities, colors, width, height, near, far)
+        maps = _rasterize_torch(proj, opacities, colors, width, height, near, far, convention=convention)
     else:
         from dytact_core.render._cpu import rasterize_cpu
 
-        maps = rasterize_cpu(proj, opacities, colors, width, height, near, far)
+        maps = rasterize_cpu(proj, opacities, colors, width, height, near, far, convention)
     return _assemble(maps, proj, bg, colors.shape[1])
 
 
@@ -191,11 +211,13 @@ def _assemble(maps: RasterMaps, proj: Projection, bg: Tensor, D: int) -> RenderO
 
 def _check_inputs(
     means, quats, scales, opacities, colors, viewmats, Ks, width, height, background,
-    near, far, backend,
+    near, far, backend, convention,
 ) -> Tensor:
     """Validate everything ``rasterize`` takes; return the background as [C, D]."""
     if backend not in BACKENDS:
         raise RenderError(f"backend {backend!r} is not one of {BACKENDS}")
+    if convention is not None and convention not in CONVENTIONS:
+        raise RenderError(f"convention {convention!r} is not one of {CONVENTIONS}")
     named = {
         "means": means, "quats": quats, "scales": scales, "opacities": opacities,
         "colors": colors, "viewmats": viewmats, "Ks": Ks,

@@ -14,6 +14,8 @@ Pipeline per call (all cameras at once):
    per-intersection buffer that only its tile's thread writes (no races),
    then ``index_add_`` reduces them per surfel.
 
+The ``gsplat`` flag selects that convention (filter centre, clamp, centre
+depth, gsplat's distortion; see ``_torch``) at run time, in the same kernels.
 The kernels compute in float64 whatever the input dtype, so they compile
 once. They are compiled on first use and cached on disk by numba
 (``cache=True``); where no cache directory is writable they are compiled in
@@ -29,14 +31,14 @@ import torch
 from torch import Tensor
 
 from dytact_core.render._project import ALPHA_MIN, Projection
-from dytact_core.render._torch import ALPHA_MAX, MEDIAN_T, T_MIN, RasterMaps
+from dytact_core.render._torch import ALPHA_MAX, ALPHA_MAX_GSPLAT, MEDIAN_T, T_MIN, RasterMaps
 
 # Tile side in pixels, read at each call (bench/fit_step.py --tiles compares sizes).
 # 8 against 16: the same images (every pixel composites the same surfels in
 # the same order), and each pixel walks a shorter list.
 TILE = 8
 # Columns of the per-intersection gradient buffer (colour channels follow).
-_G_MU, _G_MV, _G_M2, _G_Z, _G_N, _G_O, _G_COL = 0, 3, 6, 8, 9, 12, 13
+_G_MU, _G_MV, _G_M2, _G_F2, _G_Z, _G_N, _G_O, _G_COL = 0, 3, 6, 8, 10, 11, 14, 15
 
 
 def _jit(**options):
@@ -100,9 +102,10 @@ def _sort_tiles(offsets, ids, depths, n_tiles):
 
 
 @_jit()
-def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):
+def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max):
     """One surfel at one pixel, exactly as ``_torch._composite`` does it.
 
+    ``gsplat`` selects that convention (centre depth, skip where p_z = 0).
     Returns (valid, alpha, unclamped alpha, depth, use3d, u, v, p_z, h_u, h_v).
     """
     zc = depths[c, n]
@@ -113,7 +116,7 @@ def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):
     p_x = huy * hvz - huz * hvy
     p_y = huz * hvx - hux * hvz
     p_z = hux * hvy - huy * hvx
-    dx, dy = m2[c, n, 0] - px, m2[c, n, 1] - py
+    dx, dy = f2[c, n, 0] - px, f2[c, n, 1] - py
     rho2d = 2.0 * (dx * dx + dy * dy)
     u = 0.0
     v = 0.0
@@ -121,22 +124,18 @@ def _evaluate(px, py, Mu, Mv, m2, depths, opac, c, n, near):
     if p_z != 0.0:
         u, v = p_x / p_z, p_y / p_z
         use3d = u * u + v * v <= rho2d
-    if use3d:
-        rho = u * u + v * v
-        depth = u * Mu[c, n, 2] + v * Mv[c, n, 2] + zc
-    else:
-        rho = rho2d
-        depth = zc
+    rho = u * u + v * v if use3d else rho2d
+    depth = u * Mu[c, n, 2] + v * Mv[c, n, 2] + zc if use3d and not gsplat else zc
     raw = opac[n] * math.exp(-0.5 * rho)
-    alpha = min(raw, ALPHA_MAX)
-    valid = alpha >= ALPHA_MIN and depth > near
+    alpha = min(raw, alpha_max)
+    valid = alpha >= ALPHA_MIN and depth > near and (p_z != 0.0 or not gsplat)
     return valid, alpha, raw, depth, use3d, u, v, p_z, (hux, huy, huz), (hvx, hvy, hvz)
 
 
 @_jit(parallel=True)
 def _forward(
-    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
-    near, far, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
+    Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
+    near, far, gsplat, alpha_max, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
 ):
     C = depths.shape[0]
     D = colors.shape[1]
@@ -162,12 +161,12 @@ def _forward(
                     if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
                         continue
                     valid, alpha, _, depth, _, _, _, _, _, _ = _evaluate(
-                        px, py, Mu, Mv, m2, depths, opac, c, n, near
+                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
                     )
                     if not valid:
                         continue
                     T_next = T * (1.0 - alpha)
-                    if T_next < T_MIN:
+                    if T_next < T_MIN or (gsplat and T_next == T_MIN):
                         break
                     w = alpha * T
                     for d in range(D):
@@ -175,8 +174,12 @@ def _forward(
                     features[c, y, x, D] += w * depth
                     for j in range(3):
                         features[c, y, x, D + 1 + j] += w * normals[c, n, j]
-                    m = scale * (1.0 - near / depth)
-                    dist += w * (m * m * (1.0 - T) + d2 - 2.0 * m * d1)
+                    if gsplat:
+                        m = depth
+                        dist += 2.0 * w * (m * (1.0 - T) - d1)
+                    else:
+                        m = scale * (1.0 - near / depth)
+                        dist += w * (m * m * (1.0 - T) + d2 - 2.0 * m * d1)
                     d1 += w * m
                     d2 += w * m * m
                     if T > MEDIAN_T:
@@ -195,8 +198,8 @@ def _forward(
 
 @_jit(parallel=True)
 def _backward(
-    Mu, Mv, m2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
-    near, far, trans, last, median_at, sum_wm, sum_wm2,
+    Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
+    near, far, gsplat, alpha_max, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
 ):
     C = depths.shape[0]
@@ -217,6 +220,7 @@ def _backward(
                 behind = T_final * g_trans[c, y, x]
                 A_final = 1.0 - T_final
                 d1, d2 = sum_wm[c, y, x], sum_wm2[c, y, x]
+                behind_wm = 0.0  # sum of w m over the surfels behind (gsplat's distortion)
                 g_dist = g_distortion[c, y, x]
                 g_depth = g_features[c, y, x, D]
                 med_k = median_at[c, y, x]
@@ -225,15 +229,32 @@ def _backward(
                     if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
                         continue
                     valid, alpha, raw, depth, use3d, u, v, p_z, hu, hv = _evaluate(
-                        px, py, Mu, Mv, m2, depths, opac, c, n, near
+                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
                     )
                     if not valid:
                         continue
                     T_before = T / (1.0 - alpha)
                     w = alpha * T_before
-                    m = scale * (1.0 - near / depth)
+                    # Distortion: dD/dw and dD/dm for this surfel's pairs, dm/ddepth.
+                    if gsplat:
+                        # D = sum_{j<i} 2 w_i w_j (m_i - m_j), m = depth; in front of
+                        # this surfel weigh A = 1 - T_before, behind it A_final - A - w.
+                        m = depth
+                        A = 1.0 - T_before
+                        w_behind = A_final - A - w
+                        d1_front = d1 - behind_wm - w * m
+                        g_w_dist = 2.0 * (m * A - d1_front + behind_wm - m * w_behind)
+                        g_m = 2.0 * w * (A - w_behind)
+                        dm_ddepth = 1.0
+                    else:
+                        # D = sum_{j<i} w_i w_j (m_i - m_j)^2, m = far / (far - near) (1 - near / depth).
+                        m = scale * (1.0 - near / depth)
+                        g_w_dist = m * m * A_final - 2.0 * m * d1 + d2
+                        g_m = 2.0 * w * (m * A_final - d1)
+                        dm_ddepth = scale * near / (depth * depth)
+                    behind_wm += w * m
                     # dL/dw for this surfel: its features and its distortion pairs.
-                    g_w = depth * g_depth + g_dist * (m * m * A_final - 2.0 * m * d1 + d2)
+                    g_w = depth * g_depth + g_dist * g_w_dist
                     for d in range(D):
                         g_w += colors[n, d] * g_features[c, y, x, d]
                         g_isect[k, _G_COL + d] += w * g_features[c, y, x, d]
@@ -242,19 +263,23 @@ def _backward(
                         g_isect[k, _G_N + j] += w * g_features[c, y, x, D + 1 + j]
                     g_alpha = T_before * g_w - behind / (1.0 - alpha)
                     behind += w * g_w
-                    g_z = w * g_depth
-                    g_z += g_dist * 2.0 * w * (m * A_final - d1) * scale * near / (depth * depth)
+                    g_z = w * g_depth + g_dist * g_m * dm_ddepth
                     if k == med_k:
                         g_z += g_median[c, y, x]
                     g_rho = 0.0
-                    if raw <= ALPHA_MAX:
+                    if raw <= alpha_max:
                         g_isect[k, _G_O] += g_alpha * raw / opac[n]
                         g_rho = -0.5 * alpha * g_alpha
                     zc = depths[c, n]
+                    if use3d and not gsplat:
+                        g_zi = g_z  # depth = c . (u, v, 1), the intersection
+                    else:
+                        g_zi = 0.0
+                        g_isect[k, _G_Z] += g_z  # depth = z_c
                     if use3d:
-                        # depth = c . (u, v, 1), rho3d = u^2 + v^2.
-                        g_u = 2.0 * u * g_rho + g_z * Mu[c, n, 2]
-                        g_v = 2.0 * v * g_rho + g_z * Mv[c, n, 2]
+                        # rho3d = u^2 + v^2; g_zi carries the intersection depth.
+                        g_u = 2.0 * u * g_rho + g_zi * Mu[c, n, 2]
+                        g_v = 2.0 * v * g_rho + g_zi * Mv[c, n, 2]
                         gpx, gpy = g_u / p_z, g_v / p_z
                         gpz = -(g_u * u + g_v * v) / p_z
                         # p = h_u x h_v: dL/dh_u = h_v x g_p, dL/dh_v = g_p x h_u.
@@ -270,17 +295,17 @@ def _backward(
                         g_isect[k, _G_MV + 0] -= ghu1
                         g_isect[k, _G_MU + 1] -= ghv0
                         g_isect[k, _G_MV + 1] -= ghv1
-                        g_isect[k, _G_MU + 2] += px * ghu0 + py * ghv0 + g_z * u
-                        g_isect[k, _G_MV + 2] += px * ghu1 + py * ghv1 + g_z * v
+                        g_isect[k, _G_MU + 2] += px * ghu0 + py * ghv0 + g_zi * u
+                        g_isect[k, _G_MV + 2] += px * ghu1 + py * ghv1 + g_zi * v
                         g_isect[k, _G_M2 + 0] -= ghu2 * zc
                         g_isect[k, _G_M2 + 1] -= ghv2 * zc
                         g_isect[k, _G_Z] += (
-                            px * ghu2 + py * ghv2 + g_z - ghu2 * m2[c, n, 0] - ghv2 * m2[c, n, 1]
+                            px * ghu2 + py * ghv2 + g_zi - ghu2 * m2[c, n, 0] - ghv2 * m2[c, n, 1]
                         )
                     else:
-                        g_isect[k, _G_M2 + 0] += 4.0 * (m2[c, n, 0] - px) * g_rho
-                        g_isect[k, _G_M2 + 1] += 4.0 * (m2[c, n, 1] - py) * g_rho
-                        g_isect[k, _G_Z] += g_z
+                        # rho2d = 2 |(px, py) - f|^2.
+                        g_isect[k, _G_F2 + 0] += 4.0 * (f2[c, n, 0] - px) * g_rho
+                        g_isect[k, _G_F2 + 1] += 4.0 * (f2[c, n, 1] - py) * g_rho
                     T = T_before
 
 
@@ -292,15 +317,16 @@ class _RasterizeCPU(torch.autograd.Function):
     """Compositing stage on the numba kernels with an explicit backward pass."""
 
     @staticmethod
-    def forward(ctx, Mu, Mv, means2d, depths, normals, opacities, colors, bbox, width, height, near, far):
+    def forward(ctx, Mu, Mv, means2d, centres2d, depths, normals, opacities, colors, bbox, width, height,
+                near, far, gsplat):
         C, N = depths.shape
         D = colors.shape[1]
-        arrays = tuple(_numpy64(t) for t in (Mu, Mv, means2d, depths, normals, opacities, colors))
+        arrays = tuple(_numpy64(t) for t in (Mu, Mv, means2d, centres2d, depths, normals, opacities, colors))
         bbox_np = np.ascontiguousarray(bbox.detach().cpu().numpy().astype(np.int64))
         tile = TILE
         tiles_x, tiles_y = -(-width // tile), -(-height // tile)
         offsets, ids = _bin_tiles(bbox_np, tiles_x, tiles_y, tile)
-        _sort_tiles(offsets, ids, arrays[3], tiles_x * tiles_y)
+        _sort_tiles(offsets, ids, arrays[4], tiles_x * tiles_y)
         features = np.zeros((C, height, width, D + 4))
         trans = np.empty((C, height, width))
         median = np.empty((C, height, width))
@@ -309,12 +335,13 @@ class _RasterizeCPU(torch.autograd.Function):
         median_at = np.empty((C, height, width), np.int64)
         sum_wm = np.empty((C, height, width))
         sum_wm2 = np.empty((C, height, width))
+        alpha_max = ALPHA_MAX_GSPLAT if gsplat else ALPHA_MAX
         _forward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
             features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
         )
         ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
-        ctx.config = (width, height, near, far)
+        ctx.config = (width, height, near, far, gsplat, alpha_max)
         # Copies: the outputs must not alias the arrays saved for backward.
         out = (features, trans, median, distortion)
         return tuple(torch.from_numpy(a).to(dtype=colors.dtype, copy=True) for a in out)
@@ -322,12 +349,12 @@ class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_features, g_trans, g_median, g_distortion):
         arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
-        width, height, near, far = ctx.config
-        C, N = arrays[3].shape
-        D = arrays[6].shape[1]
+        width, height, near, far, gsplat, alpha_max = ctx.config
+        C, N = arrays[4].shape
+        D = arrays[7].shape[1]
         g_isect = np.zeros((ids.shape[0], _G_COL + D))
         _backward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
             trans, last, median_at, sum_wm, sum_wm2,
             _numpy64(g_features), _numpy64(g_trans), _numpy64(g_median), _numpy64(g_distortion),
             g_isect,
@@ -341,8 +368,8 @@ class _RasterizeCPU(torch.autograd.Function):
         grads = grads.reshape(C, N, -1).to(g_features.dtype)
         return (
             grads[..., _G_MU:_G_MU + 3], grads[..., _G_MV:_G_MV + 3], grads[..., _G_M2:_G_M2 + 2],
-            grads[..., _G_Z], grads[..., _G_N:_G_N + 3], grads[..., _G_O].sum(0),
-            grads[..., _G_COL:].sum(0), None, None, None, None, None,
+            grads[..., _G_F2:_G_F2 + 2], grads[..., _G_Z], grads[..., _G_N:_G_N + 3],
+            grads[..., _G_O].sum(0), grads[..., _G_COL:].sum(0), None, None, None, None, None, None,
         )
 
 
@@ -354,10 +381,11 @@ def rasterize_cpu(
     height: int,
     near: float,
     far: float,
+    convention: str = "projected",
 ) -> RasterMaps:
     """Same contract as ``_torch._rasterize_torch``, on the numba kernels."""
     out = _RasterizeCPU.apply(
-        proj.Mu, proj.Mv, proj.means2d, proj.depths, proj.normals, opacities, colors,
-        proj.bbox, width, height, float(near), float(far),
+        proj.Mu, proj.Mv, proj.means2d, proj.centres2d, proj.depths, proj.normals, opacities, colors,
+        proj.bbox, width, height, float(near), float(far), convention == "gsplat",
     )
     return RasterMaps(*out)

@@ -14,6 +14,20 @@ This module returns the columns ``Mu = K t_u`` and ``Mv = K t_v``; the third,
 projected centre ``m = means2d`` and its depth ``z_c``, so that the gradient
 reaching ``means2d`` is the gradient with respect to the projected centre in
 pixels at fixed depth and fixed tangent axes (2DGS's densification proxy).
+
+The screen-space low-pass filter is a disk around ``centres2d``, whose
+definition is the one thing ``convention`` changes here:
+- ``"projected"``: the projected centre, ``centres2d = means2d``;
+- ``"gsplat"``: the centre of the conic bounding the image of the unit circle
+  u^2 + v^2 = 1 (gsplat's ``means2d``, the 2DGS CUDA code's ``point_image``):
+  with a, b, c the x, y, z rows of K WH and ``<p, q> = p_u q_u + p_v q_v - p_w q_w``,
+  ``centres2d = (<a, c>, <b, c>) / <c, c>``. It differs from the projected
+  centre for tilted surfels under perspective, by up to about a pixel for
+  small ones. Its gradient reaches means, quats and scales, not ``means2d``
+  (gsplat keeps its densification proxy free of it too). Surfels with
+  ``<c, c> = 0`` have no centre and are culled, as gsplat culls them.
+The normal faces the camera: gsplat's rule flips it where ``n . mu_c >= 0``,
+the projected convention where ``n . mu_c > 0`` (they differ only edge-on).
 """
 from __future__ import annotations
 
@@ -29,6 +43,8 @@ ALPHA_MIN = 1.0 / 255.0
 # falls outside it has alpha well below ALPHA_MIN, so culling never changes an
 # image, only saves work (the tests rely on this).
 BBOX_PAD = 1.0
+# Values of ``convention`` (see the module docstring and ``_torch``).
+CONVENTIONS = ("projected", "gsplat")
 
 
 class Projection(NamedTuple):
@@ -38,6 +54,8 @@ class Projection(NamedTuple):
     ----------
     Mu, Mv : [C, N, 3] ``K t_u`` and ``K t_v``: rows 0 and 1 of M = (K WH)^T.
     means2d : [C, N, 2] projected centres in pixels (differentiable leaf of the proxy).
+    centres2d : [C, N, 2] centres of the screen-space filter (``means2d`` itself
+        with the projected convention).
     depths : [C, N] camera-frame z of the centres (sort key and ``M_w`` scale).
     normals : [C, N, 3] unit camera-frame normals, flipped to face the camera.
     bbox : [C, N, 4] int32 pixel index ranges ``x_lo, x_hi, y_lo, y_hi`` (half-open)
@@ -48,6 +66,7 @@ class Projection(NamedTuple):
     Mu: Tensor
     Mv: Tensor
     means2d: Tensor
+    centres2d: Tensor
     depths: Tensor
     normals: Tensor
     bbox: Tensor
@@ -77,12 +96,14 @@ def project_surfels(
     height: int,
     near: float,
     far: float,
+    convention: str = "projected",
 ) -> Projection:
     """Project surfels into every camera (see the module docstring for conventions).
 
     Surfels whose centre depth is outside (near, far), whose opacity is below
     1/255, or whose footprint misses the image are culled: empty bbox, radius 0.
     """
+    gsplat = convention == "gsplat"
     R_cw = viewmats[:, None, :3, :3]  # [C, 1, 3, 3]
     t_cw = viewmats[:, None, :3, 3]  # [C, 1, 3]
     K = Ks[:, None]  # [C, 1, 3, 3]
@@ -98,25 +119,44 @@ def project_surfels(
     # surfels get a dummy depth so their (unused) entries stay finite.
     safe_z = torch.where(depths > near, depths, torch.ones_like(depths))
     means2d = Mw[..., :2] / safe_z[..., None]
+    if gsplat:
+        # Centre of the conic bounding the unit circle's image, from Mw = K mu_c
+        # itself (not via means2d): its gradient skips the proxy, as in gsplat.
+        rows = torch.stack([Mu, Mv, Mw], dim=-1)  # [C, N, 3 (x, y, z), 3 (u, v, w)]
+        sig = rows.new_tensor([1.0, 1.0, -1.0])
+        c = rows[..., 2, :]  # [C, N, 3]
+        c22 = (c * sig * c).sum(-1)  # [C, N]
+        has_centre = c22 != 0
+        safe_c22 = torch.where(has_centre, c22, torch.ones_like(c22))
+        cross = (rows[..., :2, :] * (sig * c)[..., None, :]).sum(-1)  # [C, N, 2]
+        centres2d = torch.where(has_centre[..., None], cross / safe_c22[..., None], means2d)
+    else:
+        has_centre = torch.ones_like(depths, dtype=torch.bool)
+        centres2d = means2d
     normal = R_c[..., 2]
     # The normal faces the camera: it must point against the viewing ray.
-    facing = torch.where((normal * mean_c).sum(-1, keepdim=True) > 0, -1.0, 1.0).to(normal)
-    normals = normal * facing
+    towards = (normal * mean_c).sum(-1, keepdim=True)  # [C, N, 1]
+    flip = towards >= 0 if gsplat else towards > 0
+    normals = normal * torch.where(flip, -1.0, 1.0).to(normal)
     with torch.no_grad():
-        bbox, radii = _footprint_bbox(Mu, Mv, means2d, depths, opacities, width, height, near, far)
-    return Projection(Mu, Mv, means2d, depths, normals, bbox, radii)
+        bbox, radii = _footprint_bbox(
+            Mu, Mv, means2d, centres2d, depths, opacities, width, height, near, far, has_centre,
+        )
+    return Projection(Mu, Mv, means2d, centres2d, depths, normals, bbox, radii)
 
 
 def _footprint_bbox(
     Mu: Tensor,  # [C, N, 3]
     Mv: Tensor,  # [C, N, 3]
     means2d: Tensor,  # [C, N, 2]
+    centres2d: Tensor,  # [C, N, 2]
     depths: Tensor,  # [C, N]
     opacities: Tensor,  # [N]
     width: int,
     height: int,
     near: float,
     far: float,
+    has_centre: Tensor,  # [C, N] bool
 ) -> tuple[Tensor, Tensor]:
     """Pixel ranges covering every pixel where a surfel's alpha can reach 1/255.
 
@@ -126,9 +166,10 @@ def _footprint_bbox(
     (the same construction as 2DGS/gsplat's AABB, which uses a fixed cutoff
     instead of the opacity-aware one). When the disk reaches the camera plane the
     image is unbounded and the whole image is used. The rho2d part is the disk
-    of radius sqrt(r2 / 2) around the projected centre. Computed in float64.
+    of radius sqrt(r2 / 2) around the filter centre. Computed in float64.
     """
     Mu, Mv, m2, z = Mu.double(), Mv.double(), means2d.double(), depths.double()
+    f2 = centres2d.double()
     o = opacities.double()[None].expand_as(z)
     r2 = 2.0 * torch.log(torch.clamp(255.0 * o, min=1e-30))  # [C, N]
     Mw = torch.cat([m2 * z[..., None], z[..., None]], dim=-1)
@@ -151,17 +192,17 @@ def _footprint_bbox(
     y0 = torch.where(bounded, cy - hy, full)
     y1 = torch.where(bounded, cy + hy, full + height)
     rf = torch.sqrt(torch.clamp(r2 / 2.0, min=0.0))
-    x0 = torch.minimum(x0, m2[..., 0] - rf) - BBOX_PAD
-    x1 = torch.maximum(x1, m2[..., 0] + rf) + BBOX_PAD
-    y0 = torch.minimum(y0, m2[..., 1] - rf) - BBOX_PAD
-    y1 = torch.maximum(y1, m2[..., 1] + rf) + BBOX_PAD
+    x0 = torch.minimum(x0, f2[..., 0] - rf) - BBOX_PAD
+    x1 = torch.maximum(x1, f2[..., 0] + rf) + BBOX_PAD
+    y0 = torch.minimum(y0, f2[..., 1] - rf) - BBOX_PAD
+    y1 = torch.maximum(y1, f2[..., 1] + rf) + BBOX_PAD
     # Pixel x's centre is x + 0.5: keep the x whose centre lies in [x0, x1].
     big = float(max(width, height) + 1)
     x_lo = torch.ceil(torch.clamp(x0 - 0.5, -1.0, big)).clamp(0, width)
     x_hi = (torch.floor(torch.clamp(x1 - 0.5, -1.0, big)) + 1).clamp(0, width)
     y_lo = torch.ceil(torch.clamp(y0 - 0.5, -1.0, big)).clamp(0, height)
     y_hi = (torch.floor(torch.clamp(y1 - 0.5, -1.0, big)) + 1).clamp(0, height)
-    visible = (z > near) & (z < far) & (r2 > 0) & (x_lo < x_hi) & (y_lo < y_hi)
+    visible = (z > near) & (z < far) & (r2 > 0) & has_centre & (x_lo < x_hi) & (y_lo < y_hi)
     bbox = torch.stack([x_lo, x_hi, y_lo, y_hi], dim=-1)
     bbox = torch.where(visible[..., None], bbox, torch.zeros_like(bbox)).to(torch.int32)
     reach = torch.stack([x1 - m2[..., 0], m2[..., 0] - x0, y1 - m2[..., 1], m2[..., 1] - y0], -1)

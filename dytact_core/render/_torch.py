@@ -6,18 +6,30 @@ code reads like the math and autograd supplies the backward pass. It is slow
 and memory-hungry by design; ``dytact_core.render._cpu`` is the fast twin.
 
 Per pixel centre (px, py) and surfel, in depth order of the surfel centres,
-with a, b, c the x, y and z rows of K WH (the columns M_u, M_v, M_w of M):
+with a, b, c the x, y and z rows of K WH (the columns M_u, M_v, M_w of M) and
+f the filter centre (``Projection.centres2d``):
   h_u = px c - a, h_v = py c - b, p = h_u x h_v, (u, v) = (p_x, p_y) / p_z
-  rho3d = u^2 + v^2 (inf when p_z == 0), rho2d = 2 |(px, py) - means2d|^2
-  rho = min(rho3d, rho2d); alpha = min(0.99, o exp(-rho / 2))
-  depth = c . (u, v, 1) (ray-splat intersection) where rho3d wins,
-          z_c (centre depth) where the screen-space filter wins, because the
-          filter stands for the splat as a blob at its centre and the
-          intersection of a near edge-on splat's plane is meaningless there.
+  rho3d = u^2 + v^2, rho2d = 2 |(px, py) - f|^2
+  rho = min(rho3d, rho2d); alpha = min(alpha_max, o exp(-rho / 2))
 A surfel is skipped where alpha < 1/255, where its depth is not beyond
 ``near``, or where the pixel lies outside its bounding box (which only ever
 holds pixels with alpha < 1/255, see ``_project``). Compositing stops before
 the first surfel that would bring the transmittance below 1e-4 (3DGS/gsplat).
+
+What ``convention`` changes (``"projected"``, the default, against ``"gsplat"``,
+which is what gsplat's ``rasterization_2dgs`` computes, CUDA kernel and all):
+- the filter centre f (see ``_project``);
+- alpha_max: 0.99 (2DGS's CUDA code) against 0.999 (gsplat);
+- depth: the ray-splat intersection ``c . (u, v, 1)`` where rho3d wins and the
+  centre depth z_c where the filter wins (the filter stands for the splat as a
+  blob at its centre), against z_c everywhere (gsplat composites the centre
+  depth as an extra colour channel). It feeds the depth maps and distortion;
+- distortion (w_i = alpha_i T_i): 2DGS's sum_{j<i} w_i w_j (m_i - m_j)^2 with
+  m = far / (far - near) (1 - near / depth), against gsplat's
+  sum_{j<i} 2 w_i w_j (depth_i - depth_j) in metres;
+- p_z = 0 (the ray runs in the splat's plane): rho3d = inf, so the filter
+  decides, against skipping the surfel (gsplat); and termination at exactly
+  T = 1e-4 (gsplat stops there too). Both only matter on a measure-zero set.
 """
 from __future__ import annotations
 
@@ -30,6 +42,7 @@ from torch.utils.checkpoint import checkpoint
 from dytact_core.render._project import ALPHA_MIN, Projection
 
 ALPHA_MAX = 0.99
+ALPHA_MAX_GSPLAT = 0.999
 T_MIN = 1e-4
 MEDIAN_T = 0.5
 
@@ -42,8 +55,8 @@ class RasterMaps(NamedTuple):
     features : [C, H, W, D + 4] sums of w_i f_i with f_i = (colour (D), depth, normal (3)).
     transmittance : [C, H, W] final transmittance T (alpha = 1 - T).
     depth_median : [C, H, W] depth of the last contributor while T > 0.5 (0 if none).
-    distortion : [C, H, W] 2DGS distortion sum_{j<i} w_i w_j (m_i - m_j)^2,
-        m = far / (far - near) (1 - near / depth).
+    distortion : [C, H, W] depth distortion (its formula is the convention's,
+        see the module docstring).
     """
 
     features: Tensor
@@ -62,6 +75,7 @@ def _rasterize_torch(
     far: float,
     pixel_chunk: int = 4096,
     recompute: bool = False,
+    convention: str = "projected",
 ) -> RasterMaps:
     """Composite every surfel at every pixel, one camera and pixel chunk at a time.
 
@@ -70,6 +84,7 @@ def _rasterize_torch(
     (used by the benchmark on big scenes; the result is identical).
     """
     C = proj.depths.shape[0]
+    gsplat = convention == "gsplat"
     ys, xs = torch.meshgrid(
         torch.arange(height, device=colors.device),
         torch.arange(width, device=colors.device),
@@ -81,7 +96,7 @@ def _rasterize_torch(
         # Stable sort: ties keep index order, as the kernel's per-tile sort does.
         order = torch.sort(proj.depths[c], stable=True).indices
         surfels = (
-            proj.Mu[c, order], proj.Mv[c, order], proj.means2d[c, order],
+            proj.Mu[c, order], proj.Mv[c, order], proj.means2d[c, order], proj.centres2d[c, order],
             proj.depths[c, order], proj.normals[c, order], opacities[order], colors[order],
             proj.bbox[c, order],
         )
@@ -89,9 +104,10 @@ def _rasterize_torch(
         for start in range(0, xs.numel(), pixel_chunk):
             x, y = xs[start:start + pixel_chunk], ys[start:start + pixel_chunk]
             if recompute and torch.is_grad_enabled():
-                chunks.append(checkpoint(_composite, x, y, *surfels, near, far, use_reentrant=False))
+                chunks.append(checkpoint(_composite, x, y, *surfels, near, far, gsplat,
+                                         use_reentrant=False))
             else:
-                chunks.append(_composite(x, y, *surfels, near, far))
+                chunks.append(_composite(x, y, *surfels, near, far, gsplat))
         per_camera.append([torch.cat(parts, dim=0) for parts in zip(*chunks)])
     features, trans, median, dist = (torch.stack([cam[k] for cam in per_camera]) for k in range(4))
     return RasterMaps(
@@ -108,6 +124,7 @@ def _composite(
     Mu: Tensor,  # [N, 3] depth-sorted from here on
     Mv: Tensor,  # [N, 3]
     means2d: Tensor,  # [N, 2]
+    centres2d: Tensor,  # [N, 2]
     depths: Tensor,  # [N]
     normals: Tensor,  # [N, 3]
     opacities: Tensor,  # [N]
@@ -115,6 +132,7 @@ def _composite(
     bbox: Tensor,  # [N, 4] int
     near: float,
     far: float,
+    gsplat: bool,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Front-to-back compositing of depth-sorted surfels at P pixels."""
     dtype = Mu.dtype
@@ -133,21 +151,27 @@ def _composite(
     pz = torch.where(has_hit, p[..., 2], torch.ones_like(p[..., 2]))
     u, v = p[..., 0] / pz, p[..., 1] / pz  # [P, N]
     rho3d = torch.where(has_hit, u * u + v * v, torch.full_like(u, float("inf")))
-    d2 = means2d[None] - torch.cat([px, py], dim=-1)  # [P, N, 2]
+    d2 = centres2d[None] - torch.cat([px, py], dim=-1)  # [P, N, 2]
     rho2d = 2.0 * (d2 * d2).sum(-1)
     use3d = rho3d <= rho2d
     rho = torch.where(use3d, rho3d, rho2d)
-    depth = torch.where(use3d, u * Mu[:, 2] + v * Mv[:, 2] + depths, depths.expand_as(u))
-    alpha = torch.clamp(opacities * torch.exp(-0.5 * rho), max=ALPHA_MAX)
+    if gsplat:
+        depth = depths.expand_as(u)
+    else:
+        depth = torch.where(use3d, u * Mu[:, 2] + v * Mv[:, 2] + depths, depths.expand_as(u))
+    alpha = torch.clamp(opacities * torch.exp(-0.5 * rho), max=ALPHA_MAX_GSPLAT if gsplat else ALPHA_MAX)
 
     # Skip rules, then transmittance with early termination.
     xc, yc = x[:, None], y[:, None]
     inside = (xc >= bbox[:, 0]) & (xc < bbox[:, 1]) & (yc >= bbox[:, 2]) & (yc < bbox[:, 3])
     valid = inside & (alpha >= ALPHA_MIN) & (depth > near)
+    if gsplat:
+        valid = valid & has_hit
     a = torch.where(valid, alpha, torch.zeros_like(alpha))
     T_after = torch.cumprod(1.0 - a, dim=1)  # transmittance after each surfel
     T_before = torch.cat([torch.ones_like(T_after[:, :1]), T_after[:, :-1]], dim=1)
-    alive = T_after >= T_MIN  # a prefix: T only decreases
+    # A prefix, as T only decreases; gsplat also stops at T == T_MIN exactly.
+    alive = T_after > T_MIN if gsplat else T_after >= T_MIN
     contrib = valid & alive
     w = torch.where(contrib, a * T_before, torch.zeros_like(a))  # [P, N]
     T_final = torch.where(alive, 1.0 - a, torch.ones_like(a)).prod(dim=1)
@@ -168,11 +192,16 @@ def _composite(
         is_med.any(dim=1), safe_depth.gather(1, last)[:, 0], torch.zeros_like(T_final)
     )
 
-    # Distortion with 2DGS's running sums over the surfels in front.
-    m = far / (far - near) * (1.0 - near / safe_depth)
-    wm = w * m
-    D1 = torch.cumsum(wm, dim=1) - wm  # exclusive prefix sums
-    D2 = torch.cumsum(wm * m, dim=1) - wm * m
+    # Distortion with running sums over the surfels in front (2DGS's, gsplat's).
     A = 1.0 - T_before
-    distortion = (w * (m * m * A + D2 - 2.0 * m * D1)).sum(1)
+    if gsplat:
+        wd = w * safe_depth
+        D1 = torch.cumsum(wd, dim=1) - wd  # exclusive prefix sums
+        distortion = (2.0 * w * (safe_depth * A - D1)).sum(1)
+    else:
+        m = far / (far - near) * (1.0 - near / safe_depth)
+        wm = w * m
+        D1 = torch.cumsum(wm, dim=1) - wm
+        D2 = torch.cumsum(wm * m, dim=1) - wm * m
+        distortion = (w * (m * m * A + D2 - 2.0 * m * D1)).sum(1)
     return features, T_final, median, distortion
