@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "dytact_core.importers.cli",
     "dytact_nodes.bag_cli",
     "dytact_nodes.node_cli",
+    "dytact_nodes.batch_cli",
 ]
 
 

@@ -1,0 +1,207 @@
+"""`dytact batch` on a local Ray cluster (2 CPUs): outputs equal `dytact fit`'s, resume, retries, chunks."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ray = pytest.importorskip("ray")
+
+from dytact_core.capture import load_capture, save_capture  # noqa: E402
+from dytact_core.chunks import contact_difference  # noqa: E402
+from dytact_core.contact import AccumulatedContact, InstantContact  # noqa: E402
+from dytact_core.export import load_contacts  # noqa: E402
+from dytact_core.synth import SynthConfig, generate_capture  # noqa: E402
+from dytact_nodes.batch import fit_many, fit_options, run_capture  # noqa: E402
+from dytact_nodes.cli import main  # noqa: E402
+
+# Windows of 2 frames, so a chunk's windows are warm-started in order; 3 steps each.
+FIT_ARGS = ["--preset", "tiny", "--iterations", "3", "--window", "2"]
+OPTIONS = fit_options("tiny", iterations=3, window=2)
+NAMES = ("c0", "c1", "c2")
+
+
+@pytest.fixture(scope="module")
+def captures(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("captures")
+    out = {}
+    for i, name in enumerate(NAMES):
+        cap = generate_capture(SynthConfig(views=2, heldout_views=1, frames=5, width=48, height=48, seed=i))
+        out[name] = save_capture(cap, root / name)
+    return out
+
+
+@pytest.fixture(scope="module")
+def sequential(captures, tmp_path_factory) -> dict[str, Path]:
+    """What `dytact fit` writes for c0 and c1, one after another."""
+    root = tmp_path_factory.mktemp("sequential")
+    for name in NAMES[:2]:
+        assert main(["fit", str(captures[name]), "--out", str(root / name), *FIT_ARGS]) == 0
+    return {name: root / name for name in NAMES[:2]}
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def batch_out(cluster, captures, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("batch") / "fits"
+    report = fit_many([captures[n] for n in NAMES[:2]], out, options=OPTIONS, max_retries=0, progress=False)
+    assert report.done == list(NAMES[:2]) and not report.failed
+    return out
+
+
+def _same_fit(a: Path, b: Path) -> None:
+    """Two fit folders hold the same arrays (exactly), checkpoint tensors and summary (timings aside)."""
+    assert sorted(p.name for p in a.iterdir()) == sorted(p.name for p in b.iterdir())
+    ca, cb = load_contacts(a / "contacts.npz"), load_contacts(b / "contacts.npz")
+    assert ca.keys() == cb.keys()
+    for k in ca:
+        np.testing.assert_array_equal(ca[k], cb[k], err_msg=k)
+    ka = torch.load(a / "checkpoint.pt", weights_only=True)
+    kb = torch.load(b / "checkpoint.pt", weights_only=True)
+    # The process's global numpy and Python RNG states, which the fit never seeds nor draws from:
+    # they differ between any two `dytact fit` runs too. Everything else is equal.
+    for k in ("numpy_rng", "python_rng"):
+        ka.pop(k), kb.pop(k)
+    _same_tree(ka, kb, "checkpoint")
+    sa, sb = (json.loads((p / "summary.json").read_text()) for p in (a, b))
+    for s in (sa, sb):
+        s.pop("fit_seconds"), s.pop("fit_seconds_per_frame")
+    assert sa == sb
+
+
+def _same_tree(a, b, where: str) -> None:
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b), where
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _same_tree(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _same_tree(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and where.endswith("fit_seconds"):
+        pass
+    else:
+        assert a == b, where
+
+
+def test_batch_equals_sequential_fits_and_skips_them_after(batch_out, sequential, captures):
+    done = NAMES[:2]
+    for name in done:
+        _same_fit(batch_out / name, sequential[name])
+    assert not [p for p in batch_out.iterdir() if p.name.endswith(".partial")]
+    stamps = {n: (batch_out / n / "summary.json").stat().st_mtime_ns for n in done}
+    report = fit_many([captures[n] for n in done], batch_out, options=OPTIONS, progress=False)
+    assert report.skipped == list(done) and not report.done
+    assert stamps == {n: (batch_out / n / "summary.json").stat().st_mtime_ns for n in done}
+    # The same folder with other settings is refused, not silently kept or replaced.
+    other = fit_many([captures["c0"]], batch_out, options=fit_options("tiny", iterations=4, window=2),
+                     progress=False)
+    assert other.failed == ["c0"] and "field 'config' differs" in other.captures[0].error
+
+
+def test_resume_after_a_kill_redoes_only_unfinished(batch_out, sequential, captures, tmp_path):
+    out = tmp_path / "fits"
+    shutil.copytree(batch_out, out)
+    # What a run killed midway leaves: c0 finished, c1 half-written in its staging folder, c2 not started.
+    partial = out / ".c1.k1ll3d_x.partial"
+    shutil.move(out / "c1", partial)
+    (partial / "c1" / "summary.json").unlink(missing_ok=True)
+    inode = (out / "c0" / "contacts.npz").stat().st_ino
+    report = fit_many([captures[n] for n in NAMES], out, options=OPTIONS, max_retries=0, progress=False)
+    assert report.skipped == ["c0"] and report.done == ["c1", "c2"]
+    assert (out / "c0" / "contacts.npz").stat().st_ino == inode
+    assert not partial.exists()
+    _same_fit(out / "c1", sequential["c1"])
+    assert (out / "c2" / "summary.json").is_file()
+
+
+def test_injected_failure_is_retried_then_reported_without_stopping_others(cluster, captures, tmp_path):
+    out, attempts = tmp_path / "fits", tmp_path / "attempts"
+    attempts.mkdir()
+
+    def flaky(source, out_dir, name, *rest):
+        (attempts / f"{name}.{len(list(attempts.glob(name + '.*')))}").touch()
+        if name == "c1":
+            raise RuntimeError(f"injected failure in {name}")
+        return run_capture(source, out_dir, name, *rest)
+
+    report = fit_many([captures["c0"], captures["c1"]], out, options=OPTIONS, max_retries=1, progress=False,
+                      runner=flaky)
+    assert report.done == ["c0"] and report.failed == ["c1"]
+    failed = report.captures[1]
+    assert "injected failure in c1" in failed.error and failed.attempts == 2
+    assert len(list(attempts.glob("c1.*"))) == 2 and len(list(attempts.glob("c0.*"))) == 1
+    assert (out / "c0" / "summary.json").is_file() and not (out / "c1").exists()
+    saved = json.loads(report.report_path.read_text())
+    assert [c["status"] for c in saved["captures"]] == ["done", "failed"]
+
+
+def _contacts(arrays: dict) -> tuple[list[dict[str, InstantContact]], dict[str, AccumulatedContact]]:
+    T = len(arrays["stamps_ns"])
+    instant: list[dict[str, InstantContact]] = [{} for _ in range(T)]
+    acc = {}
+    for side in arrays["sides"]:
+        side = str(side)
+        for j in range(T):
+            sel = arrays[f"{side}/frame"] == j
+            instant[j][side] = InstantContact(arrays[f"{side}/positions"][sel], arrays[f"{side}/normals"][sel],
+                                              arrays[f"{side}/distance"][sel], arrays[f"{side}/value"][sel], side,
+                                              arrays[f"{side}/face_id"][sel], int(arrays["stamps_ns"][j]))
+        acc[side] = AccumulatedContact(side, arrays[f"{side}/accumulated_face"], arrays[f"{side}/accumulated_vertex"],
+                                       arrays[f"{side}/frames_in_contact"], T)
+    return instant, acc
+
+
+def test_chunks_cover_every_frame_once_and_stay_near_the_sequential_fit(cluster, captures, sequential, tmp_path):
+    out = tmp_path / "fits"
+    report = fit_many([captures["c0"]], out, options=OPTIONS, chunk=4, overlap=2, max_retries=0, progress=False)
+    assert report.done == ["c0"], report.captures[0].error
+    summary = json.loads((out / "c0" / "summary.json").read_text())
+    chunks = summary["chunked"]["chunks"]
+    assert [(c["start"], c["stop"], c["own_start"]) for c in chunks] == [(0, 4, 0), (2, 5, 4)]
+    # Chunk 1's windows are the sequential fit's windows, relative to its start: [2, 4), [4, 5).
+    assert chunks[1]["windows"] == [[2, 4], [4, 5]]
+    got, want = load_contacts(out / "c0" / "contacts.npz"), load_contacts(sequential["c0"] / "contacts.npz")
+    np.testing.assert_array_equal(got["stamps_ns"], load_capture(captures["c0"], load_gt=False).stamps_ns)
+    gi, ga = _contacts(got)
+    wi, wa = _contacts(want)
+    # The first chunk's frames are the sequential fit's, exactly (its frames win the overlap, and
+    # its windows are the sequential fit's: chunk and overlap are multiples of the window).
+    for j in range(4):
+        for name in ("positions", "value", "face_id"):
+            np.testing.assert_array_equal(getattr(gi[j]["right"], name), getattr(wi[j]["right"], name))
+    # Every frame counted once: the map sums T frames, and the frames in contact never exceed T.
+    assert ga["right"].frames_in_contact.max() <= 5
+    diff = contact_difference(wi, wa, gi, ga)["right"]
+    late = contact_difference(wi, wa, gi, ga, frames=[4])["right"]
+    # Stated tolerance: the accumulated map within 10% (L1) of the sequential fit's, and the
+    # contact faces of the cold-started chunk's own frame at F1 >= 0.8 against it (measured:
+    # 0.9% and 0.95 on this capture; 2.3% / 0.96 and 12.8% / 0.71 on seeds 2 and 1).
+    assert diff["accumulated_rel_l1"] < 0.10, diff
+    assert late["face_f1"] >= 0.8, late
+
+
+def test_cli_reports_failures_and_refuses_bad_options(cluster, captures, tmp_path, capsys):
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "capture.json").write_text("{}")
+    out = tmp_path / "fits"
+    assert main(["batch", str(bad), "--out", str(out), "--max-retries", "0", *FIT_ARGS]) == 1
+    err = capsys.readouterr().err
+    assert "failed: bad" in err and "field 'format'" in err
+    assert main(["batch", str(captures["c0"]), "--out", str(out), "--resources", "num_cpus=x"]) == 2
+    assert "--resources' num_cpus='x' is not a number" in capsys.readouterr().err
+    assert main(["batch", str(captures["c0"]), str(captures["c0"]), "--out", str(out)]) == 2
+    assert "would both write" in capsys.readouterr().err
