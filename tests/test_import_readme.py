@@ -26,5 +26,6 @@ def test_examples_of_your_own_capture_run(tmp_path, monkeypatch):
 def test_section_names_the_conventions():
     text = _section("Your own capture")
     for needle in ("capture.json", "cameras.json", "mano.npz", "object_init.ply", "masks/", "flat_hand_mean",
-                   "1170", "778", "undistorted", "Without masks", "dytact import dexycb"):
+                   "1170", "778", "undistorted", "Without masks", "dytact import dexycb",
+                   "dytact import hocap", "dytact import manus"):
         assert needle in text, needle

@@ -233,3 +233,70 @@ def write_hocap(root: Path, mano_dir: Path, cap: Capture | None = None) -> tuple
     return seq, Expected(cameras=cap.cameras, global_orient=seqm.global_orient, hand_pose=seqm.hand_pose,
                          betas=seqm.betas, transl=seqm.transl, object_poses=obj,
                          images=[f.images for f in cap.frames], masks=[f.masks for f in cap.frames])
+
+
+MANUS_CAMERAS = ["brics-odroid-001_cam0", "brics-odroid-002_cam1", "brics-odroid-003_cam0"]
+MANUS_DIST = np.array([-0.12, 0.03, 0.001, -0.0008])
+
+
+def distort(image: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
+    """What a lens with `dist` shows of the pinhole view `image` (K in the capture's convention)."""
+    h, w = image.shape[:2]
+    Kcv = opencv_matrix(K)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    pts = np.stack([xx.ravel(), yy.ravel()], axis=1)[:, None]
+    und = cv2.undistortPoints(pts, Kcv, dist, P=Kcv).reshape(h, w, 2).astype(np.float32)
+    return cv2.remap(image, und[..., 0], und[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def write_manus(root: Path, mano_dir: Path, cap: Capture | None = None) -> tuple[Path, Path, Path, Expected]:
+    """The synthetic capture as MANUS-Grasps: (grasp folder, videos folder, object mesh, expected).
+
+    MANO files every second frame (0, 2, ...), videos with every frame, the
+    lens distorted by MANUS_DIST, the PCA-30 projection of the pose.
+    """
+    from dytact_core.hands.mano import load_mano_data
+
+    cap = cap or synthetic_capture()
+    subject = root / "chandradeep"
+    seq = subject / "grasps" / "bags1_grasp1"
+    params = seq / "mano" / "mano_params"
+    params.mkdir(parents=True)
+    (subject / "calib.object").mkdir(parents=True)
+    lines = ["# cam_id width height fx fy cx cy k1 k2 p1 p2 cam_name qvec(w x y z) tvec"]
+    for i, (name, cam) in enumerate(zip(MANUS_CAMERAS, cap.cameras)):
+        Kcv = opencv_matrix(cam.K)
+        x, y, z, w = Rotation.from_matrix(cam.R).as_quat()
+        vals = [i, cam.width, cam.height, Kcv[0, 0], Kcv[1, 1], Kcv[0, 2], Kcv[1, 2], *MANUS_DIST, name,
+                w, x, y, z, *cam.t]
+        lines.append(" ".join(v if isinstance(v, str) else repr(float(v)) if isinstance(v, float) or
+                              isinstance(v, np.floating) else str(v) for v in vals))
+    (subject / "calib.object" / "optim_params.txt").write_text("\n".join(lines) + "\n")
+    seqm = cap.hands["right"]
+    comps = load_mano_data(mano_dir / "MANO_RIGHT.pkl", "right").hands_components
+    pca = axis_angle_to_pca(seqm.hand_pose, comps, None, n=30)
+    T = cap.num_frames
+    for t in range(T):
+        np.savez(params / f"{2 * t}.npz", angle=np.concatenate([seqm.global_orient[t], pca[t]]),
+                 shape=seqm.betas[t], trans=seqm.transl[t], scale=np.array([1.0]))
+    videos = root / "raw_videos" / "synced"
+    for c, name in enumerate(MANUS_CAMERAS):
+        cam = cap.cameras[c]
+        (videos / name).mkdir(parents=True)
+        vw = cv2.VideoWriter(str(videos / name / f"{name}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30,
+                             (cam.width, cam.height))
+        for t in range(T):
+            img = distort(cap.frames[t].images[c], cam.K, MANUS_DIST)
+            for _ in range(2):  # every frame; MANO only every second
+                vw.write(np.ascontiguousarray(img[..., ::-1]))
+        vw.release()
+    pose0 = cap.gt.object_poses[0]
+    world = cap.gt.object_vertices @ pose0[:3, :3].T + pose0[:3, 3]
+    mesh = root / "object" / "object.obj"
+    write_textured_obj(mesh, world, cap.gt.object_faces)
+    from dytact_core.importers.common import pca_to_axis_angle
+
+    return seq, videos, mesh, Expected(
+        cameras=cap.cameras, global_orient=seqm.global_orient, hand_pose=pca_to_axis_angle(pca, comps, None),
+        betas=seqm.betas, transl=seqm.transl, object_poses=np.tile(np.eye(4), (T, 1, 1)),
+        images=[f.images for f in cap.frames], masks=[])

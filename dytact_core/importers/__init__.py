@@ -15,7 +15,7 @@ from pathlib import Path
 from dytact_core.errors import ConfigError
 from dytact_core.importers.base import Imported, ImportOptions, load_object_track, save_imported
 
-FORMATS = ("dexycb", "hocap")
+FORMATS = ("dexycb", "hocap", "manus")
 
 
 def read_source(fmt: str, src: str | Path, options: ImportOptions = ImportOptions()) -> Imported:
@@ -28,6 +28,10 @@ def read_source(fmt: str, src: str | Path, options: ImportOptions = ImportOption
         from dytact_core.importers.hocap import read_hocap
 
         return read_hocap(src, options)
+    if fmt == "manus":
+        from dytact_core.importers.manus import read_manus
+
+        return read_manus(src, options)
     raise ConfigError(f"import: format {fmt!r} is not one of {FORMATS}")
 
 

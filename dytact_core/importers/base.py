@@ -36,6 +36,9 @@ class ImportOptions:
     object_points : points sampled on the object mesh for object_init.ply
     seed : seed of that sampling
     object : which object, where a sequence has several and no grasp index (HO-Cap)
+    videos : folder of the raw videos, one folder per camera (MANUS)
+    calib : camera calibration file, where the layout does not fix one (MANUS)
+    object_mesh : the object's mesh in world coordinates, where the dataset has none (MANUS)
     """
 
     sequence: str | None = None
@@ -49,6 +52,9 @@ class ImportOptions:
     object_points: int = 3000
     seed: int = 0
     object: str | None = None
+    videos: str | Path | None = None
+    calib: str | Path | None = None
+    object_mesh: str | Path | None = None
 
 
 @dataclass
@@ -71,6 +77,7 @@ def assemble(
     meta: dict,
     options: ImportOptions,
     fps: float,
+    source_frames: Sequence[int] | None = None,
 ) -> Imported:
     """Undistort, resize and gather the views; sample the object at the first frame's pose.
 
@@ -78,11 +85,17 @@ def assemble(
     distortion : per camera OpenCV coefficients, None or zeros when pinhole
     load_view(t, c) : (H, W, 3) RGB image and (H, W) 0 / 255 mask or None of
         imported frame t, camera c
+    source_frames : source frame numbers, for stamps that keep the gaps between
+        them (default: consecutive frames)
     """
     sizes = [target_size(c.width, c.height, options.scale, options.resolution) for c in cameras]
     out_cams = [resize_camera(c, w, h) for c, (w, h) in zip(cameras, sizes)]
     frames = []
-    stamps = frame_stamps(num_frames, fps)
+    if source_frames is None:
+        stamps = frame_stamps(num_frames, fps)
+    else:
+        frame_stamps(1, fps)  # checks fps
+        stamps = [int(round((f - source_frames[0]) * 1e9 / fps)) for f in source_frames]
     for t in range(num_frames):
         images, masks = [], []
         for c, cam in enumerate(cameras):

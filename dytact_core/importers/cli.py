@@ -9,8 +9,8 @@ _HELP = {
               "root with --sequence",
     "hocap": "HO-Cap (IRVLUTD/HO-Cap): SRC is a sequence folder subject_N/<date> or the dataset root "
              "with --sequence",
-    "manus": "MANUS-Grasps (brown-ivl/manus): SRC is a grasp sequence folder or the dataset root with "
-             "--sequence",
+    "manus": "MANUS-Grasps (brown-ivl/manus): SRC is a grasp folder <subject>/grasps/<seq>; the images "
+             "come from --videos and the object from --object-mesh",
 }
 
 
@@ -25,7 +25,7 @@ def _resolution(text: str) -> tuple[int, int]:
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "import",
-        help="convert a dataset sequence (DexYCB, HO-Cap) into a capture folder",
+        help="convert a DexYCB, HO-Cap or MANUS-Grasps sequence into a capture folder",
         description="Read one sequence of a multi-view hand-object dataset and write it as a capture "
                     "folder (the format `dytact fit` and `dytact bag from-capture` take). The official "
                     "MANO files are needed (--mano-dir) to turn the datasets' PCA hand poses into "
@@ -59,6 +59,13 @@ def register(subparsers) -> None:
         if fmt == "hocap":
             f.add_argument("--object", default=None,
                            help="object id to import (default: the one nearest the hands)")
+        if fmt == "manus":
+            f.add_argument("--videos", type=Path, default=None,
+                           help="folder of the raw synced videos, one folder per camera (required)")
+            f.add_argument("--calib", type=Path, default=None,
+                           help="optim_params.txt (default: <subject>/calib.object/optim_params.txt)")
+            f.add_argument("--object-mesh", type=Path, default=None,
+                           help="the object's mesh in world coordinates (required: the dataset has none)")
         f.set_defaults(func=run)
 
 
@@ -75,7 +82,9 @@ def run(args: argparse.Namespace) -> int:
     options = ImportOptions(sequence=args.sequence, frames=args.frames, cameras=args.cameras,
                             mano_dir=args.mano_dir, scale=args.scale, resolution=args.resolution,
                             masks=not args.no_masks, fps=args.fps, object_points=args.object_points,
-                            seed=args.seed, object=getattr(args, "object", None))
+                            seed=args.seed, object=getattr(args, "object", None),
+                            videos=getattr(args, "videos", None), calib=getattr(args, "calib", None),
+                            object_mesh=getattr(args, "object_mesh", None))
     t0 = time.perf_counter()
     imported = import_capture(args.format, args.src, args.out, options, overwrite=args.overwrite)
     cap = imported.capture
