@@ -6,10 +6,10 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
 
 ``/dytact/surfels/hand`` (both hands in one cloud)
     x y z, normal_x normal_y normal_z, scale_u scale_v, opacity (float32),
-    rgb (float32, packed 0x00RRGGBB), side (uint8: 0 left, 1 right),
-    face_id (int32: the template face the surfel is bound to)
+    rgb (float32, packed 0x00RRGGBB), face_id (int32: the template face the
+    surfel is bound to), side (uint8: 0 left, 1 right)
 ``/dytact/surfels/object``
-    the same minus side and face_id, plus object (uint8: object group index)
+    the same minus face_id and side, plus object (uint8: object group index)
 ``/dytact/hand/mesh`` (both hands in one cloud)
     x y z (float32: the vertices of the hand mesh the surfels are bound to,
     posed with the fit's corrections, in template vertex order), side (uint8);
@@ -17,12 +17,12 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
 ``/dytact/object/poses`` (geometry_msgs/PoseArray)
     the fitted pose (object -> world) of every object at the frame, by object index
 ``/dytact/contact/instant``
-    x y z, normal_x normal_y normal_z (float32), distance (float32, metres),
-    value (float32, c in (0, 1]), side (uint8), face_id (int32)
+    x y z, normal_x normal_y normal_z (float32), value (float32, c in (0, 1]),
+    distance (float32, metres), face_id (int32), side (uint8)
 ``/dytact/contact/accumulated`` (frame ``hand_canonical``: the template hand at rest)
-    x y z (float32, canonical template vertex), value (float64, sum of c over
-    frames), frames_in_contact (uint32), rgb (float32 heat of value / max value),
-    side (uint8); one row per template vertex of every hand, left first.
+    x y z (float32, canonical template vertex), rgb (float32 heat of value /
+    max value), value (float64, sum of c over frames), frames_in_contact
+    (uint32), side (uint8); one row per template vertex of every hand, left first.
     The header stamp is the last frame accumulated.
 ``/diagnostics``
     one ``DiagnosticStatus`` per fitted window, name ``dytact/fit``, values
@@ -30,6 +30,9 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
 ``/dytact/end_of_stream``, ``/dytact/fit/end_of_stream``, ``/dytact/contact/end_of_stream``
     ``std_msgs/Header``: the player, fitting node and contact node say they
     are done; stamp = the last stamp they sent (ns), frame_id = who sent it.
+
+Every field sits at a multiple of its own size, and point_step is a multiple
+of 4 (padding bytes are zero), as PCL and RViz expect.
 
 Surfel positions and normals are float32 in the model, so the clouds carry
 them exactly and contacts computed from a cloud equal those computed from
@@ -64,15 +67,20 @@ WINDOW_KEYS = ("window", "start", "stop", "seconds", "iterations", "surfels", "l
                "frames", "dropped_frames", "dropped_messages")
 
 _F = "<f4"
+# Field order and alignment follow PCL: x y z, then normal_x normal_y normal_z,
+# then the rest, every field at an offset that is a multiple of its size
+# (numpy's C-struct layout, align=True) and point_step a multiple of 4.
 _SURFEL_BASE = [("x", _F), ("y", _F), ("z", _F), ("normal_x", _F), ("normal_y", _F), ("normal_z", _F),
                 ("scale_u", _F), ("scale_v", _F), ("opacity", _F), ("rgb", _F)]
-HAND_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("side", "u1"), ("face_id", "<i4")])
-OBJECT_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("object", "u1")])
+HAND_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("face_id", "<i4"), ("side", "u1")], align=True)
+OBJECT_SURFEL_DTYPE = np.dtype(_SURFEL_BASE + [("object", "u1")], align=True)
 INSTANT_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("normal_x", _F), ("normal_y", _F), ("normal_z", _F),
-                          ("distance", _F), ("value", _F), ("side", "u1"), ("face_id", "<i4")])
-HAND_MESH_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("side", "u1")])
-ACCUMULATED_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("value", "<f8"), ("frames_in_contact", "<u4"),
-                              ("rgb", _F), ("side", "u1")])
+                          ("value", _F), ("distance", _F), ("face_id", "<i4"), ("side", "u1")], align=True)
+HAND_MESH_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("side", "u1")], align=True)
+ACCUMULATED_DTYPE = np.dtype([("x", _F), ("y", _F), ("z", _F), ("rgb", _F), ("value", "<f8"),
+                              ("frames_in_contact", "<u4"), ("side", "u1")], align=True)
+OUTPUT_DTYPES = {SURFELS_HAND: HAND_SURFEL_DTYPE, SURFELS_OBJECT: OBJECT_SURFEL_DTYPE, HAND_MESH: HAND_MESH_DTYPE,
+                 CONTACT_INSTANT: INSTANT_DTYPE, CONTACT_ACCUMULATED: ACCUMULATED_DTYPE}
 
 
 def _require(cloud: np.ndarray, dtype: np.dtype, where: str) -> None:

@@ -14,6 +14,7 @@ from dytact_nodes.messages import (
     accumulated_from_msg,
     accumulated_msg,
     diagnostics_msg,
+    hand_mesh_msg,
     diagnostics_values,
     hand_surfels_from_msg,
     instant_from_msg,
@@ -69,7 +70,7 @@ def test_surfel_cloud_errors(surfels):
     with pytest.raises(BagError, match=r"unknown group\(s\) \['cloth'\]"):
         surfel_msgs({**surfels, "cloth": surfels["object0"]}, 0)
     _, obj = surfel_msgs(surfels, 0)
-    with pytest.raises(BagError, match=r"lacks field\(s\) \['side', 'face_id'\]"):
+    with pytest.raises(BagError, match=r"lacks field\(s\) \['face_id', 'side'\]"):
         hand_surfels_from_msg(obj)
 
 
@@ -164,6 +165,31 @@ def test_instant_and_poses_round_trip():
     np.testing.assert_allclose(poses_from_msg(poses_msg(T[None], 9)), T[None], atol=1e-12)
     with pytest.raises(BagError, match=r"poses must be \[K, 4, 4\]"):
         poses_msg(T, 9)
+
+
+def test_output_clouds_have_pcl_names_and_aligned_fields(surfels):
+    from dytact_core.contact import AccumulatedContact
+
+    c = InstantContact(positions=np.zeros((3, 3)), normals=np.zeros((3, 3)), distance=np.zeros(3),
+                       value=np.ones(3), side="right", face_id=np.arange(3), stamp_ns=0)
+    verts, _ = canonical_hand("right")
+    acc = AccumulatedContact("right", np.zeros(2), np.ones(len(verts)), np.ones(len(verts), dtype=np.int64), 1)
+    msgs = {"hand surfels": surfel_msgs(surfels, 0)[0], "object surfels": surfel_msgs(surfels, 0)[1],
+            "instant": instant_msg({"right": c}, 0), "accumulated": accumulated_msg({"right": acc}, {"right": verts}, 0),
+            "mesh": hand_mesh_msg({"right": verts}, 0)}
+    sizes = {1: 1, 2: 1, 3: 2, 4: 2, 5: 4, 6: 4, 7: 4, 8: 8}  # PointField datatype -> bytes
+    for name, msg in msgs.items():
+        names = [f.name for f in msg.fields]
+        assert names[:3] == ["x", "y", "z"], name
+        if "normal_x" in names:
+            assert names[3:6] == ["normal_x", "normal_y", "normal_z"], name
+        for f in msg.fields:
+            assert f.offset % sizes[f.datatype] == 0, (name, f.name, f.offset)
+        assert msg.point_step % 4 == 0, (name, msg.point_step)
+        last = max(f.offset + sizes[f.datatype] * f.count for f in msg.fields)
+        assert last <= msg.point_step and len(msg.data) == msg.point_step * msg.width, name
+    # The instant cloud's order after the normals: value, distance, face id.
+    assert [f.name for f in msgs["instant"].fields][6:9] == ["value", "distance", "face_id"]
 
 
 def test_accumulated_checks_vertex_count():
