@@ -97,3 +97,66 @@ def test_cli_import_then_fit(fixture, tmp_path):
                      "--frames", "0:2", "--object-points", "200"]) == 0
     assert cli.main(["fit", str(out), "--out", str(tmp_path / "fit"), "--preset", "tiny", "--iterations", "4",
                      "--mano-dir", str(mano)]) == 0
+
+
+def test_handmade_fixture(tmp_path, fixture):
+    """Numbers written out from hocap/loaders/sequence_loader.py, not from the writer."""
+    import cv2
+
+    mano = fixture[1]
+    root = tmp_path / "HO-Cap"
+    seq = root / "subject_9" / "20231026_000000"
+    seq.mkdir(parents=True)
+    (seq / "meta.json").write_text(json.dumps({
+        "num_frames": 2, "object_ids": ["O1"], "mano_sides": ["left"], "task_id": 1,
+        "realsense": {"serials": ["111", "222"], "width": 64, "height": 48},
+        "hololens": {"serials": []}, "calibration": {"mano": "subject_9", "extrinsics": "extrinsics_x"}}))
+    calib = root / "calibration"
+    (calib / "extrinsics" / "extrinsics_x").mkdir(parents=True)
+    # 12-vectors, rows of 3x4: '111' is the master; '222' is turned 90 degrees about z and moved 0.2 in x;
+    # tag_1 (tag-to-master) is a 1 m shift along z.
+    (calib / "extrinsics" / "extrinsics_x" / "extrinsics.json").write_text(json.dumps({
+        "rs_master": "111", "extrinsics": {
+            "111": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0],
+            "222": [0, -1, 0, 0.2, 1, 0, 0, 0, 0, 0, 1, 0],
+            "tag_0": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0],
+            "tag_1": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 1.0]}}))
+    (calib / "intrinsics").mkdir()
+    (calib / "mano" / "subject_9").mkdir(parents=True)
+    (calib / "mano" / "subject_9" / "mano.json").write_text(json.dumps({"betas": [0.0] * 10}))
+    for s in ("111", "222"):
+        (calib / "intrinsics" / f"{s}_64x48.json").write_text(
+            json.dumps({"color": {"fx": 50.0, "fy": 50.0, "ppx": 31.5, "ppy": 23.5}}))
+        (seq / s).mkdir()
+        for t in range(2):
+            cv2.imwrite(str(seq / s / f"color_{t:06d}.jpg"), np.full((48, 64, 3), 128, np.uint8))
+    poses_m = -np.ones((2, 2, 51), np.float32)  # index 0 (right): absent
+    poses_m[1] = 0.0
+    poses_m[1, :, 0] = 0.1  # global axis-angle about x
+    poses_m[1, :, 3] = 2.0  # first PCA coefficient
+    poses_m[1, :, 50] = 0.5  # translation z
+    np.save(seq / "poses_m.npy", poses_m)
+    s2 = np.sqrt(0.5)
+    np.save(seq / "poses_o.npy", np.array([[[0, 0, s2, s2, 0.1, 0.2, 0.3]] * 2], np.float32))  # x y z w, t
+    (root / "models" / "O1").mkdir(parents=True)
+    (root / "models" / "O1" / "textured_mesh.obj").write_text("v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nf 1 2 3\n")
+    imp = read_source("hocap", root, ImportOptions(sequence="subject_9/20231026_000000", mano_dir=mano,
+                                                   object_points=20))
+    a, b = imp.capture.cameras
+    np.testing.assert_allclose(a.K, [[50, 0, 32], [0, 50, 24], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(a.R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(a.t, [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(b.R, [[0, 1, 0], [-1, 0, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(b.t, [0, 0.2, 1], atol=1e-12)
+    np.testing.assert_allclose(b.center, [0.2, 0, -1], atol=1e-12)
+    h = imp.capture.hands
+    assert sorted(h) == ["left"]
+    from dytact_core.hands.mano import load_mano_data
+
+    comps = load_mano_data(mano / "MANO_LEFT.pkl", "left").hands_components
+    np.testing.assert_allclose(h["left"].hand_pose, np.tile(2 * comps[0], (2, 1)), atol=1e-6)  # no mean
+    np.testing.assert_allclose(h["left"].global_orient, [[0.1, 0, 0]] * 2, atol=1e-7)
+    np.testing.assert_allclose(h["left"].transl, [[0, 0, 0.5]] * 2, atol=1e-7)
+    np.testing.assert_allclose(imp.track.poses[0, :3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-7)
+    np.testing.assert_allclose(imp.track.poses[0, :3, 3], [0.1, 0.2, 0.3], atol=1e-7)
+    assert imp.capture.object_colors is None
