@@ -115,7 +115,8 @@ def assemble(
     lens = {
         "model": "pinhole",
         "undistorted": any(d is not None and np.any(d) for d in distortion),
-        "distortion": {cam.name: (None if d is None else [float(v) for v in d]) for cam, d in zip(out_cams, distortion)},
+        "distortion": {cam.name: (None if d is None else [float(v) for v in d])
+                       for cam, d in zip(out_cams, distortion)},
         "source_size": {cam.name: [c.width, c.height] for cam, c in zip(out_cams, cameras)},
     }
     meta = {
