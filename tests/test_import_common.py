@@ -179,3 +179,19 @@ def test_moving_the_world_moves_the_posed_hand(mano_dir):
     v = hand_vertices(mano_dir, "right", go, pose, betas, tr)
     v2 = hand_vertices(mano_dir, "right", go2, pose, betas, tr2)
     np.testing.assert_allclose(v2, v @ R.T + t, atol=1e-12)
+
+
+def test_cli_formats_are_the_importers_and_register_light():
+    import subprocess
+    import sys
+
+    from dytact_core.importers import FORMATS
+    from dytact_core.importers.cli import _HELP
+
+    assert tuple(_HELP) == FORMATS
+    code = ("import argparse, sys; from dytact_core.importers import cli; "
+            "cli.register(argparse.ArgumentParser().add_subparsers()); "
+            "print(sorted(m for m in ('scipy', 'torch', 'cv2', 'trimesh') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "[]"

@@ -32,10 +32,7 @@ def register(subparsers) -> None:
                     "axis-angle.",
     )
     fsub = p.add_subparsers(dest="format", metavar="FORMAT", required=True)
-    from dytact_core.importers import FORMATS
-
-    for fmt in FORMATS:
-        text = _HELP[fmt]
+    for fmt, text in _HELP.items():  # the keys are importers.FORMATS (checked by a test)
         f = fsub.add_parser(fmt, help=text, description=text)
         f.add_argument("src", type=Path, help="sequence folder, or the dataset root with --sequence")
         f.add_argument("--out", required=True, type=Path, help="output capture folder")

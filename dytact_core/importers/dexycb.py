@@ -76,7 +76,7 @@ def find_sequence(src: Path, sequence: str | None) -> tuple[Path, Path]:
     return src, seq
 
 
-def read_dexycb(src: str | Path, options: ImportOptions = ImportOptions()) -> Imported:
+def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
     """Read one DexYCB sequence as a capture (see the module docstring)."""
     root, seq = find_sequence(Path(src), options.sequence)
     where = f"DexYCB {seq}"

@@ -69,7 +69,7 @@ def find_sequence(src: Path, sequence: str | None) -> Path:
     return seq
 
 
-def read_hocap(src: str | Path, options: ImportOptions = ImportOptions()) -> Imported:
+def read_hocap(src: str | Path, options: ImportOptions) -> Imported:
     """Read one HO-Cap sequence as a capture (see the module docstring)."""
     seq = find_sequence(Path(src), options.sequence)
     root = seq.parent.parent  # sequence_loader.py: calibration and models lie two levels up

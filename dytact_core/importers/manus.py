@@ -95,7 +95,7 @@ def _video(folder: Path) -> Path:
     return vids[0]
 
 
-def read_manus(src: str | Path, options: ImportOptions = ImportOptions()) -> Imported:
+def read_manus(src: str | Path, options: ImportOptions) -> Imported:
     """Read one MANUS-Grasps grasp sequence as a capture (see the module docstring)."""
     import cv2
 
