@@ -341,12 +341,13 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
         if name not in extrinsics:
             raise BagError(f"{where}: topic {camera_topics(name)['extrinsics']!r} has no message")
 
-    cameras = []
+    cameras, first_k = [], {}
     for name in names:
         info = sets[0].messages[camera_topics(name)["camera_info"]].payload
         cam = camera_from_msgs(info, extrinsics[name], name=name,
                                where=f"{where}: topic {camera_topics(name)['camera_info']!r}")
         cameras.append(_exact_calibration(cam, record, where))
+        first_k[name] = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
     frames = []
     for s in sets:
         images, masks = [], []
@@ -357,7 +358,7 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
                 raise BagError(f"{where}: topic {topics_c['camera_info']!r} at {s.stamp_ns} ns changes size to "
                                f"{info.width}x{info.height} from {cam.width}x{cam.height}")
             k = np.asarray(info.k, dtype=np.float64).reshape(3, 3)
-            if not np.allclose(k, cam.K, rtol=0, atol=1e-9):
+            if not np.allclose(k, first_k[cam.name], rtol=0, atol=1e-9):
                 raise BagError(f"{where}: topic {topics_c['camera_info']!r} at {s.stamp_ns} ns changes field 'k' "
                                f"to {k.reshape(-1).tolist()} (DyTact needs a fixed calibration)")
             for kind, out in (("image_raw", images), ("mask", masks)):

@@ -4,7 +4,10 @@ ROS types appear only here, at the edge:
 
 - ``sensor_msgs/Image`` (rgb8, bgr8, mono8; rows padded to ``step``) <-> uint8 arrays;
 - ``sensor_msgs/CameraInfo`` + ``geometry_msgs/TransformStamped``
-  (world -> ``camN_optical_frame``) <-> :class:`dytact_core.cameras.Camera`;
+  (world -> ``camN_optical_frame``) <-> :class:`dytact_core.cameras.Camera`.
+  CameraInfo follows OpenCV (a pixel's centre at its integer index), the
+  project puts pixel centres at +0.5: the principal point moves by half a
+  pixel on the way (:data:`HALF_PIXEL`);
 - ``sensor_msgs/JointState`` <-> MANO parameters (names :data:`MANO_JOINT_STATE_NAMES`);
 - ``sensor_msgs/PointCloud2`` <-> structured numpy arrays with any fields
   (replacing ``sensor_msgs_py``, which the wheels do not ship);
@@ -223,8 +226,24 @@ def quaternion_to_rotation(q: np.ndarray) -> np.ndarray:  # [4] xyzw -> [3, 3]
     ])
 
 
+# CameraInfo's K has pixel centres at integer coordinates (OpenCV, camera
+# drivers, image_geometry); Camera.K has them at +0.5. cx, cy differ by this.
+HALF_PIXEL = 0.5
+
+
+def _ros_k(K: np.ndarray) -> np.ndarray:
+    """Camera.K (pixel centres at +0.5) -> CameraInfo K (centres at integers)."""
+    out = np.array(K, dtype=np.float64)
+    out[:2, 2] -= HALF_PIXEL
+    return out
+
+
 def camera_info_msg(camera: Camera, stamp_ns: int) -> Any:
-    """``sensor_msgs/CameraInfo`` of a distortion-free camera: K, P = [K | 0], R = I, plumb_bob zeros."""
+    """``sensor_msgs/CameraInfo`` of a distortion-free camera: K, P = [K | 0], R = I, plumb_bob zeros.
+
+    K and P are in ROS's convention: the principal point is half a pixel less
+    than in ``camera.K``.
+    """
     from sensor_msgs.msg import CameraInfo
 
     msg = CameraInfo()
@@ -232,9 +251,10 @@ def camera_info_msg(camera: Camera, stamp_ns: int) -> Any:
     msg.height, msg.width = camera.height, camera.width
     msg.distortion_model = "plumb_bob"
     msg.d = [0.0] * 5
-    msg.k = camera.K.reshape(9).tolist()
+    K = _ros_k(camera.K)
+    msg.k = K.reshape(9).tolist()
     msg.r = np.eye(3).reshape(9).tolist()
-    msg.p = np.hstack([camera.K, np.zeros((3, 1))]).reshape(12).tolist()
+    msg.p = np.hstack([K, np.zeros((3, 1))]).reshape(12).tolist()
     return msg
 
 
@@ -285,8 +305,10 @@ def camera_from_msgs(info: Any, transform: Any, name: str | None = None, where: 
     if np.linalg.norm(quat) < 1e-9:
         raise BagError(f"{where}: field 'rotation' is the zero quaternion")
     R = quaternion_to_rotation(quat).T
+    K = k.reshape(3, 3).copy()
+    K[:2, 2] += HALF_PIXEL  # ROS's integer pixel centres -> the project's +0.5
     try:
-        return Camera(name=name, K=k.reshape(3, 3), R=R, t=-R @ center,
+        return Camera(name=name, K=K, R=R, t=-R @ center,
                       width=int(info.width), height=int(info.height), where=where)
     except CalibrationError as exc:
         raise BagError(str(exc)) from None

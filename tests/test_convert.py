@@ -132,7 +132,13 @@ def test_camera_round_trip():
         assert info.header.frame_id == tf.child_frame_id == f"{cam.name}_optical_frame"
         assert tf.header.frame_id == "world" and info.distortion_model == "plumb_bob"
         np.testing.assert_array_equal(np.asarray(info.r).reshape(3, 3), np.eye(3))
-        np.testing.assert_array_equal(np.asarray(info.p).reshape(3, 4)[:, :3], cam.K)
+        # ROS puts pixel centres at integers: a principal point at the image
+        # centre is (W - 1) / 2 there, W / 2 in the project's +0.5 convention.
+        K_ros = cam.K - np.array([[0, 0, 0.5], [0, 0, 0.5], [0, 0, 0]])
+        np.testing.assert_array_equal(np.asarray(info.k).reshape(3, 3), K_ros)
+        np.testing.assert_array_equal(np.asarray(info.p).reshape(3, 4)[:, :3], K_ros)
+        if cam.K[0, 2] == cam.width / 2:
+            assert info.k[2] == (cam.width - 1) / 2 and info.k[5] == (cam.height - 1) / 2
         back = camera_from_msgs(info, tf)
         assert back.name == cam.name and (back.width, back.height) == (cam.width, cam.height)
         np.testing.assert_array_equal(back.K, cam.K)
