@@ -33,7 +33,8 @@ import threading
 import time
 from typing import Any, Sequence
 
-from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, CONTACT_MARKERS, HAND_MESH, SURFELS_HAND, SURFELS_OBJECT
+from .messages import (CONTACT_ACCUMULATED, CONTACT_CONFIG, CONTACT_INSTANT, CONTACT_MARKERS, HAND_MESH, SURFELS_HAND,
+                       SURFELS_OBJECT, config_msg)
 from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -78,6 +79,11 @@ class ContactNode(DytactNode):
             CONTACT_MARKERS: self.create_publisher(MarkerArray, CONTACT_MARKERS, topic_qos(CONTACT_MARKERS)),
         }
         self.end_pub = self.create_publisher(Header, CONTACT_END_OF_STREAM, topic_qos(CONTACT_END_OF_STREAM))
+        from std_msgs.msg import String
+
+        # The readout settings (tau first of all), latched, for recorders and export.
+        self.config_pub = self.create_publisher(String, CONTACT_CONFIG, topic_qos(CONTACT_CONFIG))
+        self.config_pub.publish(config_msg(self.stage.settings()))
         subs = {topic: self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
                                                 topic_qos(topic))
                 for topic in self.stage.inputs}

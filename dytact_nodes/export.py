@@ -10,7 +10,10 @@ K objects. Schema version 1:
 key                             shape, dtype  meaning
 ==============================  ============  =====================================================
 ``version``                     () int64      1
-``tau``                         () float64    contact threshold, metres (NaN when unknown)
+``tau``                         () float64    contact threshold, metres, from the bag's contact
+                                              config (NaN when neither the bag nor --tau says)
+``config``                      () str        JSON {"fit": FitConfig, "contact": readout settings},
+                                              when the bag records them
 ``stamps_ns``                   (T,) int64    frame capture stamps, nanoseconds
 ``sides``                       (S,) str      hands present ("left", "right")
 ``object_poses``                (T, K, 4, 4)  fitted object -> world transforms (float64)
@@ -45,6 +48,7 @@ For pipelines that stream, :func:`iter_contacts` yields one
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
 
@@ -61,6 +65,7 @@ from .messages import (
     OBJECT_POSES,
     SIDE_NAMES,
     accumulated_from_msg,
+    bag_configs,
     instant_from_msg,
     poses_from_msg,
 )
@@ -128,8 +133,30 @@ def _frame(stamp: int, msgs: dict[str, Any]) -> ContactFrame:
     )
 
 
+def bag_settings(bag: str | Path, tau: float = float("nan")) -> tuple[float, dict[str, Any]]:
+    """The contact threshold and the settings a contact bag was made with.
+
+    The bag's ``/dytact/contact/config`` record gives tau; a `tau` given
+    here must agree with it, and is the only source for bags without one
+    (NaN when neither says).
+    """
+    with BagReader(bag) as reader:
+        configs = bag_configs(reader)
+    settings = {name: configs[topic] for topic, name in (("/dytact/fit/config", "fit"),
+                                                          ("/dytact/contact/config", "contact")) if topic in configs}
+    recorded = settings.get("contact", {}).get("tau")
+    if recorded is not None:
+        if not isinstance(recorded, (int, float)) or not recorded > 0:
+            raise BagError(f"{bag}: metadata 'dytact_contact_config' field 'tau' is {recorded!r}, expected metres > 0")
+        if np.isfinite(tau) and not np.isclose(tau, recorded, rtol=0, atol=1e-12):
+            raise BagError(f"{bag}: --tau {tau:g} disagrees with the tau the bag was made with ({recorded:g})")
+        tau = float(recorded)
+    return float(tau), settings
+
+
 def bag_arrays(bag: str | Path, tau: float = float("nan")) -> dict[str, np.ndarray]:
-    """The arrays of the schema above, from a contact bag."""
+    """The arrays of the schema above, from a contact bag (tau from the bag when it records one)."""
+    tau, settings = bag_settings(bag, tau)
     frames = list(iter_contacts(bag))
     if not frames:
         raise BagError(f"{bag}: no contact frames")
@@ -140,6 +167,8 @@ def bag_arrays(bag: str | Path, tau: float = float("nan")) -> dict[str, np.ndarr
         "stamps_ns": np.array([f.stamp_ns for f in frames], dtype=np.int64),
         "sides": np.array(sides, dtype=str),
     }
+    if settings:
+        out["config"] = np.array(json.dumps(settings, sort_keys=True))
     if all(f.object_poses is not None for f in frames):
         out["object_poses"] = np.stack([f.object_poses for f in frames])
     T = len(frames)

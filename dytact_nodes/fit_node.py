@@ -50,7 +50,7 @@ from typing import Any, Callable, Sequence
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
-from .messages import DIAGNOSTICS, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT
+from .messages import DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, config_msg
 from .node_base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -101,6 +101,11 @@ class FitNode(DytactNode):
             DIAGNOSTICS: self.create_publisher(DiagnosticArray, DIAGNOSTICS, topic_qos(DIAGNOSTICS)),
         }
         self.end_pub = self.create_publisher(Header, FIT_END_OF_STREAM, topic_qos(FIT_END_OF_STREAM))
+        from std_msgs.msg import String
+
+        # The settings the outputs are made with, latched, for recorders and export.
+        self.config_pub = self.create_publisher(String, FIT_CONFIG, topic_qos(FIT_CONFIG))
+        self.config_pub.publish(config_msg(self.config().to_dict()))
         self.end_sub = self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
                                                 callback_group=self.inputs_group)
         from .ready import ReadyWatcher

@@ -24,6 +24,12 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
     max value), value (float64, sum of c over frames), frames_in_contact
     (uint32), side (uint8); one row per template vertex of every hand, left first.
     The header stamp is the last frame accumulated.
+``/dytact/fit/config``, ``/dytact/contact/config`` (``std_msgs/String``, latched)
+    the settings the output was made with, as JSON: the fitting node's whole
+    ``FitConfig`` (``FitConfig.to_dict``), the contact node's readout
+    (tau, hand_model, readout, readout_extent, readout_min_opacity,
+    hand_readout). A bag also keeps them as MCAP metadata records
+    (:data:`CONFIG_METADATA`), which ``dytact export`` reads tau from.
 ``/diagnostics``
     one ``DiagnosticStatus`` per fitted window, name ``dytact/fit``, values
     below (:data:`WINDOW_KEYS`).
@@ -40,6 +46,7 @@ the model.
 """
 from __future__ import annotations
 
+import json
 from typing import Any, Mapping
 
 import numpy as np
@@ -61,8 +68,12 @@ CONTACT_ACCUMULATED = "/dytact/contact/accumulated"
 CONTACT_MARKERS = "/dytact/contact/markers"
 DIAGNOSTICS = "/diagnostics"
 OBJECT_POSES = "/dytact/object/poses"
+FIT_CONFIG = "/dytact/fit/config"
+CONTACT_CONFIG = "/dytact/contact/config"
+# The metadata record each config topic is also stored as in a bag: name -> {"json": text}.
+CONFIG_METADATA = {FIT_CONFIG: "dytact_fit_config", CONTACT_CONFIG: "dytact_contact_config"}
 OUTPUT_TOPICS = (SURFELS_HAND, SURFELS_OBJECT, HAND_MESH, OBJECT_POSES, CONTACT_INSTANT, CONTACT_ACCUMULATED, CONTACT_MARKERS,
-                 DIAGNOSTICS)
+                 DIAGNOSTICS, FIT_CONFIG, CONTACT_CONFIG)
 WINDOW_KEYS = ("window", "start", "stop", "seconds", "iterations", "surfels", "loss", "psnr",
                "frames", "dropped_frames", "dropped_messages")
 
@@ -342,6 +353,39 @@ def diagnostics_msg(values: Mapping[str, str], stamp_ns: int, message: str, leve
 def diagnostics_values(msg: Any) -> list[dict[str, str]]:
     """Key/values of every ``dytact/fit`` status in a DiagnosticArray."""
     return [{kv.key: kv.value for kv in s.values} for s in msg.status if s.name == "dytact/fit"]
+
+
+def config_msg(values: Mapping[str, Any]) -> Any:
+    """``std_msgs/String`` holding `values` as JSON (``/dytact/fit/config``, ``/dytact/contact/config``)."""
+    from std_msgs.msg import String
+
+    return String(data=json.dumps(values, sort_keys=True))
+
+
+def config_from_text(text: str, where: str) -> dict[str, Any]:
+    """The settings in a config message's or metadata record's JSON text."""
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise BagError(f"{where}: not JSON ({exc})") from None
+    if not isinstance(values, dict):
+        raise BagError(f"{where}: expected a JSON object, got {type(values).__name__}")
+    return values
+
+
+def bag_configs(reader: Any) -> dict[str, dict[str, Any]]:
+    """Config topic -> settings, from a bag's metadata records (or, failing those, its config topics)."""
+    out: dict[str, dict[str, Any]] = {}
+    records = reader.metadata()
+    for topic, name in CONFIG_METADATA.items():
+        if name in records:
+            if "json" not in records[name]:
+                raise BagError(f"{reader.path}: metadata {name!r} lacks field 'json'")
+            out[topic] = config_from_text(records[name]["json"], f"{reader.path}: metadata {name!r}")
+    missing = [t for t in CONFIG_METADATA if t not in out and t in reader.topics]
+    for m in reader.decoded(missing) if missing else ():
+        out[m.topic] = config_from_text(m.msg.data, f"{reader.path}: topic {m.topic!r}")
+    return out
 
 
 def end_of_stream_msg(stamp_ns: int, sender: str) -> Any:

@@ -69,8 +69,8 @@ def register(subparsers) -> None:
     p.add_argument("bag", type=Path, help="output bag of `dytact replay` / `dytact process`")
     p.add_argument("--format", choices=("npz", "hdf5"), default="npz")
     p.add_argument("--out", type=Path, default=None, help="output file (default: BAG with .npz / .h5)")
-    p.add_argument("--tau", type=float, default=float("nan"), help="contact threshold the bag was made with "
-                   "(stored in the export; default NaN: unknown)")
+    p.add_argument("--tau", type=float, default=float("nan"), help="contact threshold the bag was made with, "
+                   "for bags that do not record it (default: the bag's; NaN when it has none)")
     p.add_argument("--input", type=Path, default=None,
                    help="the input bag, for hand (MANO) poses; object poses come from the object surfels")
     p.add_argument("--overwrite", action="store_true", help="replace the output file if it exists (atomically)")

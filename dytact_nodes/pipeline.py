@@ -39,15 +39,19 @@ from .bag import BagReader, BagWriter
 from .capture_bag import INIT_CLOUD, camera_topics, mano_topic
 from .convert import camera_from_msgs, contact_markers, image_from_cdr, joint_state_to_mano, pointcloud_from_msg
 from .messages import (
+    CONFIG_METADATA,
     CONTACT_ACCUMULATED,
+    CONTACT_CONFIG,
     CONTACT_INSTANT,
     CONTACT_MARKERS,
     DIAGNOSTICS,
+    FIT_CONFIG,
     HAND_MESH,
     OBJECT_POSES,
     SURFELS_HAND,
     SURFELS_OBJECT,
     accumulated_msg,
+    config_msg,
     diagnostics_msg,
     hand_mesh_msg,
     hand_meshes_from_msg,
@@ -405,6 +409,12 @@ class ContactStage:
         self.frames = 0
         self.last_stamp = 0
 
+    def settings(self) -> dict[str, Any]:
+        """What the contacts depend on, for ``/dytact/contact/config``."""
+        readout, extent, min_opacity = self.readout
+        return {"tau": self.tau, "hand_model": self.hand_model, "readout": readout, "readout_extent": extent,
+                "readout_min_opacity": min_opacity, "hand_readout": self.hand_readout}
+
     def _accumulator(self, side: str):
         from dytact_core.contact import ContactAccumulator
         from dytact_core.evaluate import canonical_hand
@@ -591,7 +601,14 @@ def process(
 
         for side in inputs.sides:
             writer.add_topic(mano_topic(side), input_type(mano_topic(side)))
+        configs = {FIT_CONFIG: config.to_dict(), CONTACT_CONFIG: contact.settings()}
+        first = True
         for m in reader.messages(inputs.all_topics()):
+            if first:  # the settings, latched, at the start of the stream
+                for topic, values in configs.items():
+                    writer.write(topic, config_msg(values), m.log_time_ns)
+                    writer.add_metadata(CONFIG_METADATA[topic], {"json": config_msg(values).data})
+                first = False
             if _MANO.match(m.topic):
                 # The tracked hand poses go to the output too, so that it is self-contained.
                 writer.write_raw(m.topic, bytes(m.data), m.log_time_ns)

@@ -10,7 +10,8 @@ the bag holds everything up to the last flush and
 a linear scan; a clean stop writes the summary as usual.
 
 Parameters: ``out`` (the bag to write; must not exist), ``topics`` (default:
-the DyTact outputs, :data:`dytact_nodes.messages.OUTPUT_TOPICS`), ``types``
+the DyTact outputs, :data:`dytact_nodes.messages.OUTPUT_TOPICS`; the config
+topics are also written as metadata records), ``types``
 (``pkg/msg/Type`` per topic for topics outside the contract; default: looked
 up in the ROS graph), ``flush_period``, ``stamp`` (header|receive),
 ``stop_on_end`` (finish when ``/dytact/contact/end_of_stream`` has arrived,
@@ -29,7 +30,7 @@ import time
 from typing import Any, Sequence
 
 from .bag import BagWriter, is_latched
-from .messages import CONTACT_ACCUMULATED, CONTACT_INSTANT, OUTPUT_TOPICS
+from .messages import CONFIG_METADATA, CONTACT_ACCUMULATED, CONTACT_INSTANT, OUTPUT_TOPICS
 from .msgdefs import canonical_cdr, message_class
 from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, topic_qos
@@ -45,6 +46,8 @@ OUTPUT_TYPES = {
     "/dytact/contact/accumulated": "sensor_msgs/msg/PointCloud2",
     "/dytact/contact/markers": "visualization_msgs/msg/MarkerArray",
     "/diagnostics": "diagnostic_msgs/msg/DiagnosticArray",
+    "/dytact/fit/config": "std_msgs/msg/String",
+    "/dytact/contact/config": "std_msgs/msg/String",
 }
 
 PARAMS = (
@@ -138,6 +141,8 @@ class RecorderNode(DytactNode):
             if self.writer.closed:
                 return
             self.writer.write_raw(topic, data, stamp)
+            if topic in CONFIG_METADATA:  # the settings also as a metadata record, where export looks
+                self.writer.add_metadata(CONFIG_METADATA[topic], {"json": str(msg.data)})
             self.count += 1
             self.last_stamp[topic] = max(stamp, self.last_stamp.get(topic, 0))
             self.last_message = time.monotonic()

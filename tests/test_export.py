@@ -74,6 +74,28 @@ def test_export_round_trip(tmp_path, contact_bag, fmt):
     assert float(back["tau"]) == 0.004
 
 
+def test_the_bag_records_tau_and_the_fit_config(contact_bag):
+    import json
+
+    from dytact_nodes.export import bag_settings
+
+    bag, out = contact_bag
+    with BagReader(out) as r:
+        records = r.metadata()
+        topics = r.topics
+    assert {"dytact_fit_config", "dytact_contact_config"} <= set(records)
+    assert "/dytact/fit/config" in topics and "/dytact/contact/config" in topics
+    assert json.loads(records["dytact_fit_config"]["json"])["iterations"] == 2
+    a = bag_arrays(out)  # no tau given: the bag's
+    assert float(a["tau"]) == 0.004
+    settings = json.loads(str(a["config"]))
+    assert settings["fit"]["preset"] == "tiny" and settings["contact"]["readout"] == "disks"
+    with pytest.raises(BagError, match=r"--tau 0.005 disagrees with the tau the bag was made with \(0.004\)"):
+        bag_arrays(out, tau=0.005)
+    # A bag that records nothing: tau as given, NaN by default.
+    assert bag_settings(bag)[1] == {} and np.isnan(bag_settings(bag)[0]) and bag_settings(bag, 0.003)[0] == 0.003
+
+
 def test_iterator_streams_frames(contact_bag):
     _, out = contact_bag
     frames = list(iter_contacts(out))

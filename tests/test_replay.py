@@ -1,6 +1,8 @@
 """`replay` (nodes over DDS on loopback) and `process` (no DDS) give the same contacts."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -97,6 +99,12 @@ def test_replay_matches_process(tmp_path, tiny_bag, ros_domain):
     assert last["right"]["value"].shape == (last["right"]["vertices"].shape[0],)
     # A progress line per window.
     assert sum(line.startswith("window ") for line in lines) == len(live.windows) == 2
+    # Both record the settings as metadata: the same readout, the same fit.
+    with BagReader(tmp_path / "process.mcap") as a, BagReader(tmp_path / "replay.mcap") as b:
+        ma, mb = a.metadata(), b.metadata()
+    assert ma["dytact_contact_config"] == mb["dytact_contact_config"]
+    fa, fb = (json.loads(m["dytact_fit_config"]["json"]) for m in (ma, mb))
+    assert (fa["iterations"], fa["window"], fa["seed"]) == (fb["iterations"], fb["window"], fb["seed"])
 
 
 def test_dropped_camera_frames_are_counted(tmp_path, tiny_bag, ros_domain):
