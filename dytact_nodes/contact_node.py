@@ -176,4 +176,4 @@ class ContactNode(DytactNode):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(ContactNode, argv, "DyTact contact node (parameters via --ros-args -p NAME:=VALUE).")
+    return run_node(ContactNode, argv, "DyTact contact node.", params=PARAMS)

@@ -321,4 +321,4 @@ class FitNode(DytactNode):
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    return run_node(FitNode, argv, "DyTact fitting node (parameters via --ros-args -p NAME:=VALUE).")
+    return run_node(FitNode, argv, "DyTact fitting node.", params=PARAMS)

@@ -78,22 +78,37 @@ class DytactNode(Node):
         self.add_on_set_parameters_callback(self._validate)
         for p in params:
             default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
-            self.declare_parameter(p.name, default, ParameterDescriptor(description=p.description))
+            # A float parameter takes an integer too (`-p rate:=2` arrives as an int): typed by
+            # _validate instead of by rclpy, which would reject it.
+            floating = isinstance(p.default, float)
+            self.declare_parameter(p.name, default, ParameterDescriptor(
+                description=p.description, dynamic_typing=floating,
+                additional_constraints=f"{type_name(p.default)}, default {p.default!r}"))
         self._cross_check({p.name: self.param(p.name) for p in params})
 
     def param(self, name: str) -> Any:
-        """A parameter's value (an unset string array reads as [])."""
+        """A parameter's value (an unset string array reads as []; a float parameter given an int, a float)."""
         try:
-            return self.get_parameter(name).value
+            value = self.get_parameter(name).value
         except ParameterUninitializedException:
             return []
+        spec = self._params.get(name)
+        if spec is not None and isinstance(spec.default, float) and isinstance(value, int):
+            return float(value)
+        return value
 
     def _validate(self, changes: list[Parameter]) -> SetParametersResult:
         for change in changes:
             spec = self._params.get(change.name)
+            if spec is not None and isinstance(spec.default, float) and (
+                    isinstance(change.value, bool) or not isinstance(change.value, (int, float))):
+                reason = f"parameter {change.name!r} must be a number, got {change.value!r}"
+                self.get_logger().error(reason)
+                return SetParametersResult(successful=False, reason=reason)
             if spec is None or spec.check is None or change.value is None:
                 continue
-            problem = spec.check(change.value)
+            value = float(change.value) if isinstance(spec.default, float) else change.value
+            problem = spec.check(value)
             if problem:
                 reason = f"parameter {change.name!r} {problem}, got {change.value!r}"
                 self.get_logger().error(reason)
@@ -205,6 +220,7 @@ def run_node(
     description: str,
     add_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     overrides: Callable[[argparse.Namespace], dict[str, Any]] | None = None,
+    params: Sequence[Param] = (),
 ) -> int:
     """Parse `argv` (ROS arguments removed first), run the node until done or interrupted, clean up.
 
@@ -218,7 +234,9 @@ def run_node(
     from dytact_core.errors import DytactError
 
     argv = list(sys.argv if argv is None else argv)
-    parser = argparse.ArgumentParser(prog=argv[0] if argv else None, description=description)
+    parser = argparse.ArgumentParser(prog=argv[0] if argv else None, description=description,
+                                     epilog=parameters_help(params) if params else None,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     if add_arguments:
         add_arguments(parser)
     args = parser.parse_args(remove_ros_args(argv)[1:])
@@ -253,6 +271,30 @@ def run_node(
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def type_name(default: Any) -> str:
+    """The ROS parameter type of a default value, as `--help` and the descriptors say it."""
+    if isinstance(default, bool):
+        return "bool"
+    if isinstance(default, int):
+        return "int"
+    if isinstance(default, float):
+        return "double"
+    if isinstance(default, (list, tuple)):
+        return "string[]"
+    return "string"
+
+
+def parameters_help(params: Sequence[Param]) -> str:
+    """The parameter table that `--help` ends with."""
+    rows = [(p.name, f"{type_name(p.default)}, default {p.default!r}", p.description) for p in params]
+    width = max((len(n) for n, _, _ in rows), default=0)
+    lines = ["parameters (--ros-args -p NAME:=VALUE, or a parameters YAML with --params-file):"]
+    for name, kind, text in rows:
+        lines.append(f"  {name:<{width}}  {kind}")
+        lines.append(f"  {'':<{width}}    {text}")
+    return "\n".join(lines)
 
 
 def to_parameter(name: str, value: Any) -> Parameter:

@@ -223,4 +223,4 @@ def main(argv: Sequence[str] | None = None) -> int:
                  "clock": a.clock}
         return {k: v for k, v in given.items() if v is not None}
 
-    return run_node(PlayerNode, argv, "Play a DyTact bag to ROS 2 topics.", add, overrides)
+    return run_node(PlayerNode, argv, "Play a DyTact bag to ROS 2 topics.", add, overrides, params=PARAMS)

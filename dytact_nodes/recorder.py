@@ -199,4 +199,4 @@ def main(argv: Sequence[str] | None = None) -> int:
         given = {"out": a.out, "topics": a.topics, "stop_on_end": a.stop_on_end}
         return {k: v for k, v in given.items() if v is not None}
 
-    return run_node(RecorderNode, argv, "Record topics to a DyTact bag.", add, overrides)
+    return run_node(RecorderNode, argv, "Record topics to a DyTact bag.", add, overrides, params=PARAMS)

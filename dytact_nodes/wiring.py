@@ -22,12 +22,18 @@ to say it is ready (:mod:`dytact_nodes.ready`), for at most
 """
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Mapping
 
 from dytact_core.errors import ConfigError
 
 START_ORDER = ("record", "contact", "fit", "play")
+# Every node's parameters with their defaults and descriptions, as a ROS parameters
+# file (``ros__parameters``); the launch file loads it first. :func:`parameters_yaml` makes it.
+PARAMS_FILE = Path(__file__).with_name("params.yaml")
+_PARAM_MODULES = {"record": "recorder", "contact": "contact_node", "fit": "fit_node", "play": "player"}
 NODE_NAMES = {"record": "dytact_recorder", "contact": "dytact_contact", "fit": "dytact_fit", "play": "dytact_player"}
 EXECUTABLES = {"record": "recorder", "contact": "contact", "fit": "fit", "play": "player"}  # dytact_ros entry points
 
@@ -154,3 +160,24 @@ def node_parameters(arguments: Mapping[str, Any] | None = None) -> dict[str, dic
 
 __all__ = ["ARGUMENTS", "Argument", "EXECUTABLES", "NODE_NAMES", "START_ORDER", "node_parameters",
            "resolve_arguments"]
+
+
+def parameters_yaml() -> str:
+    """The text of :data:`PARAMS_FILE`: per node, every parameter at its default, described in a comment."""
+    import yaml
+
+    lines = ["# DyTact node parameters at their defaults (ROS 2 parameters file). Copy it, change",
+             "# what you need, and pass it to a node with `--ros-args --params-file FILE`; the",
+             "# launch file loads this one before the launch arguments' values.",
+             "# Made by dytact_nodes.wiring.parameters_yaml(); a test keeps it in step with the nodes."]
+    for role in START_ORDER:
+        params = importlib.import_module(f"dytact_nodes.{_PARAM_MODULES[role]}").PARAMS
+        lines += ["", f"{NODE_NAMES[role]}:", "  ros__parameters:"]
+        for p in params:
+            lines.append(f"    # {p.description}")
+            if p.default == []:  # ROS cannot type an empty list: left out, empty unless set
+                lines.append(f"    # {p.name}: [a, b]  (string[], empty by default)")
+                continue
+            value = yaml.safe_dump(p.default, default_flow_style=True, width=1000)
+            lines.append(f"    {p.name}: {value.removesuffix(chr(10)).removesuffix('...').strip()}")
+    return "\n".join(lines) + "\n"

@@ -98,6 +98,80 @@ def test_out_of_range_parameter_is_refused_at_run_time(context):
         node.destroy_node()
 
 
+SAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "sample.mcap"
+NODES = [("recorder", "RecorderNode"), ("contact_node", "ContactNode"), ("fit_node", "FitNode"),
+         ("player", "PlayerNode")]
+
+
+def test_float_parameters_take_integers_and_refuse_text(context):
+    from rclpy.exceptions import InvalidParameterValueException
+    from rclpy.parameter import Parameter
+
+    from dytact_nodes.contact_node import ContactNode
+
+    node = ContactNode(context=context, parameter_overrides=[Parameter("end_grace", value=3)])  # `-p end_grace:=3`
+    try:
+        assert node.param("end_grace") == 3.0 and isinstance(node.param("end_grace"), float)
+        bad = node.set_parameters([Parameter("end_grace", value="long")])[0]
+        assert not bad.successful and "'end_grace' must be a number, got 'long'" in bad.reason
+        bad = node.set_parameters([Parameter("end_grace", value=-1)])[0]
+        assert not bad.successful and "'end_grace' must be >= 0.0, got -1" in bad.reason
+    finally:
+        node.close()
+        node.destroy_node()
+    with pytest.raises(InvalidParameterValueException, match="must be a number"):
+        ContactNode(context=context, parameter_overrides=[Parameter("tau", value=True)])
+
+
+def test_parameters_file_is_the_nodes_defaults_and_loads(ros_domain, tmp_path):
+    import importlib
+
+    import rclpy
+    import yaml
+    from rclpy.parameter import Parameter
+
+    from dytact_nodes.wiring import NODE_NAMES, PARAMS_FILE, START_ORDER, parameters_yaml
+
+    assert PARAMS_FILE.read_text() == parameters_yaml(), "rerun dytact_nodes.wiring.parameters_yaml()"
+    shipped = yaml.safe_load(PARAMS_FILE.read_text())
+    assert list(shipped) == [NODE_NAMES[r] for r in START_ORDER]
+    for (module, cls), role in zip(NODES, START_ORDER):
+        mod = importlib.import_module(f"dytact_nodes.{module}")
+        values = shipped[NODE_NAMES[role]]["ros__parameters"]
+        assert values == {p.name: p.default for p in mod.PARAMS if p.default != []}
+        # rclpy reads the file as a node would with --params-file, and the node starts with it.
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, args=["x", "--ros-args", "--params-file", str(PARAMS_FILE)])
+        node = None
+        # The player and the recorder need a bag to read or write; everything else is the file's.
+        needed = {"player": {"bag": str(SAMPLE_BAG)}, "recorder": {"out": str(tmp_path / "out.mcap")}}.get(module, {})
+        try:
+            node = getattr(mod, cls)(context=ctx, parameter_overrides=[Parameter(k, value=v) for k, v in needed.items()])
+            for p in mod.PARAMS:
+                assert node.param(p.name) == needed.get(p.name, p.default), (cls, p.name)
+            descriptor = node.describe_parameters([mod.PARAMS[0].name])[0]
+            assert descriptor.description == mod.PARAMS[0].description
+        finally:
+            if node is not None:
+                node.close()
+                node.destroy_node()
+            rclpy.shutdown(context=ctx)
+
+
+@pytest.mark.parametrize("node", ["fit", "contact", "play", "record"])
+def test_node_help_lists_every_parameter(node, capsys):
+    import importlib
+
+    module = dict(zip(("record", "contact", "fit", "play"), (m for m, _ in NODES)))[node]
+    mod = importlib.import_module(f"dytact_nodes.{module}")
+    with pytest.raises(SystemExit) as exit_:
+        mod.main(["x", "--help"])
+    assert exit_.value.code == 0
+    out = capsys.readouterr().out
+    for p in mod.PARAMS:
+        assert f"  {p.name} " in out and p.description in out, p.name
+
+
 # -- a node waits for what is missing and says so ------------------------------------------
 def test_fit_node_says_what_it_waits_for(tmp_path, ros_domain):
     log = tmp_path / "fit.log"

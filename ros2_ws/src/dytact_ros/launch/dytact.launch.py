@@ -5,7 +5,9 @@
 
 The launch arguments and every node's parameters come from
 `dytact_nodes.wiring` (`ros2 launch ... --show-args` lists them), the same
-place `dytact replay` and the tests read. With a bag, the fitting node is
+place `dytact replay` and the tests read. Every node first loads the shipped
+parameters file (`dytact_nodes/params.yaml`: all parameters at their
+defaults, described), then the values the arguments give. With a bag, the fitting node is
 given the bag's cameras, hands and masks, and the player waits until the
 recorder, contact and fitting nodes say they are ready (`/dytact/ready`) or
 `ready_timeout` runs out. Leave `bag` empty to fit a live graph (cameras and
@@ -17,7 +19,7 @@ from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
-from dytact_nodes.wiring import ARGUMENTS, NODE_NAMES, node_parameters
+from dytact_nodes.wiring import ARGUMENTS, NODE_NAMES, PARAMS_FILE, node_parameters
 
 
 def _nodes(context, *args, **kwargs):
@@ -26,14 +28,14 @@ def _nodes(context, *args, **kwargs):
     nodes = []
     if "record" in params:
         nodes.append(Node(package="dytact_ros", executable="recorder", name=NODE_NAMES["record"], output="screen",
-                          parameters=[params["record"]]))
+                          parameters=[str(PARAMS_FILE), params["record"]]))
     nodes.append(Node(package="dytact_ros", executable="contact", name=NODE_NAMES["contact"], output="screen",
-                      parameters=[params["contact"]]))
+                      parameters=[str(PARAMS_FILE), params["contact"]]))
     nodes.append(Node(package="dytact_ros", executable="fit", name=NODE_NAMES["fit"], output="screen",
-                      parameters=[params["fit"]]))
+                      parameters=[str(PARAMS_FILE), params["fit"]]))
     if "play" in params:
         nodes.append(Node(package="dytact_ros", executable="player", name=NODE_NAMES["play"], output="screen",
-                          parameters=[params["play"]]))
+                          parameters=[str(PARAMS_FILE), params["play"]]))
     return nodes
 
 
