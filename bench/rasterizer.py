@@ -1,7 +1,8 @@
-"""Benchmark: numba CPU kernel vs the dense PyTorch reference rasterizer.
+"""Benchmark: numba CPU kernel vs a tiled PyTorch renderer and the dense reference.
 
-    .venv/bin/python bench/rasterizer.py            # all scenes
+    .venv/bin/python bench/rasterizer.py            # all scenes, all three
     .venv/bin/python bench/rasterizer.py --scenes S1 --repeats 5
+    .venv/bin/python bench/rasterizer.py --impls kernel anchor --profile
 
 Scenes (surfels sampled on a hand-like cluster next to a ball, normals along
 the surface, spacing-sized scales):
@@ -10,9 +11,23 @@ the surface, spacing-sized scales):
   S3  50k surfels, 1 camera, 256 x 256
   S4  S1 seen by 8 cameras (dome), 128 x 128 each
 
-Each (scene, implementation) runs in a fresh process: for the kernel one
-untimed warm-up (numba loads or compiles its kernels there; the reference
-has nothing to warm up), then `repeats` timed iterations
+Implementations:
+  kernel     ``rasterize(backend="cpu")``, the numba kernel;
+  anchor     ``tile_anchor`` below: a competent tiled PyTorch renderer, the
+             anchor for the kernel's speed. Per 16 x 16 tile, the surfels
+             whose box touches it in centre-depth order (one global stable
+             sort, filtered per tile), composited against the tile's pixels in
+             one vectorised [P, K] pass (the reference's ``_composite``, so
+             the images are the kernel's), autograd backward, each tile
+             checkpointed so memory holds one tile's graph;
+  reference  the dense reference (every surfel at every pixel).
+``--profile`` also splits the kernel's time into projection, binning,
+sorting, the forward and backward kernels and the rest (the gradient sum,
+conversions, autograd).
+
+Each (scene, implementation) runs in a fresh process: one untimed warm-up
+for the kernel and the anchor (numba loads or compiles its kernels there;
+the reference has nothing to warm up), then `repeats` timed iterations
 of forward (``rasterize`` with grad-requiring inputs), backward (of a loss
 that uses every output map) and their sum; medians are printed. Peak memory
 is the growth of the process's max RSS (``resource.getrusage``) over its RSS
@@ -40,6 +55,8 @@ import time
 
 import numpy as np
 import torch
+from torch import Tensor
+from torch.utils.checkpoint import checkpoint
 
 # ref_rows: the band of rows the reference renders by default (see --ref-rows).
 SCENES = {
@@ -99,21 +116,84 @@ def cameras(n: int, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     return viewmats, Ks
 
 
+def tile_anchor(proj, opacities: Tensor, colors: Tensor, width: int, height: int, near: float, far: float,
+                tile: int = 16):
+    """Tiled PyTorch compositing with the contract of ``_torch._rasterize_torch``."""
+    from dytact_core.render._torch import RasterMaps, _composite
+
+    C = proj.depths.shape[0]
+    tiles_x, tiles_y = -(-width // tile), -(-height // tile)
+    per_camera = []
+    for c in range(C):
+        bbox = proj.bbox[c]  # [N, 4] half-open pixel ranges
+        visible = (bbox[:, 0] < bbox[:, 1]) & (bbox[:, 2] < bbox[:, 3])
+        tx0, tx1 = bbox[:, 0] // tile, (bbox[:, 1] - 1) // tile  # [N] tile ranges, inclusive
+        ty0, ty1 = bbox[:, 2] // tile, (bbox[:, 3] - 1) // tile
+        order = torch.sort(proj.depths[c], stable=True).indices  # [N]
+        pixel_ids, outputs = [], []
+        for ty in range(tiles_y):
+            for tx in range(tiles_x):
+                hit = visible & (tx0 <= tx) & (tx1 >= tx) & (ty0 <= ty) & (ty1 >= ty)
+                ids = order[hit[order]]  # this tile's list, front to back
+                ys, xs = torch.meshgrid(torch.arange(ty * tile, min(ty * tile + tile, height)),
+                                        torch.arange(tx * tile, min(tx * tile + tile, width)), indexing="ij")
+                x, y = xs.reshape(-1), ys.reshape(-1)  # [P]
+                pixel_ids.append(y * width + x)
+                if ids.numel() == 0:  # nothing here: no features, T = 1
+                    zero = colors.new_zeros(x.shape[0])
+                    outputs.append((colors.new_zeros((x.shape[0], colors.shape[1] + 4)), zero + 1, zero, zero))
+                    continue
+                surfels = (proj.Mu[c, ids], proj.Mv[c, ids], proj.means2d[c, ids], proj.centres2d[c, ids],
+                           proj.depths[c, ids], proj.normals[c, ids], opacities[ids], colors[ids], bbox[ids])
+                outputs.append(checkpoint(_composite, x, y, *surfels, near, far, False, use_reentrant=False))
+        index = torch.cat(pixel_ids)  # [H W] in tile order
+        maps = []
+        for part in zip(*outputs):
+            flat = torch.cat(part, dim=0)  # [H W, ...] in tile order
+            maps.append(torch.zeros_like(flat).index_copy(0, index, flat))
+        per_camera.append(maps)
+    features, trans, median, dist = (torch.stack([cam[k] for cam in per_camera]) for k in range(4))
+    return RasterMaps(features.reshape(C, height, width, -1), trans.reshape(C, height, width),
+                      median.reshape(C, height, width), dist.reshape(C, height, width))
+
+
 def _rss_mb() -> float:
     with open("/proc/self/statm") as f:
         return int(f.read().split()[1]) * resource.getpagesize() / 2**20
 
 
-def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int | None, queue) -> None:
-    from dytact_core.render import _torch, rasterize
+def _profiled(stages: dict[str, float]) -> None:
+    """Wrap the kernel's stages so that each call adds its seconds to ``stages``."""
+    from dytact_core import render
+    from dytact_core.render import _cpu
+
+    def timed(module, name: str, key: str) -> None:
+        fn = getattr(module, name)
+
+        def wrapper(*args, **kwargs):
+            t0 = time.perf_counter()
+            result = fn(*args, **kwargs)
+            stages[key] = stages.get(key, 0.0) + time.perf_counter() - t0
+            return result
+
+        setattr(module, name, wrapper)
+
+    for module, name, key in ((render, "project_surfels", "projection"), (_cpu, "_bin_tiles", "binning"),
+                              (_cpu, "_sort_tiles", "sort"), (_cpu, "_forward", "forward kernel"),
+                              (_cpu, "_backward", "backward kernel")):
+        timed(module, name, key)
+
+
+def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int | None, profile: bool,
+             queue) -> None:
+    from dytact_core.render import _assemble, _torch, rasterize
     from dytact_core.render._project import project_surfels
-    from dytact_core.render import _assemble
 
     cfg = SCENES[scene]
     params = hand_object_cluster(cfg["n"])
     viewmats, Ks = cameras(cfg["cams"], cfg["size"])
     W = H = cfg["size"]
-    rows = H if impl == "cpu" or not ref_rows else min(ref_rows, H)
+    rows = H if impl != "reference" or not ref_rows else min(ref_rows, H)
     if rows < H:  # shift the principal point so the band is the middle rows
         Ks = Ks.clone()
         Ks[:, 1, 2] -= (H - rows) // 2
@@ -121,13 +201,16 @@ def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int 
     def step():
         leaves = {k: v.clone().requires_grad_(True) for k, v in params.items()}
         t0 = time.perf_counter()
-        if impl == "cpu":
+        if impl == "kernel":
             out = rasterize(**leaves, viewmats=viewmats, Ks=Ks, width=W, height=rows, backend="cpu")
         else:
             proj = project_surfels(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                                    viewmats, Ks, W, rows, 0.01, 100.0)
-            maps = _torch._rasterize_torch(proj, leaves["opacities"], leaves["colors"], W, rows, 0.01, 100.0,
-                                           pixel_chunk=ref_chunk, recompute=True)
+            if impl == "anchor":
+                maps = tile_anchor(proj, leaves["opacities"], leaves["colors"], W, rows, 0.01, 100.0)
+            else:
+                maps = _torch._rasterize_torch(proj, leaves["opacities"], leaves["colors"], W, rows, 0.01, 100.0,
+                                               pixel_chunk=ref_chunk, recompute=True)
             out = _assemble(maps, proj, torch.zeros(len(viewmats), 3), 3)
         t1 = time.perf_counter()
         loss = sum((m * 0.5).sum() for m in (out.colors, out.alphas, out.depth_expected,
@@ -137,49 +220,70 @@ def _measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int 
         return t1 - t0, t2 - t1, t2 - t0
 
     base_rss = _rss_mb()
-    if impl == "cpu":
+    if impl != "reference":
         step()  # warm-up: numba loads (or compiles) its kernels here
+    stages: dict[str, float] = {}
+    if profile and impl == "kernel":
+        _profiled(stages)
     times = [step() for _ in range(repeats)]
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
     scale = H / rows
     fwd, bwd, tot = (statistics.median(t[i] for t in times) * scale for i in range(3))
-    queue.put(dict(fwd=fwd, bwd=bwd, tot=tot, peak=peak, rows=rows))
+    stages = {k: v / repeats for k, v in stages.items()}  # means per iteration
+    if stages:
+        stages["the rest"] = sum(t[2] for t in times) / repeats - sum(stages.values())
+    queue.put(dict(fwd=fwd, bwd=bwd, tot=tot, peak=peak, rows=rows, stages=stages))
 
 
-def measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int | None) -> dict:
+def measure(scene: str, impl: str, repeats: int, ref_chunk: int, ref_rows: int | None,
+            profile: bool = False) -> dict:
     ctx = mp.get_context("spawn")
     queue = ctx.Queue()
-    proc = ctx.Process(target=_measure, args=(scene, impl, repeats, ref_chunk, ref_rows, queue))
+    proc = ctx.Process(target=_measure, args=(scene, impl, repeats, ref_chunk, ref_rows, profile, queue))
     proc.start()
     result = queue.get()
     proc.join()
     return result
 
 
+IMPLS = ("kernel", "anchor", "reference")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scenes", nargs="+", default=list(SCENES), choices=list(SCENES))
-    parser.add_argument("--repeats", type=int, default=7, help="timed iterations of the kernel")
+    parser.add_argument("--impls", nargs="+", default=list(IMPLS), choices=IMPLS,
+                        help="what to time; the kernel always runs, the ratios are against it")
+    parser.add_argument("--repeats", type=int, default=7, help="timed iterations of the kernel and the anchor")
     parser.add_argument("--ref-repeats", type=int, default=1, help="timed iterations of the reference")
     parser.add_argument("--ref-chunk", type=int, default=1024, help="pixels per reference chunk")
     parser.add_argument("--ref-rows", type=int, default=None,
                         help="rows the reference renders (times scaled to the full image); 0 = all")
+    parser.add_argument("--profile", action="store_true", help="split the kernel's time into its stages")
     args = parser.parse_args()
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; times in ms (median), "
-          f"peak = max-RSS growth in MB")
+          f"peak = max-RSS growth in MB; speed-up = its fwd+bwd / the kernel's")
     header = (f"{'scene':5} {'impl':9} {'forward':>10} {'backward':>10} {'fwd+bwd':>10} {'peak MB':>9} "
               f"{'speed-up fwd+bwd':>17}")
     print(header)
     print("-" * len(header))
     for scene in args.scenes:
-        cpu = measure(scene, "cpu", args.repeats, args.ref_chunk, None)
-        rows = SCENES[scene]["ref_rows"] if args.ref_rows is None else args.ref_rows
-        ref = measure(scene, "reference", args.ref_repeats, args.ref_chunk, rows)
-        for name, r in (("kernel", cpu), ("reference", ref)):
+        results = {"kernel": measure(scene, "kernel", args.repeats, args.ref_chunk, None, args.profile)}
+        if "anchor" in args.impls:
+            results["anchor"] = measure(scene, "anchor", args.repeats, args.ref_chunk, None)
+        if "reference" in args.impls:
+            rows = SCENES[scene]["ref_rows"] if args.ref_rows is None else args.ref_rows
+            results["reference"] = measure(scene, "reference", args.ref_repeats, args.ref_chunk, rows)
+        kernel = results["kernel"]
+        for name, r in results.items():
             note = "" if r["rows"] == SCENES[scene]["size"] else f"  ({r['rows']}-row band, scaled)"
-            ratio = f"{ref['tot'] / cpu['tot']:.1f}x" if name == "kernel" else ""
+            ratio = "" if name == "kernel" else f"{r['tot'] / kernel['tot']:.1f}x"
             print(f"{scene:5} {name:9} {r['fwd'] * 1e3:10.1f} {r['bwd'] * 1e3:10.1f} {r['tot'] * 1e3:10.1f} "
                   f"{r['peak']:9.0f} {ratio:>17}{note}", flush=True)
+        if kernel["stages"]:
+            total = sum(kernel["stages"].values())
+            print(f"{scene:5} kernel stages (mean ms per fwd+bwd): " + ", ".join(
+                f"{k} {v * 1e3:.1f} ({100 * v / total:.0f}%)" for k, v in kernel["stages"].items()), flush=True)
 
 
 if __name__ == "__main__":
