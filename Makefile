@@ -23,7 +23,7 @@ $(VENV)/.torch: $(VENV)/.created
 	$(PY) -c "import torch" && touch $@
 
 $(VENV)/.installed: $(VENV)/.torch pyproject.toml
-	$(PIP) install -e ".[test,hdf5,ray]" 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) install -e ".[ros,test,hdf5,ray]" 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import dytact_core, dytact_nodes, rclpy, numba, smplx, ray" && touch $@
 
 # gsplat 1.5.3 for tests/test_gsplat_parity.py, which runs its PyTorch

@@ -36,3 +36,24 @@ def test_cli_help_lists_commands():
     res = subprocess.run([sys.executable, "-m", "dytact_nodes.cli", "--help"], capture_output=True, text=True)
     assert res.returncode == 0, res.stderr
     assert "synth" in res.stdout
+
+
+def test_node_commands_without_ros_say_how_to_get_it():
+    # As on a machine without the `ros` extra and without a sourced ROS install.
+    code = textwrap.dedent(
+        """
+        import sys, importlib.abc
+        class Block(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("rclpy", "rcl_interfaces", "std_msgs", "sensor_msgs"):
+                    raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+                return None
+        sys.meta_path.insert(0, Block())
+        from dytact_nodes.cli import main
+        sys.exit(main(["node", "fit"]))
+        """
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert res.returncode == 2, res.stderr
+    assert "ROS 2 is not available here (no module 'rclpy')" in res.stderr and "dytact[ros]" in res.stderr
+    assert "Traceback" not in res.stderr

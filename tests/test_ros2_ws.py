@@ -46,6 +46,37 @@ def test_package_xml_is_format_3_with_the_required_tags():
     assert (PKG / "resource" / "dytact_ros").is_file() and (PKG / "setup.cfg").is_file()
 
 
+def _ros_packages_used() -> dict[str, str]:
+    """ROS package -> a file that needs it: Python imports in the nodes and the launch file, and the
+    ``pkg/msg/Type`` names the bags and the recorder write."""
+    import re
+
+    root = PKG.parents[2]
+    used: dict[str, str] = {}
+    files = sorted((root / "dytact_nodes").glob("*.py")) + [PKG / "launch" / "dytact.launch.py"]
+    for path in files:
+        tree = ast.parse(path.read_text())
+        for node in ast.walk(tree):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else (
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            for name in names:
+                top = name.split(".")[0]
+                if top in ("rclpy", "launch", "launch_ros") or top.endswith(("_msgs", "_interfaces")):
+                    used.setdefault(top, path.name)
+        for pkg in re.findall(r"\b([a-z][a-z0-9_]*_(?:msgs|interfaces))/msg/[A-Z]", path.read_text()):
+            used.setdefault(pkg, path.name)
+    return used
+
+
+def test_every_ros_package_the_nodes_use_is_declared():
+    root = ET.parse(PKG / "package.xml").getroot()
+    declared = {d.text for tag in ("depend", "exec_depend") for d in root.iter(tag)}
+    used = _ros_packages_used()
+    assert {"rclpy", "std_msgs", "tf2_msgs", "rcl_interfaces"} <= set(used)  # the scan sees them
+    missing = {pkg: where for pkg, where in used.items() if pkg not in declared}
+    assert not missing, f"package.xml lacks exec_depend for {missing}"
+
+
 @pytest.mark.parametrize("spec", _setup_kwargs()["entry_points"]["console_scripts"])
 def test_entry_point_imports(spec):
     name, target = (s.strip() for s in spec.split("="))

@@ -1,7 +1,8 @@
 """colcon (ament_python) package for the DyTact nodes.
 
 The nodes live in the `dytact` Python package (repository root); install it
-into the Python that ROS uses first (`pip install -e /path/to/dytact`), then
+into the Python that ROS uses first (`pip install -e /path/to/dytact`, without
+the `ros` extra, in a venv made with --system-site-packages; see the README), then
 `colcon build --packages-select dytact_ros` and
 `ros2 launch dytact_ros dytact.launch.py bag:=/path/to/bag.mcap out:=/tmp/out.mcap`.
 """
