@@ -16,7 +16,9 @@ order, of the per-frame maps of the owned frames (:func:`merge_chunks`),
 as :class:`dytact_core.contact.ContactAccumulator` sums a sequential fit's.
 The earlier chunk wins because it has fitted more frames before the overlap
 (its frames there are warm), and a sequential fit, too, only ever looks
-back; the first chunk's frames are therefore those of the sequential fit.
+back. With `chunk` and `overlap` multiples of the window, every chunk's
+windows are the sequential fit's, and the first chunk's frames are exactly
+the sequential fit's.
 
 No Ray here: the core never imports it (``dytact_nodes.batch`` runs the
 chunks on a Ray cluster; :func:`fit_chunked` runs them one after another).
@@ -91,10 +93,12 @@ def chunk_start_object_points(capture: Capture, config: FitConfig, starts: Seque
     """start -> (M, 3) the capture's object points moved to where the object is at frame `start`.
 
     The object cloud is given at frame 0. From there the pose is carried frame
-    by frame by the tracked hands alone, with the fitter's own no-image rule
+    by frame by the tracked hands alone, with the fitter's no-image rule
     (:func:`dytact_core.fit.window.init_object_pose` without a score): a hand
     that grasps the object moves it rigidly, a touch or an open hand does not.
-    No image is fitted, so a chunk starts as cold as the tracker leaves it.
+    Nothing is fitted, so a chunk starts as cold as the tracker leaves it.
+    (The fitter's image score, on the model as initialised, chose worse here:
+    on bench/batch.py's capture it put frame 8's object 66 mm off, this rule 24 mm.)
     """
     from dytact_core.fit.model import DyTactModel
     from dytact_core.fit.window import init_object_pose

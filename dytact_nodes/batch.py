@@ -164,10 +164,6 @@ def driver_config(options: Mapping[str, Any]):
     return config_from_args(_fit_namespace(dict(options, device=None)))
 
 
-def _comparable(config: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in config.items() if k not in _IGNORED_IN_RESUME}
-
-
 # -- sources and outputs -------------------------------------------------------------
 def source_kind(path: Path) -> str:
     """"capture" (a folder with capture.json) or "bag" (a .mcap file, or a rosbag2 folder with metadata.yaml)."""
@@ -211,15 +207,18 @@ def finished(target: Path, config: Mapping[str, Any] | None = None, chunking: tu
     if config is None:
         return True
     try:
-        recorded = json.loads(summary.read_text()).get("config")
-    except (json.JSONDecodeError, UnicodeDecodeError, AttributeError) as exc:
+        recorded = json.loads(summary.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{summary}: not a readable summary ({exc}); remove the folder or pass --overwrite") from None
-    if not isinstance(recorded, dict) or _comparable(recorded) != _comparable(json.loads(json.dumps(config))):
-        keys = sorted(k for k in set(recorded or {}) | set(config)
-                      if k not in _IGNORED_IN_RESUME and (recorded or {}).get(k) != json.loads(json.dumps(config)).get(k))
-        raise ConfigError(f"{summary}: field 'config' differs from this run's ({', '.join(keys[:5]) or 'format'}); "
+    if not isinstance(recorded, dict):
+        raise ConfigError(f"{summary}: expected a JSON object; remove the folder or pass --overwrite")
+    was = recorded.get("config") if isinstance(recorded.get("config"), dict) else {}
+    want = json.loads(json.dumps(config))  # tuples as lists, as the summary holds them
+    differ = sorted(k for k in set(was) | set(want) if k not in _IGNORED_IN_RESUME and was.get(k) != want.get(k))
+    if differ:
+        raise ConfigError(f"{summary}: field 'config' differs from this run's ({', '.join(differ[:5])}); "
                           "this capture was fitted with other settings: pass --overwrite to redo it, or another --out")
-    chunked = json.loads(summary.read_text()).get("chunked")
+    chunked = recorded.get("chunked")
     recorded_chunking = None if not chunked else (chunked.get("chunk"), chunked.get("overlap"))
     if recorded_chunking != (None if chunking is None else tuple(chunking)):
         def said(ch):
@@ -301,21 +300,26 @@ def run_chunk(capture: Any, chunk: Any, out: str, name: str, options: dict, reso
 
 
 class _Tracker:
-    """A Ray actor the tasks tell when they start and end: attempts and what runs now."""
+    """A Ray actor the tasks tell when they start and end: attempts, what runs now and for how long,
+    and how long finished attempts took (all on the actor's clock)."""
 
     def __init__(self) -> None:
         self.attempts: dict[str, int] = {}
-        self.running: set[str] = set()
+        self.running: dict[str, float] = {}
+        self.durations: list[float] = []
 
     def start(self, key: str) -> None:
         self.attempts[key] = self.attempts.get(key, 0) + 1
-        self.running.add(key)
+        self.running[key] = time.time()
 
     def end(self, key: str) -> None:
-        self.running.discard(key)
+        started = self.running.pop(key, None)
+        if started is not None:
+            self.durations.append(time.time() - started)
 
-    def snapshot(self) -> tuple[dict[str, int], list[str]]:
-        return dict(self.attempts), sorted(self.running)
+    def snapshot(self) -> tuple[dict[str, int], dict[str, float], list[float]]:
+        now = time.time()
+        return dict(self.attempts), {k: now - t for k, t in self.running.items()}, list(self.durations)
 
 
 # -- the report ----------------------------------------------------------------------
@@ -364,6 +368,16 @@ def _clock(seconds: float) -> str:
     return f"{h}h{rest // 60:02d}m{rest % 60:02d}s" if h else f"{rest // 60}m{rest % 60:02d}s"
 
 
+def eta_seconds(queued: int, running: Sequence[float], durations: Sequence[float]) -> float | None:
+    """Seconds until every task has run: the work left (each running task's mean duration less what it
+    has run, each queued task's mean duration) over the tasks running at once; None before any finished."""
+    if not durations:
+        return None
+    mean = sum(durations) / len(durations)
+    work = sum(max(mean - ran, 0.0) for ran in running) + queued * mean
+    return work / max(len(running), 1)
+
+
 class _Progress:
     """One line per change (and every `every` seconds): done, running, failed, queued, ETA."""
 
@@ -373,21 +387,20 @@ class _Progress:
         self.last: tuple | None = None
         self.last_time = 0.0
 
-    def show(self, done: int, failed: int, running: int, note: str = "") -> None:
+    def show(self, done: int, failed: int, running: Sequence[float] = (), durations: Sequence[float] = (),
+             note: str = "") -> None:
         if not self.enabled:
             return
         now = time.perf_counter()
-        state = (done, failed, running, note)
+        state = (done, failed, len(running), note)
         if state == self.last and now - self.last_time < self.every:
             return
         self.last, self.last_time = state, now
-        elapsed = now - self.t0
-        finished = done + failed
-        left = self.total - finished
-        eta = _clock(elapsed / finished * left) if finished and left else ("0m00s" if not left else "unknown")
-        queued = max(0, left - running)
-        line = (f"batch: {done}/{self.total} done, {running} running, {failed} failed, {queued} queued; "
-                f"elapsed {_clock(elapsed)}, ETA {eta}")
+        left = self.total - done - failed
+        queued = max(0, left - len(running))
+        eta = 0.0 if not left else eta_seconds(queued, running, durations)
+        line = (f"batch: {done}/{self.total} done, {len(running)} running, {failed} failed, {queued} queued; "
+                f"elapsed {_clock(now - self.t0)}, ETA {'unknown' if eta is None else _clock(eta)}")
         print(line + (f"  ({note})" if note else ""), file=sys.stderr, flush=True)
 
 
@@ -611,7 +624,7 @@ def _run(report: BatchReport, todo: list[CaptureStatus], out: Path, opts: dict, 
                 pending[ref] = (c, part)
             units += len(plan)
             bar.total = units
-            bar.show(0, 0, 0, f"submitted {c.name}: {len(plan)} chunks")
+            bar.show(0, 0, note=f"submitted {c.name}: {len(plan)} chunks")
         bar.total = units
         done_units = failed_units = 0
         while pending:
@@ -643,15 +656,14 @@ def _run(report: BatchReport, todo: list[CaptureStatus], out: Path, opts: dict, 
                         except DytactError as exc:
                             c.status, c.error = "failed", str(exc)
                         c.seconds = time.perf_counter() - t_start[c.name]
-            attempts, running = _snapshot(tracker, ray)
+            attempts, running, durations = _snapshot(tracker, ray)
             for c in todo:
                 keys = [k for k in attempts if k == c.name or k.startswith(c.name + "#")]
                 if keys:
                     c.attempts = max(attempts[k] for k in keys)
             live = {c.name for c, _ in pending.values()}
-            now_running = sum(1 for k in running if k.split("#")[0] in live)
-            bar.show(done_units, failed_units, now_running)
-        bar.show(done_units, failed_units, 0)
+            bar.show(done_units, failed_units, [t for k, t in running.items() if k.split("#")[0] in live], durations)
+        bar.show(done_units, failed_units)
     except KeyboardInterrupt:
         for c in todo:
             if c.status == "queued":
@@ -663,11 +675,11 @@ def _run(report: BatchReport, todo: list[CaptureStatus], out: Path, opts: dict, 
             ray.shutdown()
 
 
-def _snapshot(tracker: Any, ray: Any) -> tuple[dict[str, int], list[str]]:
+def _snapshot(tracker: Any, ray: Any) -> tuple[dict[str, int], dict[str, float], list[float]]:
     try:
         return ray.get(tracker.snapshot.remote(), timeout=5.0)
     except Exception:  # progress only: never let it stop the batch
-        return {}, []
+        return {}, {}, []
 
 
 def _cancel_rest(c: CaptureStatus, pending: dict, ray: Any) -> None:
@@ -710,7 +722,8 @@ def _submit_chunks(c: CaptureStatus, out: Path, opts: dict, config: Any, res: Re
     refs = []
     for part in plan:
         data = ray.put(chunk_capture(capture, part, starts[part.start]))
-        refs.append(remote.remote(run_chunk, tracker, f"{c.name}#{part.index}", data, part, str(out), c.name, opts, res))
+        key = f"{c.name}#{part.index}"
+        refs.append(remote.remote(run_chunk, tracker, key, data, part, str(out), c.name, opts, res))
     return plan, refs, capture.stamps_ns
 
 

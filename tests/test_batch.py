@@ -1,8 +1,14 @@
 """`dytact batch` on a local Ray cluster (2 CPUs): outputs equal `dytact fit`'s, resume, retries, chunks."""
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -29,9 +35,10 @@ NAMES = ("c0", "c1", "c2")
 def captures(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("captures")
     out = {}
-    for i, name in enumerate(NAMES):
+    for i, name in enumerate(NAMES[:2]):
         cap = generate_capture(SynthConfig(views=2, heldout_views=1, frames=5, width=48, height=48, seed=i))
         out[name] = save_capture(cap, root / name)
+    out["c2"] = shutil.copytree(out["c0"], root / "c2")  # a third capture, without synthesizing one
     return out
 
 
@@ -46,9 +53,16 @@ def sequential(captures, tmp_path_factory) -> dict[str, Path]:
 
 @pytest.fixture(scope="module")
 def cluster():
+    # Workers at the test's priority (Ray's default lowers them by 15: starved on a shared machine).
+    before = os.environ.get("RAY_worker_niceness")
+    os.environ["RAY_worker_niceness"] = "0"
     ray.init(num_cpus=2, include_dashboard=False, logging_level="warning")
     yield
     ray.shutdown()
+    if before is None:
+        os.environ.pop("RAY_worker_niceness")
+    else:
+        os.environ["RAY_worker_niceness"] = before
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +138,8 @@ def test_resume_after_a_kill_redoes_only_unfinished(batch_out, sequential, captu
     assert (out / "c0" / "contacts.npz").stat().st_ino == inode
     assert not partial.exists()
     _same_fit(out / "c1", sequential["c1"])
-    assert (out / "c2" / "summary.json").is_file()
+    c2, c0 = load_contacts(out / "c2" / "contacts.npz"), load_contacts(sequential["c0"] / "contacts.npz")
+    assert all(np.array_equal(c2[k], c0[k]) for k in c0)  # c2 is a copy of c0
 
 
 def test_injected_failure_is_retried_then_reported_without_stopping_others(cluster, captures, tmp_path):
@@ -205,3 +220,41 @@ def test_cli_reports_failures_and_refuses_bad_options(cluster, captures, tmp_pat
     assert "--resources' num_cpus='x' is not a number" in capsys.readouterr().err
     assert main(["batch", str(captures["c0"]), str(captures["c0"]), "--out", str(out)]) == 2
     assert "would both write" in capsys.readouterr().err
+
+
+def _session_pids(sid: int) -> list[int]:
+    res = subprocess.run(["ps", "-eo", "pid=,sid="], capture_output=True, text=True)
+    return [int(p) for p, s in (line.split() for line in res.stdout.splitlines()) if int(s) == sid]
+
+
+@pytest.mark.slow
+def test_a_run_killed_midway_resumes_with_the_unfinished_captures(cluster, captures, sequential, tmp_path):
+    out = tmp_path / "fits"
+    srcs = [str(captures[n]) for n in NAMES]
+    # One CPU: the captures run one after another, so the kill lands between them.
+    proc = subprocess.Popen([sys.executable, "-m", "dytact_nodes.cli", "batch", *srcs, "--out", str(out),
+                             "--num-cpus", "1", "--max-retries", "0", "--quiet", *FIT_ARGS],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 300
+        while not any((out / n / "summary.json").is_file() for n in NAMES):
+            assert proc.poll() is None and time.monotonic() < deadline, "the batch ended before the kill"
+            time.sleep(0.2)
+    finally:
+        # The driver and the local cluster it started (same session), by their ids.
+        for pid in _session_pids(proc.pid):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        proc.wait()
+    for _ in range(50):
+        if not _session_pids(proc.pid):
+            break
+        time.sleep(0.2)
+    assert not _session_pids(proc.pid)
+    before = {n for n in NAMES if (out / n / "summary.json").is_file()}
+    assert 0 < len(before) < len(NAMES)
+    report = fit_many(srcs, out, options=OPTIONS, max_retries=0, progress=False)
+    assert set(report.skipped) == before and set(report.done) == set(NAMES) - before
+    assert not [p for p in out.iterdir() if p.name.endswith(".partial")]
+    for name in NAMES[:2]:
+        _same_fit(out / name, sequential[name])

@@ -86,3 +86,29 @@ def test_core_never_imports_ray_and_the_batch_modules_only_when_they_run():
     code = "import sys, dytact_nodes.batch, dytact_nodes.batch_cli; print(sorted({'ray', 'torch'} & set(sys.modules)))"
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert res.returncode == 0 and res.stdout.strip() == "[]", res.stderr or res.stdout
+
+
+def test_resources_map_to_the_fits_threads():
+    import numba
+
+    from dytact_nodes.batch import Resources, eta_seconds, fit_options, parse_resources, task_config
+
+    res = parse_resources(["num_cpus=2,bigmem=1", "num_gpus=0"])
+    assert res == Resources(2.0, 0.0, {"bigmem": 1.0}) and res.threads == 2
+    assert res.ray_options() == {"num_cpus": 2.0, "num_gpus": 0.0, "resources": {"bigmem": 1.0}}
+    for bad, match in ((["num_cpus"], "expects KEY=VALUE"), (["num_cpus=-1"], "must be finite and >= 0"),
+                       (["num_cpus=0"], "neither CPUs nor GPUs")):
+        with pytest.raises(ConfigError, match=match):
+            parse_resources(bad)
+    before = numba.get_num_threads()
+    try:
+        # "paper" leaves torch's threads unset (0): they become the task's CPUs; "tiny" pins one.
+        options, config = task_config(fit_options("paper"), Resources(num_cpus=2))
+        assert config.threads == 2 and "threads=2" in options["set"] and config.device == "cpu"
+        assert numba.get_num_threads() == min(2, numba.config.NUMBA_NUM_THREADS)
+        _, config = task_config(fit_options("tiny"), Resources(num_cpus=2))
+        assert config.threads == 1
+    finally:
+        numba.set_num_threads(before)
+    assert eta_seconds(2, [], []) is None
+    assert eta_seconds(2, [4.0, 1.0], [10.0, 6.0]) == pytest.approx(((8 - 4) + (8 - 1) + 2 * 8) / 2)
