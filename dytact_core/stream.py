@@ -18,7 +18,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Mapping
+from typing import Callable, Mapping
 
 import numpy as np
 import torch
@@ -73,6 +73,9 @@ class StreamingFitter:
     config : fitting configuration; `window` (0 is not allowed here: a stream
         has no end to wait for) and `stride` set the windows
     progress : print the fitter's progress bar to stderr
+    on_progress : called every `log_every` steps of a window with a dict:
+        start, stop (the window's frames), step, iterations, loss, psnr,
+        surfels, seconds (in this window so far) and eta_s (seconds left in it)
     """
 
     def __init__(
@@ -83,6 +86,7 @@ class StreamingFitter:
         config: FitConfig,
         progress: bool = False,
         source: str = "stream",
+        on_progress: Callable[[dict], None] | None = None,
     ) -> None:
         if config.window < 1:
             raise ConfigError("StreamingFitter: FitConfig.window must be >= 1 for a stream (0 means 'all frames')")
@@ -93,6 +97,7 @@ class StreamingFitter:
         self.object_colors = object_colors
         self.config = config
         self.progress = progress
+        self.on_progress = on_progress
         self.source = source
         self.stride = config.stride or config.window
         self.frames: list[Frame] = []
@@ -179,6 +184,8 @@ class StreamingFitter:
                 raise FitError(f"{self.source}: fit of frames {start}-{stop - 1} cancelled")
             self.state = fit_window(capture, (start, stop), self.state, data=data, progress=self.progress,
                                     stop_after=self.config.log_every)
+            if self.on_progress is not None:
+                self.on_progress(progress_values(self.state, start, stop, time.perf_counter() - t0))
             if self.state.window == (start, stop) and self.state.window_step >= self.config.iterations:
                 break
         self.reports.append(WindowReport(start, stop, time.perf_counter() - t0, self.state.model.num_surfels(),
@@ -199,6 +206,16 @@ class StreamingFitter:
                for j, c, scene in zip(frames, contacts, scenes)]
         self.emitted = until
         return out
+
+
+def progress_values(state: FitState, start: int, stop: int, seconds: float) -> dict:
+    """Where the fit of window [start, stop) stands: steps, the last logged loss and PSNR, time and ETA."""
+    step, total = state.window_step, state.config.iterations
+    last = state.history[-1] if state.history else {}
+    return {"start": start, "stop": stop, "step": step, "iterations": total,
+            "loss": float(last.get("loss", float("nan"))), "psnr": float(last.get("psnr", float("nan"))),
+            "surfels": state.model.num_surfels(), "seconds": seconds,
+            "eta_s": seconds / step * (total - step) if step else float("nan")}
 
 
 @torch.no_grad()

@@ -50,7 +50,8 @@ from typing import Any, Callable, Sequence
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
-from .messages import DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, config_msg
+from .messages import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT, config_msg,
+                       progress_msg, progress_text)
 from .node_base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -78,6 +79,8 @@ PARAMS = (
           "object cloud) is missing", at_least(1)),
     Param("output_wait", 10.0, "seconds to wait, before the first output, for the readers that said they are ready",
           at_least(0.0)),
+    Param("progress_period", 5.0, "seconds between progress lines (step, loss, PSNR, ETA) in the log and on "
+          "/diagnostics while a window fits (0: none)", at_least(0.0)),
 )
 
 
@@ -121,6 +124,7 @@ class FitNode(DytactNode):
         self._discovered_at = 0.0
         self._last_wait_log = 0.0
         self._flushing = False
+        self._last_progress = 0.0
         self._closing = False
         self._work: queue.Queue = queue.Queue()
         self._worker = threading.Thread(target=self._run, name="dytact_fit_worker", daemon=True)
@@ -194,7 +198,8 @@ class FitNode(DytactNode):
         cfg = self.config()
         self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
                                         buffer_frames=self.param("buffer_frames"), warn=self.get_logger().error)
-        self.stage = FitStage(cfg, on_window=self._window_done)
+        self.stage = FitStage(cfg, on_window=self._window_done,
+                              on_progress=self._progress if self.param("progress_period") > 0 else None)
         subs = {}
         frame_topics = set(inputs.frame_topics())
         for topic in inputs.all_topics():
@@ -265,6 +270,16 @@ class FitNode(DytactNode):
             self.on_window(text)
         else:
             self.get_logger().info(text)
+
+    def _progress(self, values: dict) -> None:
+        """Every `progress_period` seconds while a window fits: a log line and a /diagnostics status."""
+        now = time.monotonic()
+        if now - self._last_progress < self.param("progress_period") and values["step"] < values["iterations"]:
+            return
+        self._last_progress = now
+        self.get_logger().info(progress_text(values))
+        stamp = self.stage.stamps[-1] if self.stage.stamps else 0
+        self.pubs[DIAGNOSTICS].publish(progress_msg(values, stamp))
 
     def _send(self, published: Any) -> None:
         self.publish_outputs(self.pubs, published.messages)

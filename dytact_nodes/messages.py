@@ -32,7 +32,9 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
     (:data:`CONFIG_METADATA`), which ``dytact export`` reads tau from.
 ``/diagnostics``
     one ``DiagnosticStatus`` per fitted window, name ``dytact/fit``, values
-    below (:data:`WINDOW_KEYS`).
+    below (:data:`WINDOW_KEYS`); while a window fits, every
+    ``progress_period`` seconds, one named ``dytact/fit/progress``
+    (:data:`PROGRESS_KEYS`: step, loss, PSNR, ETA...).
 ``/dytact/end_of_stream``, ``/dytact/fit/end_of_stream``, ``/dytact/contact/end_of_stream``
     ``std_msgs/Header``: the player, fitting node and contact node say they
     are done; stamp = the last stamp they sent (ns), frame_id = who sent it.
@@ -348,6 +350,37 @@ def diagnostics_msg(values: Mapping[str, str], stamp_ns: int, message: str, leve
     msg = DiagnosticArray(status=[status])
     set_stamp(msg.header.stamp, stamp_ns)
     return msg
+
+
+PROGRESS_STATUS = "dytact/fit/progress"
+PROGRESS_KEYS = ("window", "start", "stop", "step", "iterations", "loss", "psnr", "surfels", "seconds", "eta_s")
+
+
+def progress_text(values: Mapping[str, Any]) -> str:
+    """One line: where a window's fit stands, with its ETA."""
+    from dytact_core.fit.window import format_seconds
+
+    return (f"window {values['window']} (frames {values['start']}-{values['stop'] - 1}): step "
+            f"{values['step']}/{values['iterations']}, loss {values['loss']:.4f}, psnr {values['psnr']:.2f} dB, "
+            f"{values['surfels']} surfels, ETA {format_seconds(values['eta_s'])}")
+
+
+def progress_msg(values: Mapping[str, Any], stamp_ns: int) -> Any:
+    """A ``DiagnosticArray`` with one ``dytact/fit/progress`` status (level 0) while a window fits."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    status = DiagnosticStatus(level=bytes([0]), name=PROGRESS_STATUS, message=progress_text(values),
+                              hardware_id="dytact")
+    status.values = [KeyValue(key=k, value=f"{values[k]:.6g}" if isinstance(values[k], float) else str(values[k]))
+                     for k in PROGRESS_KEYS]
+    msg = DiagnosticArray(status=[status])
+    set_stamp(msg.header.stamp, stamp_ns)
+    return msg
+
+
+def is_progress(msg: Any) -> bool:
+    """Whether a DiagnosticArray holds only fit progress (which recorders leave out by default)."""
+    return bool(msg.status) and all(st.name == PROGRESS_STATUS for st in msg.status)
 
 
 def diagnostics_values(msg: Any) -> list[dict[str, str]]:

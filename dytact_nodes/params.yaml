@@ -17,6 +17,8 @@ dytact_recorder:
     stamp: header
     # finish after /dytact/contact/end_of_stream
     stop_on_end: false
+    # also record the fitting node's dytact/fit/progress statuses on /diagnostics
+    record_progress: false
     # seconds without a message before finishing at the end of stream
     settle: 0.5
     # seconds after the end of stream and the last message to give up waiting for the last frame
@@ -83,6 +85,8 @@ dytact_fit:
     buffer_frames: 64
     # seconds to wait, before the first output, for the readers that said they are ready
     output_wait: 10.0
+    # seconds between progress lines (step, loss, PSNR, ETA) in the log and on /diagnostics while a window fits (0: none)
+    progress_period: 5.0
 
 dytact_player:
   ros__parameters:

@@ -54,6 +54,7 @@ from .messages import (
     config_msg,
     diagnostics_msg,
     hand_mesh_msg,
+    progress_text,
     hand_meshes_from_msg,
     hand_surfels_from_msg,
     instant_msg,
@@ -310,13 +311,17 @@ class FitStage:
     ----------
     config : FitConfig (window >= 1)
     on_window : called with a one-line progress text after each fitted window
+    on_progress : called while a window fits, every `log_every` steps, with
+        :func:`dytact_core.stream.progress_values` plus ``window`` (its number)
     """
 
-    def __init__(self, config: Any, on_window: Callable[[str], None] | None = None) -> None:
+    def __init__(self, config: Any, on_window: Callable[[str], None] | None = None,
+                 on_progress: Callable[[dict], None] | None = None) -> None:
         if config.window < 1:
             raise ConfigError(f"fit stage: window must be >= 1 for a stream, got {config.window}")
         self.config = config
         self.on_window = on_window
+        self.on_progress = on_progress
         self.fitter = None
         self.stamps: list[int] = []
         self.reported = 0
@@ -328,7 +333,8 @@ class FitStage:
 
         if self.fitter is None:
             points, colors = assembler.object_points
-            self.fitter = StreamingFitter(assembler.cameras, points, colors, self.config, source="stream")
+            self.fitter = StreamingFitter(assembler.cameras, points, colors, self.config, source="stream",
+                                          on_progress=self._progress if self.on_progress else None)
         self.stamps.append(int(frame.stamp_ns))
         return self._publish(self.fitter.add_frame(frame, mano), assembler)
 
@@ -341,6 +347,9 @@ class FitStage:
         """Stop a fit in progress (from another thread): the fitting call raises FitError."""
         if self.fitter is not None:
             self.fitter.cancel()
+
+    def _progress(self, values: dict) -> None:
+        self.on_progress({**values, "window": len(self.fitter.reports) + 1})
 
     def _publish(self, results: list, assembler: FrameAssembler) -> Published:
         import torch
@@ -552,6 +561,21 @@ def bag_inputs(reader: BagReader, masks: str = "auto") -> Inputs:
     return inputs
 
 
+PROGRESS_PERIOD_S = 10.0  # seconds between `process`'s progress lines while a window fits
+
+
+def progress_lines(log: Callable[[str], None], period: float) -> Callable[[dict], None]:
+    """An `on_progress` for :class:`FitStage` that logs a line (step, loss, PSNR, ETA) every `period` seconds."""
+    last = [time.monotonic()]
+
+    def report(values: dict) -> None:
+        now = time.monotonic()
+        if now - last[0] >= period and values["step"] < values["iterations"]:
+            last[0] = now
+            log(progress_text(values))
+    return report
+
+
 def _refuse_output(out: Path) -> None:
     """`process` and `replay` never replace an output (they have no --overwrite)."""
     if out.exists() or out.is_symlink():
@@ -578,7 +602,7 @@ def process(
     _refuse_output(out)
     contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir,
                            config.readout, config.readout_extent, config.readout_min_opacity, config.hand_readout)
-    fit = FitStage(config, on_window=log)
+    fit = FitStage(config, on_window=log, on_progress=progress_lines(log, PROGRESS_PERIOD_S))
     with atomic_output(out, inputs=[bag]) as staged, BagReader(bag) as reader, BagWriter(staged) as writer:
         inputs = bag_inputs(reader)
         assembler = FrameAssembler(inputs, epsilon_ns=epsilon_ns)

@@ -30,7 +30,7 @@ import time
 from typing import Any, Sequence
 
 from .bag import BagWriter, is_latched
-from .messages import CONFIG_METADATA, CONTACT_ACCUMULATED, CONTACT_INSTANT, OUTPUT_TOPICS
+from .messages import CONFIG_METADATA, CONTACT_ACCUMULATED, CONTACT_INSTANT, DIAGNOSTICS, OUTPUT_TOPICS, is_progress
 from .msgdefs import canonical_cdr, message_class
 from .node_base import DytactNode, Param, at_least, one_of, positive, run_node
 from .qos import CONTACT_END_OF_STREAM, topic_qos
@@ -57,6 +57,7 @@ PARAMS = (
     Param("flush_period", 0.5, "seconds between flushes to the file (> 0)", positive),
     Param("stamp", "header", "log time: header stamp or receive time", one_of("header", "receive")),
     Param("stop_on_end", False, "finish after /dytact/contact/end_of_stream"),
+    Param("record_progress", False, "also record the fitting node's dytact/fit/progress statuses on /diagnostics"),
     Param("settle", 0.5, "seconds without a message before finishing at the end of stream", at_least(0.0)),
     Param("end_grace", 5.0, "seconds after the end of stream and the last message to give up waiting for the "
           "last frame",
@@ -132,6 +133,8 @@ class RecorderNode(DytactNode):
         from rclpy.serialization import deserialize_message
 
         msg = deserialize_message(data, cls)
+        if topic == DIAGNOSTICS and not self.param("record_progress") and is_progress(msg):
+            return  # fit progress is for watching, not part of the result (and its timing varies)
         # DDS bytes may be over-long with uninitialized padding; store the canonical CDR (as BagWriter.write).
         data = canonical_cdr(msg, data)
         stamp = _header_stamp(msg) if self.param("stamp") == "header" else None

@@ -356,6 +356,39 @@ def test_streaming_fit_can_be_cancelled(tiny_capture):
     assert fitter.state.window_step < 10_000  # stopped long before the window was done
 
 
+def test_streaming_fit_reports_progress_with_an_eta(tiny_capture):
+    from dytact_core.capture import MANO_FIELDS
+    from dytact_core.fit import preset
+    from dytact_core.stream import StreamingFitter
+
+    cap = tiny_capture
+    seen = []
+    fitter = StreamingFitter(cap.cameras, cap.object_points, cap.object_colors,
+                             preset("tiny", iterations=10, log_every=5, window=2, threads=1), on_progress=seen.append)
+    for j in range(2):
+        fitter.add_frame(cap.frames[j], {s: {k: getattr(m, k)[j] for k in MANO_FIELDS} for s, m in cap.hands.items()})
+    assert [(v["start"], v["stop"], v["step"], v["iterations"]) for v in seen] == [(0, 2, 5, 10), (0, 2, 10, 10)]
+    first, last = seen
+    assert first["eta_s"] > 0 and last["eta_s"] == 0 and 0 < first["seconds"] <= last["seconds"]
+    assert np.isfinite(last["loss"]) and last["psnr"] > 0 and last["surfels"] == fitter.state.model.num_surfels()
+    # What the fitting node logs and publishes on /diagnostics.
+    from dytact_nodes.messages import is_progress, progress_msg, progress_text
+
+    values = {**last, "window": 1}
+    assert progress_text(values).startswith("window 1 (frames 0-1): step 10/10, loss ")
+    msg = progress_msg(values, 7)
+    assert is_progress(msg) and not is_progress(diagnostics_msg({"window": "1"}, 7, "w"))
+    status = msg.status[0]
+    assert status.name == "dytact/fit/progress" and {kv.key for kv in status.values} >= {"step", "eta_s", "psnr"}
+    assert diagnostics_values(msg) == []  # the per-window reports stay apart
+
+
+def test_format_seconds():
+    from dytact_core.fit.window import format_seconds
+
+    assert [format_seconds(x) for x in (4.4, 65, 3725, float("nan"))] == ["4 s", "1 min 05 s", "1 h 02 min", "?"]
+
+
 def test_the_recorder_knows_the_type_of_every_output_topic():
     from dytact_nodes.messages import OUTPUT_TOPICS
     from dytact_nodes.recorder import OUTPUT_TYPES
