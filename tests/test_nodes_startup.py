@@ -19,7 +19,8 @@ from dytact_nodes.capture_bag import camera_topics
 from dytact_nodes.demo import SAMPLE, synthetic_bag
 from dytact_nodes.messages import CONTACT_INSTANT
 from dytact_nodes.pipeline import node_command
-from dytact_nodes.wiring import ARGUMENTS, EXECUTABLES, NODE_NAMES, START_ORDER, node_parameters, resolve_arguments
+from dytact_nodes.wiring import (ARGUMENTS, EXECUTABLES, NODE_NAMES, PARAMS_FILE, START_ORDER, node_parameters,
+                                  resolve_arguments)
 from ros_isolation import ros_domain  # noqa: F401  (the fixture: a ROS domain of this test's own)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -115,7 +116,8 @@ def test_launch_file_gives_the_nodes_the_shared_parameters(monkeypatch, given):
     assert [(n.kwargs["executable"], n.kwargs["name"]) for n in nodes] == [(EXECUTABLES[r], NODE_NAMES[r])
                                                                            for r in want]
     for node, role in zip(nodes, want):
-        assert node.kwargs["parameters"] == [want[role]], role
+        # The shipped parameters file first (every default), then the arguments' values.
+        assert node.kwargs["parameters"] == [str(PARAMS_FILE), want[role]], role
     assert ("play" in want) == bool(given.get("bag")) and ("record" in want) == (given.get("record") != "false")
 
 
