@@ -437,7 +437,8 @@ def fit_many(
     resources : per task: Resources, or "num_cpus=1" style items / a mapping (see :func:`parse_resources`)
     max_retries : retries of a task that raises or whose worker dies (input errors are not retried)
     overwrite : redo finished captures too (each replaced atomically)
-    progress : print a progress line to stderr on every change
+    progress : print a progress line to stderr on every change, and a summary at the end
+        (failed captures are listed on stderr either way)
     runner : replaces :func:`run_capture` (same arguments), e.g. to inject failures in tests
 
     Returns
@@ -481,10 +482,10 @@ def fit_many(
         print(f"batch: {len(report.done)} done, {len(report.skipped)} skipped (finished before), "
               f"{len(report.failed)} failed in {_clock(report.seconds)}; report {report.report_path}",
               file=sys.stderr, flush=True)
-        for c in report.captures:
-            if c.status == "failed":
-                print(f"  failed: {c.name} ({c.source}) after {c.attempts} attempt(s): {c.error}",
-                      file=sys.stderr, flush=True)
+    for c in report.captures:  # failures are always told, progress or not
+        if c.status == "failed":
+            print(f"  failed: {c.name} ({c.source}) after {c.attempts} attempt(s): {c.error}",
+                  file=sys.stderr, flush=True)
     return report
 
 

@@ -208,14 +208,24 @@ def test_chunks_cover_every_frame_once_and_stay_near_the_sequential_fit(cluster,
     assert late["face_f1"] >= 0.8, late
 
 
-def test_cli_reports_failures_and_refuses_bad_options(cluster, captures, tmp_path, capsys):
+def test_cli_fits_a_bag_and_reports_a_bad_capture(cluster, captures, sequential, tmp_path, capsys):
+    from dytact_nodes.capture_bag import capture_dir_to_bag
+
+    bag = capture_dir_to_bag(captures["c0"], tmp_path / "bagged.mcap")
     bad = tmp_path / "bad"
     bad.mkdir()
     (bad / "capture.json").write_text("{}")
     out = tmp_path / "fits"
-    assert main(["batch", str(bad), "--out", str(out), "--max-retries", "0", *FIT_ARGS]) == 1
+    assert main(["batch", str(bad), str(bag), "--out", str(out), "--max-retries", "0", "--quiet", *FIT_ARGS]) == 1
     err = capsys.readouterr().err
     assert "failed: bad" in err and "field 'format'" in err
+    # The bag is converted on the worker and fitted: what `dytact bag to-capture` then `dytact fit` write
+    # (not c0's fit: the bag carries the object cloud in float32), its summary naming the bag.
+    assert main(["bag", "to-capture", str(bag), str(tmp_path / "bagged")]) == 0
+    assert main(["fit", str(tmp_path / "bagged"), "--out", str(tmp_path / "ref"), *FIT_ARGS]) == 0
+    got, want = load_contacts(out / "bagged" / "contacts.npz"), load_contacts(tmp_path / "ref" / "contacts.npz")
+    assert all(np.array_equal(got[k], want[k]) for k in want)
+    assert json.loads((out / "bagged" / "summary.json").read_text())["capture"] == str(bag)
     assert main(["batch", str(captures["c0"]), "--out", str(out), "--resources", "num_cpus=x"]) == 2
     assert "--resources' num_cpus='x' is not a number" in capsys.readouterr().err
     assert main(["batch", str(captures["c0"]), str(captures["c0"]), "--out", str(out)]) == 2
