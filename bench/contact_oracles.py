@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         seconds = time.perf_counter() - t0
         if args.save is not None:
             save_checkpoint(state, args.save)
-    views = heldout_metrics(state.model, capture, backend=state.config.backend)
+    views = heldout_metrics(state.model, capture, backend=state.config.backend, convention=state.config.convention)
     t0 = time.perf_counter()
     config = state.config.override(**parse_overrides(args.readout))
     result = decomposition(capture, state.model, config, rendered=not args.no_render,

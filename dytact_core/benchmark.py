@@ -133,7 +133,8 @@ def view_panel(state, capture: Capture, frame: int) -> np.ndarray:
     cams = gt.heldout_cameras
     viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
     Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
-    renders = render_views(state.model, frame, viewmats, Ks, cams[0].width, cams[0].height).numpy()
+    renders = render_views(state.model, frame, viewmats, Ks, cams[0].width, cams[0].height,
+                           backend=state.config.backend, convention=state.config.convention).cpu().numpy()
     truth = np.concatenate(gt.heldout_images[frame], axis=1)
     pred = np.concatenate([(r * 255).round().astype(np.uint8) for r in renders], axis=1)
     return np.concatenate([truth, pred], axis=0)
@@ -177,7 +178,7 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tu
         seconds = time.perf_counter() - t0
         pred = {s: a.per_vertex for s, a in result.accumulated.items()}
         m = contact_metrics(pred, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
-        views = heldout_metrics(result.state.model, capture, backend=cfg.backend)
+        views = heldout_metrics(result.state.model, capture, backend=cfg.backend, convention=cfg.convention)
         model = result.state.model
         maps = oracle_maps(capture, model, cfg, readouts=("DyTact",))["DyTact"]
         stats = surfel_statistics(capture, model, frames=list(range(0, capture.num_frames, STATS_EVERY)),

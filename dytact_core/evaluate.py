@@ -125,8 +125,10 @@ def heldout_metrics(
     frames: Sequence[int] | None = None,
     image_scale: float = 1.0,
     backend: str = "auto",
+    convention: str | None = None,
 ) -> dict[str, float]:
-    """Mean PSNR and SSIM of the model rendered from the held-out cameras.
+    """Mean PSNR and SSIM of the model rendered from the held-out cameras (rendered with the
+    fit's `backend` and `convention`).
 
     Targets are the held-out images with the background (mask 0) set black,
     as the model is rendered on black.
@@ -144,7 +146,7 @@ def heldout_metrics(
     Ks_t = torch.from_numpy(Ks).float()
     psnrs, ssims = [], []
     for j in frames:
-        renders = render_views(model, j, viewmats, Ks_t, w, h, backend=backend).numpy()
+        renders = render_views(model, j, viewmats, Ks_t, w, h, backend=backend, convention=convention).cpu().numpy()
         for c in range(len(cams)):
             target = gt.heldout_images[j][c].astype(np.float64) / 255.0
             if gt.heldout_masks is not None:

@@ -352,3 +352,20 @@ def test_paper_preset_runs_a_few_steps(tiny_capture):
     assert state.window_step == 3 and len(state.history) == 3
     assert all(np.isfinite(r["loss"]) for r in state.history)
     assert state.model.refine is not None and state.model.num_surfels() >= 5 * state.model.hands["right"].num_faces
+
+
+@pytest.mark.parametrize("convention", [None, "gsplat"])
+def test_fit_renders_with_the_configured_convention(tiny_capture, monkeypatch, convention):
+    import dytact_core.fit.window as window
+    from dytact_core.render import rasterize
+
+    seen = []
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("convention"))
+        return rasterize(*args, **kwargs)
+
+    monkeypatch.setattr(window, "rasterize", spy)
+    cfg = preset("tiny", iterations=2, threads=1, convention=convention, retrack=())
+    fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), progress=False)
+    assert seen and set(seen) == {convention}

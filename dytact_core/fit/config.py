@@ -110,6 +110,12 @@ class FitConfig:
         faces the object, so cameras rarely see it: there the corrected mesh
         is the better estimate, and the surfels' free offsets only add noise
     backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
+    convention : the rendering function (dytact_core.render): None (default:
+        "projected" on the CPU backends, "gsplat" on the gsplat backend),
+        "projected" or "gsplat" (gsplat's exactly, on every backend). On the
+        benchmark's sphere and handover, one fit each, "gsplat" on CPU gave
+        1.3-1.6 dB lower held-out PSNR and lower contact F1 with these
+        defaults, which were tuned on "projected"
     device : torch device string
     seed : seeds the initialisation, the frame/camera sampling and the splits
     threads : torch intra-op threads (0 = leave torch's default)
@@ -146,6 +152,7 @@ class FitConfig:
     losses: LossWeights = field(default_factory=LossWeights)
     density: DensityConfig = field(default_factory=DensityConfig)
     backend: str = "auto"
+    convention: str | None = None
     device: str = "cpu"
     seed: int = 0
     threads: int = 0
@@ -180,6 +187,9 @@ class FitConfig:
                               f"{self.readout_min_opacity!r}")
         if self.backend not in ("auto", "cpu", "torch", "gsplat"):
             raise ConfigError(f"FitConfig: field 'backend' must be auto|cpu|torch|gsplat, got {self.backend!r}")
+        if self.convention not in (None, "projected", "gsplat"):
+            raise ConfigError(f"FitConfig: field 'convention' must be projected|gsplat (or null), got "
+                              f"{self.convention!r}")
         if len(self.background) != 3:
             raise ConfigError(f"FitConfig: field 'background' must have 3 values, got {self.background!r}")
 

@@ -376,7 +376,8 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
 
     def score() -> float:
         with torch.no_grad():
-            render = render_views(model, frame, data.viewmats[views], Ks, w, h, config.background, config.backend)
+            render = render_views(model, frame, data.viewmats[views], Ks, w, h, config.background, config.backend,
+                                  config.convention)
             return float((render - target.to(render)).abs().mean())
     return score
 
@@ -488,7 +489,8 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     viewmats, Ks = data.viewmats[cams].to(cfg.device), data.Ks[cams].to(cfg.device)
     bg = torch.tensor(cfg.background, dtype=torch.float32, device=cfg.device)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                    viewmats, Ks, data.width, data.height, background=bg, backend=cfg.backend)
+                    viewmats, Ks, data.width, data.height, background=bg, backend=cfg.backend,
+                    convention=cfg.convention)
     target = data.images[frame, cams].to(cfg.device)
 
     # -- losses -----------------------------------------------------------------------
@@ -605,12 +607,14 @@ def render_views(
     height: int,
     background: Sequence[float] = (0.0, 0.0, 0.0),
     backend: str = "auto",
+    convention: str | None = None,
 ) -> Tensor:  # [C, H, W, 3]
     """Colour images of the fitted scene at `frame` from arbitrary cameras, clipped to [0, 1]."""
     scene = model.scene(frame)
     bg = torch.tensor(background, dtype=scene.means.dtype)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                    viewmats.to(scene.means), Ks.to(scene.means), width, height, background=bg, backend=backend)
+                    viewmats.to(scene.means), Ks.to(scene.means), width, height, background=bg, backend=backend,
+                    convention=convention)
     return out.colors.clamp(0, 1)
 
 
