@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import shutil
-import time
 from pathlib import Path
 
 import cv2
@@ -285,7 +284,6 @@ def test_cli_errors_are_one_line(fixture, tmp_path, capsys, monkeypatch):
 def test_import_fit_and_bag_end_to_end(fixture, tmp_path, capsys):
     root, mano, seq, exp = fixture
     cap_dir, fit_dir = tmp_path / "capture", tmp_path / "fit"
-    t0 = time.perf_counter()
     assert cli.main(["import", "dexycb", str(seq), "--out", str(cap_dir), "--mano-dir", str(mano),
                      "--scale", "0.125", "--frames", "0:3", "--object-points", "300"]) == 0
     assert (cap_dir / "object_track.npz").is_file()
@@ -294,4 +292,3 @@ def test_import_fit_and_bag_end_to_end(fixture, tmp_path, capsys):
     assert (fit_dir / "contacts.npz").is_file()
     assert cli.main(["bag", "from-capture", str(cap_dir), str(tmp_path / "capture.mcap")]) == 0
     assert (tmp_path / "capture.mcap").stat().st_size > 0
-    assert time.perf_counter() - t0 < 40

@@ -97,6 +97,13 @@ def test_cli_import_then_fit(fixture, tmp_path):
                      "--frames", "0:2", "--object-points", "200"]) == 0
     assert cli.main(["fit", str(out), "--out", str(tmp_path / "fit"), "--preset", "tiny", "--iterations", "4",
                      "--mano-dir", str(mano)]) == 0
+    assert (tmp_path / "fit" / "contacts.npz").is_file()
+    assert cli.main(["bag", "from-capture", str(out), str(tmp_path / "capture.mcap")]) == 0
+    from dytact_nodes.bag import BagReader
+    from dytact_nodes.capture_bag import read_capture
+
+    with BagReader(tmp_path / "capture.mcap") as bag:
+        assert read_capture(bag).capture.num_frames == 2
 
 
 def test_handmade_fixture(tmp_path, fixture):
