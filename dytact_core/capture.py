@@ -200,6 +200,12 @@ class Capture:
     object_points : (M, 3) float64 object initialization points (world, first frame)
     object_colors : (M, 3) uint8 RGB, or None
     gt : GroundTruth or None
+    object_poses : (T, 4, 4) float64 object -> world pose per frame from the
+        dataset (an importer's ``object_track.npz``), or None; the fit starts
+        each frame's object pose from it where `object_pose_valid` is True.
+        Only the motion relative to the first frame is used (the object
+        points are in the world at the first frame)
+    object_pose_valid : (T,) bool, or None with `object_poses`
     meta : JSON-serializable dict (scenario, units, provenance)
     source : where the capture was loaded from (used in error messages)
     """
@@ -210,6 +216,8 @@ class Capture:
     object_points: np.ndarray
     object_colors: np.ndarray | None = None
     gt: GroundTruth | None = None
+    object_poses: np.ndarray | None = None
+    object_pose_valid: np.ndarray | None = None
     meta: dict = field(default_factory=dict)
     source: str = field(default=_IN_MEMORY, compare=False, repr=False)
 
@@ -286,6 +294,8 @@ class Capture:
             object_points=self.object_points,
             object_colors=self.object_colors,
             gt=None if self.gt is None else self.gt.subset(fidx),
+            object_poses=None if self.object_poses is None else self.object_poses[fidx],
+            object_pose_valid=None if self.object_pose_valid is None else self.object_pose_valid[fidx],
             meta=dict(self.meta),
             source=self.source,
         )
@@ -341,6 +351,8 @@ class Capture:
                 raise CaptureError(f"{src}/mano.npz: hand stored under {side!r} has field 'side' = {seq.side!r}")
             seq.validate(self.num_frames, f"{src}/mano.npz")
         _check_points(self.object_points, self.object_colors, f"{src}/object_init.ply")
+        if self.object_poses is not None or self.object_pose_valid is not None:
+            _check_object_track(self.object_poses, self.object_pose_valid, self.num_frames, f"{src}/{OBJECT_TRACK}")
         if self.gt is not None:
             _validate_gt(self.gt, self.num_frames, src)
         try:
@@ -370,6 +382,22 @@ def _check_points(points: np.ndarray, colors: np.ndarray | None, where: str) -> 
         if not isinstance(colors, np.ndarray) or colors.shape != points.shape or colors.dtype != np.uint8:
             raise CaptureError(f"{where}: field 'colors' must be uint8 {points.shape}, got "
                                f"{getattr(colors, 'shape', None)} {getattr(colors, 'dtype', None)}")
+
+
+OBJECT_TRACK = "object_track.npz"  # optional: the dataset's per-frame object poses (importers write it)
+
+
+def _check_object_track(poses: np.ndarray | None, valid: np.ndarray | None, T: int, where: str) -> None:
+    if poses is None or valid is None:
+        raise CaptureError(f"{where}: fields 'poses' and 'valid' come together, got only one")
+    if np.shape(poses) != (T, 4, 4) or np.shape(valid) != (T,) or np.asarray(valid).dtype != bool:
+        raise CaptureError(f"{where}: expected poses (T={T}, 4, 4) and bool valid (T,), got {np.shape(poses)} "
+                           f"and {np.shape(valid)} {np.asarray(valid).dtype}")
+    for t in np.flatnonzero(valid):
+        P = poses[t]
+        if not np.all(np.isfinite(P)) or not np.allclose(P[3], [0, 0, 0, 1]) or not np.allclose(
+                P[:3, :3] @ P[:3, :3].T, np.eye(3), atol=1e-6) or np.linalg.det(P[:3, :3]) <= 0:
+            raise CaptureError(f"{where}: field 'poses' at frame {t} is not a rigid transform: {P.tolist()}")
 
 
 def _validate_gt(gt: GroundTruth, T: int, src: str) -> None:
@@ -606,6 +634,9 @@ def save_capture(capture: Capture, directory: str | Path) -> Path:
     mano = {f"{s}_{k}": getattr(m, k) for s, m in capture.hands.items() for k in MANO_FIELDS}
     write_npz(root / "mano.npz", mano)
     write_ply(root / "object_init.ply", capture.object_points, capture.object_colors)
+    if capture.object_poses is not None:
+        write_npz(root / OBJECT_TRACK, {"poses": np.asarray(capture.object_poses, dtype=np.float64),
+                                        "valid": np.asarray(capture.object_pose_valid, dtype=bool)})
     if capture.gt is not None:
         _save_gt(capture.gt, root)
     return root
@@ -728,8 +759,16 @@ def load_capture(directory: str | Path, load_gt: bool = True) -> Capture:
     hands = {side: _mano_from(arrays, side, "", mano_path) for side in header["hands"]}
     points, colors = read_ply(root / "object_init.ply")
     gt = _load_gt(root, len(frames)) if header["has_gt"] and load_gt else None
+    poses = valid = None
+    if (root / OBJECT_TRACK).is_file():
+        track = read_npz(root / OBJECT_TRACK)
+        for key in ("poses", "valid"):
+            if key not in track:
+                raise CaptureError(f"{root / OBJECT_TRACK}: field {key!r} is missing (have {sorted(track)})")
+        poses, valid = track["poses"], track["valid"]
     capture = Capture(cameras=cameras, frames=frames, hands=hands, object_points=points,
-                      object_colors=colors, gt=gt, meta=header.get("meta", {}), source=str(root))
+                      object_colors=colors, gt=gt, object_poses=poses, object_pose_valid=valid,
+                      meta=header.get("meta", {}), source=str(root))
     capture.validate()
     return capture
 

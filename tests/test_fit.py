@@ -369,3 +369,76 @@ def test_fit_renders_with_the_configured_convention(tiny_capture, monkeypatch, c
     cfg = preset("tiny", iterations=2, threads=1, convention=convention, retrack=())
     fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), progress=False)
     assert seen and set(seen) == {convention}
+
+
+def _with_true_track(capture, valid):
+    """`capture` carrying its ground-truth object poses as a dataset's track (valid where `valid`)."""
+    import dataclasses
+
+    poses = np.array(capture.gt.object_poses, dtype=np.float64)
+    poses[~valid] = np.eye(4)
+    return dataclasses.replace(capture, object_poses=poses, object_pose_valid=valid)
+
+
+def _pose_error_mm(model, capture, frame):
+    """Distance between where the fitted pose and the true pose move the object's frame-0 centroid."""
+    gt = capture.gt
+    c = gt.object_vertices.mean(0)
+    at0 = gt.object_poses[0][:3, :3] @ c + gt.object_poses[0][:3, 3]
+    fitted = model.objects[0].pose_matrix(frame).detach().double().numpy()
+    true = gt.object_poses[frame][:3, :3] @ c + gt.object_poses[frame][:3, 3]
+    return float(np.linalg.norm(fitted[:3, :3] @ at0 + fitted[:3, 3] - true)) * 1e3
+
+
+@pytest.fixture(scope="module")
+def moving_capture():
+    """A handover: the box moves by 110 mm at frame 3."""
+    return generate_capture(SynthConfig(object="box", scenario="handover", views=3, heldout_views=1, frames=8,
+                                        width=64, height=64, seed=2))
+
+
+def test_object_track_starts_the_object_poses(moving_capture):
+    from dytact_core.fit.window import _begin_window
+
+    T = moving_capture.num_frames
+    valid = np.ones(T, bool)
+    valid[5] = False  # a frame the dataset did not annotate: the usual candidates decide
+    cap = _with_true_track(moving_capture, valid)
+    cfg = preset("tiny", threads=1)
+    # The track comes with the prepared data; an untrained model's renders cannot judge the
+    # annotation, so a window's first choice takes it as it is.
+    state = init_state(cap, cfg)
+    data = FitData.from_capture(cap, cfg)
+    _begin_window(state, 0, T, data)
+    assert max(_pose_error_mm(state.model, cap, j) for j in range(T) if valid[j]) < 1e-3  # float32 poses
+    # Re-tracking weighs it against the fitted pose: a pose moved off the track is put back.
+    from dytact_core.fit.window import retrack_objects
+
+    with torch.no_grad():
+        state.model.objects[0].pose_trans[3] += torch.tensor([0.02, 0.0, 0.0]).to(state.model.objects[0].pose_trans)
+    retrack_objects(state, data, 0, T)
+    assert _pose_error_mm(state.model, cap, 3) < 1e-3
+    # Without the track, the same start is millimetres off where the box moves.
+    off = cfg.override(use_object_track=False)
+    state = init_state(cap, off)
+    _begin_window(state, 0, T, FitData.from_capture(cap, off))
+    assert max(_pose_error_mm(state.model, cap, j) for j in range(T)) > 1.0
+
+
+def test_object_track_round_trips_and_is_checked(tiny_capture, tmp_path):
+    from dytact_core.capture import load_capture, save_capture
+    from dytact_core.errors import CaptureError
+
+    valid = np.ones(tiny_capture.num_frames, bool)
+    valid[1] = False
+    cap = _with_true_track(tiny_capture, valid)
+    back = load_capture(save_capture(cap, tmp_path / "c"))
+    np.testing.assert_array_equal(back.object_poses, cap.object_poses)
+    np.testing.assert_array_equal(back.object_pose_valid, valid)
+    assert back.subset(frames=[0, 2]).object_poses.shape == (2, 4, 4)
+    bad = cap.object_poses.copy()
+    bad[3, :3, :3] *= 2.0
+    import dataclasses
+
+    with pytest.raises(CaptureError, match=r"object_track.npz: field 'poses' at frame 3 is not a rigid transform"):
+        dataclasses.replace(cap, object_poses=bad).validate()

@@ -88,6 +88,10 @@ class FitConfig:
         hand's shape parameters (betas) for the whole sequence (default True;
         without hand_pose_refine the tracked MANO is used as it is)
     object_surfels : how many object init points to keep (random subset), 0 = all
+    use_object_track : start each frame's object pose also from the capture's own
+        object poses (``Capture.object_poses``, which importers take from the
+        dataset's annotation) where it has them; the training images choose
+        between them and the other candidates (default True)
     object_follow_distance : a new frame's object pose follows the rigid motion of
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
     retrack : fractions of a window's steps at which every frame's object pose is
@@ -140,6 +144,7 @@ class FitConfig:
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01
+    use_object_track: bool = True
     retrack: tuple[float, ...] = (0.3, 0.6)
     cameras_per_step: int = 0
     image_scale: float = 1.0

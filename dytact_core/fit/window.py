@@ -55,6 +55,9 @@ class FitData:
     images : [T, C, H, W, 3] float32 in [0, 1], background set to the config's
         colour where a mask says background; masks : [T, C, H, W, 1] or None;
     viewmats : [C, 4, 4]; Ks : [C, 3, 3] (scaled with the images).
+    object_track : [T, 4, 4] float64 motion of the first object from frame 0
+        to each frame, from the capture's ``object_poses``, NaN where the
+        capture has none (None: no track, or ``use_object_track`` off)
     """
 
     images: Tensor
@@ -64,6 +67,13 @@ class FitData:
     width: int
     height: int
     stamps_ns: np.ndarray
+    object_track: np.ndarray | None = None
+
+    def track_pose(self, frame: int) -> np.ndarray | None:
+        """The first object's pose at `frame` relative to frame 0 from the capture's track, or None."""
+        if self.object_track is None or frame >= len(self.object_track) or np.isnan(self.object_track[frame, 0, 0]):
+            return None
+        return self.object_track[frame]
 
     @classmethod
     def from_capture(cls, capture: Capture, config: FitConfig) -> "FitData":
@@ -101,7 +111,19 @@ class FitData:
             width=width,
             height=height,
             stamps_ns=capture.stamps_ns,
+            object_track=_relative_track(capture) if config.use_object_track else None,
         )
+
+
+def _relative_track(capture: Capture) -> np.ndarray | None:
+    """The capture's object poses as motions from frame 0 (the object points' frame), NaN where unknown."""
+    if capture.object_poses is None or not capture.object_pose_valid[0]:
+        return None  # without frame 0's pose the motions cannot be anchored to the object points
+    inv0 = np.linalg.inv(capture.object_poses[0])
+    out = np.full((capture.num_frames, 4, 4), np.nan)
+    for t in np.flatnonzero(capture.object_pose_valid):
+        out[t] = capture.object_poses[t] @ inv0
+    return out
 
 
 def _resize(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -319,8 +341,9 @@ def _begin_window(state: FitState, start: int, stop: int, data: FitData | None =
     for j in range(max(start, state.fitted_until, 1), stop):
         state.model.init_hand_pose_from_previous(j)
         score = None if data is None else _image_error(state.model, data, j, cfg)
-        for obj in state.model.objects:
-            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score)
+        for k, obj in enumerate(state.model.objects):
+            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score,
+                             track=data.track_pose(j) if data is not None and k == 0 else None)
     state.fitted_until = max(state.fitted_until, stop)
     state.window = (start, stop)
     state.window_step = 0
@@ -350,8 +373,9 @@ def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> No
     cfg = state.config
     for j in range(max(start, 1), stop):
         score = _image_error(state.model, data, j, cfg)
-        for obj in state.model.objects:
-            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True)
+        for k, obj in enumerate(state.model.objects):
+            init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True,
+                             track=data.track_pose(j) if k == 0 else None)
     _clear_pose_moments(state)
 
 
@@ -384,7 +408,8 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
 
 @torch.no_grad()
 def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float,
-                     score: Callable[[], float] | None = None, keep_current: bool = False) -> None:
+                     score: Callable[[], float] | None = None, keep_current: bool = False,
+                     track: np.ndarray | None = None) -> None:
     """Frame `frame`'s object pose from the previous frame's (the paper's initialisation),
     carried along by a tracked hand that holds it.
 
@@ -407,16 +432,27 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     With `keep_current` (and `score`), the frame's current pose is a candidate
     too: re-tracking a frame that has been fitted keeps its pose unless a
     pose carried from the previous frame renders closer.
+    `track` (4 x 4, the capture's own pose of the object at `frame` relative
+    to frame 0, from a dataset's annotation) is taken as it is when a frame's
+    pose is first chosen: an untrained model's renders cannot judge it (on a
+    handover they preferred poses 5 mm off the true one). When re-tracking
+    (`keep_current`) it is one more candidate, judged by the fitted model.
     """
     current = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
     obj.init_pose_from_previous(frame)
-    if follow_distance <= 0:
+    tracked = None if track is None else (
+        matrix_to_quat(torch.from_numpy(np.ascontiguousarray(track[:3, :3]))).to(obj.pose_quats),
+        torch.from_numpy(np.ascontiguousarray(track[:3, 3])).to(obj.pose_trans))
+    if tracked is not None and not keep_current:
+        obj.pose_quats[frame], obj.pose_trans[frame] = tracked
+        return
+    if follow_distance <= 0 and tracked is None:
         return
     surfels = obj.world(frame - 1)[0].double().numpy()
     centre = surfels.mean(0)
     tree = cKDTree(surfels)
     candidates = []
-    for side in model.sides:
+    for side in (model.sides if follow_distance > 0 else ()):
         prev = model.hand_vertices(side, frame - 1).double().numpy()
         cur = model.hand_vertices(side, frame).double().numpy()
         near = tree.query(prev)[0] < follow_distance
@@ -433,7 +469,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
                 continue
         candidates.append((int(near.sum()), R, t))
     keep_current = keep_current and score is not None
-    if not candidates and not keep_current:
+    if not candidates and not keep_current and tracked is None:
         return
     pose = obj.pose_matrix(frame - 1).double().numpy()
     copied = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
@@ -444,7 +480,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     if score is None:
         best = moved_poses[0]  # the hand with the most vertices at the object
     else:
-        options = ([current] if keep_current else []) + [copied] + moved_poses
+        options = ([current] if keep_current else []) + [copied] + moved_poses + ([tracked] if tracked else [])
         errors = []
         for q, t in options:
             obj.pose_quats[frame], obj.pose_trans[frame] = q, t

@@ -130,7 +130,8 @@ def assemble(
         "units": "metres, nanoseconds",
     }
     capture = Capture(cameras=out_cams, frames=frames, hands=hands, object_points=points, object_colors=colors,
-                      meta=meta)
+                      object_poses=np.asarray(track.poses, dtype=np.float64),
+                      object_pose_valid=np.asarray(track.valid, dtype=bool), meta=meta)
     capture.validate()
     return Imported(capture=capture, track=track)
 
