@@ -63,7 +63,7 @@ PARAMS = (
     Param("device", "cpu", "torch device"),
     Param("mano_dir", "", "folder with MANO_*.pkl ('' : the built-in procedural hand)"),
     Param("seed", 0, "random seed", at_least(0)),
-    Param("threads", 0, "torch threads (0: torch's default)", at_least(0)),
+    Param("threads", 0, "torch threads (0: the preset's; cpu and tiny use 1)", at_least(0)),
     Param("overrides", "{}", "JSON object of further FitConfig fields, e.g. {\"density.enabled\": false}"),
     Param("cameras", [], "camera names in order (empty: discover /capture/<cam>/image_raw)"),
     Param("hands", [], "hand sides (empty: discover /hand/<side>/mano)"),
@@ -149,7 +149,9 @@ class FitNode(DytactNode):
 
         extra = json.loads(self.param("overrides") or "{}")
         changes = dict(window=self.param("window"), stride=self.param("stride"), device=self.param("device"),
-                       seed=self.param("seed"), threads=self.param("threads"), **extra)
+                       seed=self.param("seed"), **extra)
+        if self.param("threads"):  # 0 keeps the preset's (cpu, tiny: 1 thread, several times faster here)
+            changes["threads"] = self.param("threads")
         if self.param("iterations"):
             changes["iterations"] = self.param("iterations")
         if self.param("mano_dir"):

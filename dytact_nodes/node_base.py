@@ -228,20 +228,32 @@ def run_node(
     take precedence over ``--ros-args -p`` values of the same parameter.
     """
     import rclpy
+    from rclpy._rclpy_pybind11 import RCLError
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     from rclpy.utilities import remove_ros_args
 
     from dytact_core.errors import DytactError
 
     argv = list(sys.argv if argv is None else argv)
+    prog = argv[0] if argv else "node"
+    try:
+        plain = remove_ros_args(argv)[1:]
+    except RCLError as exc:  # unparsable --ros-args (a -p value that is not YAML, an unknown flag)
+        print(f"{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     parser = argparse.ArgumentParser(prog=argv[0] if argv else None, description=description,
                                      epilog=parameters_help(params) if params else None,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     if add_arguments:
         add_arguments(parser)
-    args = parser.parse_args(remove_ros_args(argv)[1:])
+    args = parser.parse_args(plain)
     params = overrides(args) if overrides else {}
-    rclpy.init(args=argv)
+    try:
+        rclpy.init(args=argv)
+    except RCLError as exc:  # unparsable --ros-args (a -p value that is not YAML, an unknown flag)
+        print(f"{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 2
     node = None
     executor = None
     code = 0
@@ -259,7 +271,10 @@ def run_node(
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except DytactError as exc:
-        print(f"{argv[0] if argv else 'node'}: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        code = 2
+    except ParameterException as exc:  # a parameter refused at start-up (range, type, a combination)
+        print(f"{prog}: error: {parameter_error(exc)}", file=sys.stderr)
         code = 2
     finally:
         if node is not None:
@@ -271,6 +286,14 @@ def run_node(
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def parameter_error(exc: Exception) -> str:
+    """rclpy's parameter exception as one line: the reason our check gave, or rclpy's own text."""
+    text = str(exc)
+    if "Reason: " in text:
+        text = text.split("Reason: ", 1)[1]
+    return text.rsplit(": ", 1)[0] if ": " in text else text
 
 
 def type_name(default: Any) -> str:

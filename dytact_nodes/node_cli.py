@@ -28,8 +28,8 @@ def _pipeline_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("bag", type=Path, help="input bag (.mcap file or rosbag2 folder)")
     p.add_argument("--out", required=True, type=Path, help="output bag (.mcap); must not exist")
     p.add_argument("--tau", type=float, default=None, help="contact threshold in metres (default 0.004)")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's; fix it to "
-                   "compare runs)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: the preset's, 1 for cpu "
+                   "and tiny; fix it to compare runs)")
     p.add_argument("--allow-drops", action="store_true",
                    help="exit 0 even when input frames never reach the output (default: exit 1)")
     add_fit_options(p)

@@ -61,7 +61,7 @@ dytact_fit:
     mano_dir: ''
     # random seed
     seed: 0
-    # torch threads (0: torch's default)
+    # torch threads (0: the preset's; cpu and tiny use 1)
     threads: 0
     # JSON object of further FitConfig fields, e.g. {"density.enabled": false}
     overrides: '{}'

@@ -67,7 +67,7 @@ ARGUMENTS = (
     Argument("device", "cpu", "torch device"),
     Argument("mano_dir", "", "folder with MANO_*.pkl ('' : the built-in procedural hand)"),
     Argument("seed", 0, "random seed of the fit"),
-    Argument("threads", 0, "torch threads of the fitting node (0: torch's default)"),
+    Argument("threads", 0, "torch threads of the fitting node (0: the preset's; cpu and tiny use 1)"),
     Argument("overrides", "{}", "JSON object of further FitConfig fields, e.g. {\"density.enabled\": false}"),
     Argument("tau", 0.004, "contact threshold in metres (> 0)"),
     Argument("readout", "disks", "contact readout: disks | centres"),

@@ -284,3 +284,32 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
         assert r.skipped == {} or not r.skipped
     assert 2 <= len(stamps) < 5 and stamps == sorted(stamps)
     assert np.all(np.diff(stamps) > 0)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["play", str(SAMPLE_BAG), "--ros-args", "-p", "rate:=fast"], "parameter 'rate' must be a number, got 'fast'"),
+    (["fit", "--ros-args", "-p", "window:=abc"], "Trying to set parameter 'window' to 'abc'"),
+    (["fit", "--ros-args", "-p", "stride:=20"], "parameter 'stride' must be <= window (8), got 20"),
+    (["fit", "--ros-args", "-p", "overrides:={bad"], "bad ROS arguments"),
+])
+def test_bad_node_parameters_exit_2_with_one_line(args, message, ros_domain):
+    res = subprocess.run([sys.executable, "-m", "dytact_nodes.cli", "node", *args], capture_output=True, text=True,
+                         timeout=120)
+    assert res.returncode == 2, res.stderr
+    assert message in res.stderr and "Traceback" not in res.stderr, res.stderr
+
+
+def test_fit_node_keeps_the_presets_thread_count(context):
+    from rclpy.parameter import Parameter
+
+    from dytact_core.fit import preset
+    from dytact_nodes.fit_node import FitNode
+
+    node = FitNode(context=context, parameter_overrides=[Parameter("preset", value="tiny")])
+    try:
+        assert node.config().threads == preset("tiny").threads == 1  # threads 0: the preset's
+        node.set_parameters([Parameter("threads", value=2)])
+        assert node.config().threads == 2
+    finally:
+        node.close()
+        node.destroy_node()
