@@ -109,6 +109,7 @@ def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool
                       f"(per vertex F1 {m['vertex_f1']:.3f})")
                 panels.append(heatmap_panel(side, capture.gt.accumulated[side], predicted[side], f1=m["f1"]))
                 record[f"{side}_f1"], record[f"{side}_iou"] = float(m["f1"]), float(m["iou"])
+                record[f"{side}_vertex_f1"] = float(m["vertex_f1"])
             heat = np.concatenate(panels, axis=0)
             cv2.imwrite(str(out_dir / "heatmap.png"), np.ascontiguousarray(heat[..., ::-1]))
             print(f"heatmap (ground truth top, DyTact bottom): {out_dir / 'heatmap.png'}")

@@ -154,6 +154,29 @@ def test_failed_process_leaves_no_output(tmp_path, tiny_bag):
         assert sorted(p.name for p in tmp_path.iterdir()) == ["one_frame.mcap"]
 
 
+def test_terminated_process_leaves_no_output(tmp_path, tiny_bag):
+    """SIGTERM (what `timeout`, systemd and batch schedulers send) cleans up like Ctrl-C."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out" / "contacts.mcap"
+    out.parent.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "dytact_nodes.cli", "process", str(tiny_bag), "--out", str(out),
+                             "--preset", "tiny", "--iterations", "100000"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while not any(out.parent.iterdir()) and time.monotonic() < deadline:  # the staged output exists: it is fitting
+        time.sleep(0.2)
+    assert any(out.parent.iterdir()), "process never started writing"
+    proc.send_signal(signal.SIGTERM)
+    text, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 130, text
+    assert "interrupted" in text and "Traceback" not in text
+    assert list(out.parent.iterdir()) == []
+
+
 @pytest.mark.parametrize("option, value", [("--rate", "0"), ("--rate", "-1"), ("--rate", "nan"), ("--rate", "inf"),
                                            ("--timeout", "-1"), ("--timeout", "0"), ("--timeout", "nan")])
 def test_replay_refuses_bad_rate_and_timeout_before_starting(tmp_path, tiny_bag, option, value, capsys):
