@@ -41,7 +41,7 @@ from typing import Any, Sequence
 
 from .bag import BagReader, is_latched
 from .messages import end_of_stream_msg
-from .msgdefs import message_class
+from .msgdefs import TF_MESSAGE, message_class
 from .node_base import DytactNode, Param, at_least, positive, run_node
 from .qos import END_OF_STREAM, topic_qos
 
@@ -83,7 +83,11 @@ class PlayerNode(DytactNode):
             try:
                 cls = message_class(info.type_name)
             except BagError:
-                self.get_logger().warning(f"skipping {topic!r}: no Python class for {info.type_name!r}")
+                if info.type_name == TF_MESSAGE:  # expected with the pip wheels: say so without alarm
+                    self.get_logger().info(f"not playing {topic!r}: this ROS install has no tf2_msgs (the pip "
+                                           "wheels ship none); the camera frames are on /capture/<cam>/extrinsics")
+                else:
+                    self.get_logger().warning(f"skipping {topic!r}: no Python class for {info.type_name!r}")
                 continue
             self.publishers_[topic] = self.create_publisher(cls, topic, topic_qos(topic))
         self.clock_pub = None
