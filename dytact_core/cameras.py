@@ -226,14 +226,11 @@ def save_cameras(cameras: Sequence[Camera], path: str | Path) -> None:
 
 def load_cameras(path: str | Path) -> list[Camera]:
     """Read cameras written by :func:`save_cameras`; errors name the file and field."""
+    from dytact_core.paths import read_json_object
+
     path = Path(path)
-    if not path.is_file():
-        raise CalibrationError(f"{path}: camera file does not exist")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CalibrationError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict) or not isinstance(data.get("cameras"), list):
+    data = read_json_object(path, CalibrationError, missing="camera file does not exist")
+    if not isinstance(data.get("cameras"), list):
         raise CalibrationError(f"{path}: expected an object with a 'cameras' list")
     cams = [Camera.from_dict(d, where=f"{path}: cameras[{i}]") for i, d in enumerate(data["cameras"])]
     names = [c.name for c in cams]

@@ -34,7 +34,7 @@ import numpy as np
 
 from dytact_core.cameras import Camera, load_cameras, save_cameras
 from dytact_core.errors import CalibrationError, CaptureError, CaptureWarning
-from dytact_core.paths import check_component
+from dytact_core.paths import check_component, read_json_object
 
 FORMAT_NAME = "dytact-capture"
 FORMAT_VERSION = 1
@@ -688,14 +688,7 @@ _HEADER_FIELDS = (
 
 def _read_header(root: Path) -> dict:
     path = root / "capture.json"
-    if not path.is_file():
-        raise CaptureError(f"{path}: file is missing")
-    try:
-        header = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CaptureError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(header, dict):
-        raise CaptureError(f"{path}: expected a JSON object, got {type(header).__name__}")
+    header = read_json_object(path, CaptureError)
     if header.get("format") != FORMAT_NAME:
         raise CaptureError(f"{path}: field 'format' is {header.get('format')!r}, expected {FORMAT_NAME!r}")
     if header.get("version") != FORMAT_VERSION:

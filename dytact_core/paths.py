@@ -15,7 +15,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Any, Iterator, Sequence
 
 from dytact_core.errors import ConfigError, DytactError
 
@@ -143,3 +143,19 @@ def _swap_in(new: Path, path: Path, staging: Path) -> None:
     except OSError:
         os.replace(old, path)
         raise
+
+
+def read_json_object(path: Path, error: type[DytactError] = DytactError, missing: str = "file is missing") -> dict[str, Any]:
+    """A file holding one JSON object; every problem raises `error` naming the file."""
+    import json
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: {missing}")
+    try:
+        data = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: expected a JSON object, got {type(data).__name__}")
+    return data

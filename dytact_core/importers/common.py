@@ -13,7 +13,6 @@ Conventions of the capture format (what the importers convert to):
 """
 from __future__ import annotations
 
-import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from dytact_core.cameras import Camera
 from dytact_core.errors import CaptureError, ConfigError, DytactError, HandModelError
+from dytact_core.paths import read_json_object
 
 # A flip of the camera's y and z axes: OpenGL (y up, z backward) <-> OpenCV (y down, z forward).
 GL_TO_CV = np.diag([1.0, -1.0, -1.0])
@@ -324,15 +324,7 @@ def read_yaml(path: Path) -> dict:
 
 def read_json(path: Path) -> dict:
     """A JSON object, with the file named in every error."""
-    if not path.is_file():
-        raise CaptureError(f"{path}: file is missing")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CaptureError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(data, dict):
-        raise CaptureError(f"{path}: expected an object, got {type(data).__name__}")
-    return data
+    return read_json_object(path, CaptureError)
 
 
 def read_npy_arrays(path: Path, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
