@@ -27,8 +27,16 @@ def tiny_bag(tmp_path_factory):
     return synthetic_bag(path, views=2, heldout_views=0, frames=5, width=32, height=32, seed=3)
 
 
+def _as_from_a_terminal() -> None:
+    # A shell starts background jobs with SIGINT ignored, and a child inherits
+    # that: a test suite run in the background would start the processes below
+    # deaf to the Ctrl-C the tests send. A terminal's child has the default.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _start(cmd, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ))
+    return subprocess.Popen(cmd, stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT, env=dict(os.environ),
+                            preexec_fn=_as_from_a_terminal)
 
 
 def _wait_for(predicate, timeout: float, what: str) -> None:

@@ -40,14 +40,35 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _terminated(signum: int, frame: object) -> None:
-    raise KeyboardInterrupt  # SIGTERM cleans up like Ctrl-C: no half-written output is left
+class Stopped(KeyboardInterrupt):
+    """Raised by the command line's own SIGINT and SIGTERM handlers.
+
+    Every ``except KeyboardInterrupt`` cleanup catches it. It is a subclass
+    because CPython's exit path compares the exception type exactly: with a
+    plain KeyboardInterrupt, about one SIGTERM in six ended the process with
+    "killed by SIGINT" (-2) although :func:`main` had caught it and returned
+    130 (tests/test_replay.py, run in a loop)."""
+
+
+def stop(signum: int, frame: object) -> None:
+    raise Stopped  # SIGTERM cleans up like Ctrl-C: no half-written output is left
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    previous = {}
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _terminated)
+        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, stop)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # not when started with SIGINT ignored
+            previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop)
+    try:
+        return _run(argv)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _run(argv: list[str]) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

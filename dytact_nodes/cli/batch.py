@@ -43,20 +43,17 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt
-
-
 def run(args: argparse.Namespace) -> int:
     import signal
 
     from dytact_core.errors import ConfigError
     from dytact_nodes.batch import FIT_OPTIONS, fit_many
+    from dytact_nodes.cli import stop
 
     if args.address is not None and args.num_cpus is not None:
         raise ConfigError("batch: --num-cpus sizes a local cluster; a cluster joined with --address has its own")
     # A terminated batch stops like an interrupted one: its tasks cancelled, the local cluster shut down.
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = signal.signal(signal.SIGTERM, stop)
     try:
         report = fit_many(
             args.sources, args.out, options={k: getattr(args, k) for k in FIT_OPTIONS}, chunk=args.chunk,

@@ -237,12 +237,16 @@ def _replay_processes(params: dict[str, dict], timeout: float, log: Callable[[st
 
 
 def _stop(procs: Iterable[subprocess.Popen], grace: float = 5.0) -> None:
-    """SIGINT every process still running, then SIGKILL what does not exit within `grace` seconds."""
+    """SIGTERM every process still running, then SIGKILL what does not exit within `grace` seconds.
+
+    SIGTERM, not SIGINT: a node stops on either the same way, but a replay
+    started in the background by a shell has SIGINT ignored, and so do the
+    nodes it starts."""
     import signal
 
     procs = [p for p in procs if p.poll() is None]
     for p in procs:
-        p.send_signal(signal.SIGINT)
+        p.send_signal(signal.SIGTERM)
     for p in procs:
         try:
             p.wait(timeout=grace)
