@@ -146,6 +146,13 @@ def test_checkpoint_missing_fields_and_old_version(tiny_capture, tmp_path):
     torch.save({"version": 1}, old)
     with pytest.raises(FitError, match=r"old.pt: field 'version' is 1, expected 2"):
         load_checkpoint(old, tiny_capture)
+    # A config field this version does not know (a checkpoint from another version).
+    unknown = tmp_path / "unknown.pt"
+    torch.save({"version": 2, **{k: {} for k in ("model", "optimizers", "strategy_states", "counters")},
+                "config": {**preset("tiny").to_dict(), "retired_option": 1}, "generator": torch.zeros(1),
+                "torch_rng": torch.zeros(1), "numpy_rng": [], "python_rng": [], "history": []}, unknown)
+    with pytest.raises(FitError, match=r"unknown.pt: field 'config': FitConfig: unknown field\(s\) \['retired_option'\]"):
+        load_checkpoint(unknown, tiny_capture)
 
 
 def test_fit_window_rejects_bad_range(tiny_capture):

@@ -717,7 +717,10 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     missing = [k for k in _CHECKPOINT_FIELDS if k not in payload]
     if missing:
         raise FitError(f"{path}: checkpoint lacks field(s) {missing}")
-    config = FitConfig.from_dict(payload["config"])
+    try:
+        config = FitConfig.from_dict(payload["config"])
+    except ConfigError as exc:
+        raise FitError(f"{path}: field 'config': {exc}") from None
     sd = payload["model"]
     saved_frames = int(sd["objects.0.pose_quats"].shape[0])
     if saved_frames > capture.num_frames:
