@@ -16,3 +16,21 @@ def ros_domain(monkeypatch) -> int:
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return domain
+
+
+@pytest.fixture(scope="session")
+def processed_bag(tmp_path_factory):
+    """Make (input bag, output bag): a 5-frame, 2-view synthetic bag and `dytact process` of it
+    (tiny preset, 2 steps per window of `window` frames) in a fresh folder named `name`."""
+    from dytact_core.fit import preset
+    from dytact_nodes.cli.demo import synthetic_bag
+    from dytact_nodes.stages.process import process
+
+    def make(name: str, seed: int, window: int):
+        d = tmp_path_factory.mktemp(name)
+        bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=seed)
+        out = d / "out.mcap"
+        process(bag, out, preset("tiny", iterations=2, window=window, threads=1), log=lambda s: None)
+        return bag, out
+
+    return make

@@ -5,21 +5,14 @@ import numpy as np
 import pytest
 
 from dytact_core.errors import BagError
-from dytact_core.fit import preset
 from dytact_nodes.bag.export import bag_arrays, export_bag, iter_contacts, read_hdf5
 from dytact_nodes.bag.mcap import BagReader
-from dytact_nodes.cli.demo import synthetic_bag
 from dytact_nodes.msg.outputs import CONTACT_ACCUMULATED, CONTACT_INSTANT, accumulated_from_msg, instant_from_msg
-from dytact_nodes.stages.process import process
 
 
 @pytest.fixture(scope="module")
-def contact_bag(tmp_path_factory):
-    d = tmp_path_factory.mktemp("export")
-    bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=3)
-    out = d / "out.mcap"
-    process(bag, out, preset("tiny", iterations=2, window=2, threads=1), log=lambda s: None)
-    return bag, out
+def contact_bag(processed_bag):
+    return processed_bag("export", seed=3, window=2)
 
 
 def _reference(out):

@@ -4,24 +4,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dytact_core.fit import preset
 from dytact_nodes.bag.capture import INIT_CLOUD, camera_topics
 from dytact_nodes.bag.mcap import BagReader, is_latched
-from dytact_nodes.cli.demo import synthetic_bag
 from dytact_nodes.msg.convert import pointcloud_from_msg
 from dytact_nodes.msg.definitions import TF_MESSAGE
 from dytact_nodes.msg.frames import CANONICAL_DISPLAY_OFFSET, TF_STATIC
 from dytact_nodes.msg.outputs import CANONICAL, CONTACT_ACCUMULATED, WORLD
-from dytact_nodes.stages.process import process
 
 
 @pytest.fixture(scope="module")
-def bags(tmp_path_factory):
-    d = tmp_path_factory.mktemp("tf")
-    bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=5)
-    out = d / "out.mcap"
-    process(bag, out, preset("tiny", iterations=2, window=5, threads=1), log=lambda s: None)
-    return bag, out
+def bags(processed_bag):
+    return processed_bag("tf", seed=5, window=5)
 
 
 def _extrinsics(bag):

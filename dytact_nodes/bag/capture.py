@@ -44,6 +44,7 @@ from dytact_core.paths import atomic_output, check_component, check_relative
 from ..msg.convert import (
     camera_from_msgs,
     camera_info_msg,
+    cloud_points,
     extrinsics_msg,
     image_from_cdr,
     image_to_msg,
@@ -57,7 +58,7 @@ from ..msg.convert import (
     stamp_to_ns,
     tf_message_cdr,
 )
-from ..msg.definitions import TF_MESSAGE, message_definition
+from ..msg.definitions import TF_MESSAGE
 from ..msg.frames import TF_STATIC
 from ..msg.sync import Synchronizer
 from .mcap import BagReader, BagWriter
@@ -136,8 +137,7 @@ def write_capture(writer: BagWriter, capture: Any, *, tf_static: bool = True) ->
     for cam, tf in zip(capture.cameras, extrinsics):
         writer.write(camera_topics(cam.name)["extrinsics"], tf, first)
     if tf_static:
-        tf_def = message_definition(TF_MESSAGE)
-        writer.add_topic(TF_STATIC, TF_MESSAGE, definition=(tf_def.text, tf_def.type_hash))
+        writer.add_topic(TF_STATIC, TF_MESSAGE)
         writer.write_raw(TF_STATIC, tf_message_cdr(extrinsics), first)
     writer.write(INIT_CLOUD, pointcloud_to_msg(init_cloud_array(capture.object_points, capture.object_colors),
                                                first, "world"), first)
@@ -379,7 +379,7 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
             np.stack([p[k] for p in per]).astype(_mano_dtype(record, side, k, where)) for k in MANO_KEYS))
     if cloud is None:
         raise BagError(f"{where}: topic {INIT_CLOUD!r} has no message (the object initialization is required)")
-    points = np.stack([cloud[k].astype(np.float64) for k in "xyz"], axis=1)
+    points = cloud_points(cloud)
     colors = rgb_from_float(cloud["rgb"]) if "rgb" in (cloud.dtype.names or ()) else None
     capture = Capture(cameras=cameras, frames=frames, hands=hands, object_points=points, object_colors=colors,
                       meta=record.get("meta", {}), source=where)

@@ -212,8 +212,10 @@ class BagWriter:
                     f"not {type_name!r}"
                 )
             return self._channels[topic]
-        text, digest = definition if definition is not None else (
-            message_definition(type_name).text, message_definition(type_name).type_hash)
+        if definition is None:
+            found = message_definition(type_name)
+            definition = (found.text, found.type_hash)
+        text, digest = definition
         if type_name not in self._schemas:
             self._schemas[type_name] = self._writer.register_schema(
                 name=type_name, encoding="ros2msg", data=text.encode("utf-8"))

@@ -446,6 +446,11 @@ def pointcloud_from_msg(msg: Any, where: str = "point_cloud") -> np.ndarray:
     return np.ascontiguousarray(rows).reshape(-1).view(dtype)
 
 
+def cloud_points(cloud: np.ndarray) -> np.ndarray:  # structured [N] -> [N, 3] float64
+    """The x, y, z fields of a cloud read by :func:`pointcloud_from_msg`, as (N, 3) float64 points."""
+    return np.stack([cloud[k].astype(np.float64) for k in "xyz"], axis=1)
+
+
 def rgb_to_float(colors: np.ndarray) -> np.ndarray:  # [N, 3] uint8 -> [N] float32
     """Pack RGB as the float32 ``rgb`` field RViz and PCL use (bits 0x00RRGGBB)."""
     c = np.asarray(colors, dtype=np.uint32)

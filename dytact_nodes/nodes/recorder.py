@@ -40,7 +40,7 @@ import numpy as np
 from ..bag.capture import INIT_CLOUD, natural_key
 from ..bag.mcap import BagWriter, is_latched
 from ..msg.convert import stamp_to_ns
-from ..msg.definitions import TF_MESSAGE, canonical_cdr, message_class, message_definition
+from ..msg.definitions import TF_MESSAGE, canonical_cdr, message_class
 from ..msg.frames import TF_STATIC, earliest_stamp, output_tf_static_cdr
 from ..msg.outputs import CONFIG_METADATA, CONTACT_ACCUMULATED, CONTACT_INSTANT, DIAGNOSTICS, OUTPUT_TOPICS, is_progress
 from .base import DytactNode, Param, at_least, one_of, positive, run_node
@@ -174,12 +174,12 @@ class RecorderNode(DytactNode):
             self._extrinsics.setdefault(camera, msg)
 
     def _on_init_cloud(self, msg: Any) -> None:
-        from ..msg.convert import pointcloud_from_msg
+        from ..msg.convert import cloud_points, pointcloud_from_msg
 
-        cloud = pointcloud_from_msg(msg, where=INIT_CLOUD)
+        points = cloud_points(pointcloud_from_msg(msg, where=INIT_CLOUD))
         with self._lock:
             if self._object_points is None:
-                self._object_points = np.stack([cloud[k] for k in "xyz"], axis=1).astype(np.float64)
+                self._object_points = points
 
     def _write_tf_static(self) -> None:
         """/tf_static at the earliest extrinsics stamp (the lock is held; nothing when no camera was heard)."""
@@ -187,8 +187,7 @@ class RecorderNode(DytactNode):
             return
         extrinsics = [self._extrinsics[c] for c in sorted(self._extrinsics, key=natural_key)]
         points = self._object_points if self._object_points is not None else np.zeros((0, 3))
-        tf_def = message_definition(TF_MESSAGE)
-        self.writer.add_topic(TF_STATIC, TF_MESSAGE, definition=(tf_def.text, tf_def.type_hash))
+        self.writer.add_topic(TF_STATIC, TF_MESSAGE)
         self.writer.write_raw(TF_STATIC, output_tf_static_cdr(extrinsics, points), earliest_stamp(extrinsics))
 
     def _on_message(self, topic: str, cls: type, data: bytes) -> None:

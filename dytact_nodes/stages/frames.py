@@ -9,8 +9,8 @@ import numpy as np
 from dytact_core.errors import BagError, ConfigError
 
 from ..bag.capture import INIT_CLOUD, camera_topics, mano_topic
-from ..msg.convert import (camera_from_msgs, image_from_cdr, joint_state_to_mano, pointcloud_from_msg, rgb_from_float,
-                           stamp_to_ns)
+from ..msg.convert import (camera_from_msgs, cloud_points, image_from_cdr, joint_state_to_mano, pointcloud_from_msg,
+                           rgb_from_float, stamp_to_ns)
 from ..msg.definitions import message_class
 from ..msg.sync import Synchronizer
 from .inputs import Inputs, input_type
@@ -175,6 +175,6 @@ class FrameAssembler:
     @property
     def object_points(self) -> tuple[np.ndarray, np.ndarray | None]:
         """The object cloud as (M, 3) float64 points and (M, 3) uint8 colours or None."""
-        points = np.stack([self.cloud[k].astype(np.float64) for k in "xyz"], axis=1)
+        points = cloud_points(self.cloud)
         colors = rgb_from_float(self.cloud["rgb"]) if "rgb" in (self.cloud.dtype.names or ()) else None
         return points, colors

@@ -12,8 +12,8 @@ from dytact_core.paths import atomic_output
 
 from ..bag.capture import INIT_CLOUD, camera_topics, mano_topic
 from ..bag.mcap import BagReader, BagWriter
-from ..msg.convert import pointcloud_from_msg
-from ..msg.definitions import TF_MESSAGE, message_definition
+from ..msg.convert import cloud_points, pointcloud_from_msg
+from ..msg.definitions import TF_MESSAGE
 from ..msg.frames import TF_STATIC, earliest_stamp, output_tf_static_cdr
 from ..msg.outputs import (
     CONFIG_METADATA,
@@ -59,8 +59,7 @@ def tf_static_source(reader: BagReader, cameras: tuple[str, ...]) -> tuple[list[
             break
     points = np.zeros((0, 3))
     for m in reader.decoded([INIT_CLOUD]):
-        cloud = pointcloud_from_msg(m.msg, where=INIT_CLOUD)
-        points = np.stack([cloud[k] for k in "xyz"], axis=1).astype(np.float64)
+        points = cloud_points(pointcloud_from_msg(m.msg, where=INIT_CLOUD))
         break
     if len(extrinsics) < len(cameras):
         return None
@@ -113,8 +112,7 @@ def process(
         hand_poses = {mano_topic(side) for side in inputs.sides}
         configs = {FIT_CONFIG: config.to_dict(), CONTACT_CONFIG: contact.settings()}
         tf_static = tf_static_source(reader, inputs.cameras)
-        tf_def = message_definition(TF_MESSAGE)
-        writer.add_topic(TF_STATIC, TF_MESSAGE, definition=(tf_def.text, tf_def.type_hash))
+        writer.add_topic(TF_STATIC, TF_MESSAGE)
         first = True
         for m in reader.messages(inputs.all_topics()):
             if first:  # the settings and frames, latched, at the start of the stream
