@@ -4,7 +4,9 @@ Synthesizes a capture (or loads one with ground truth), fits it (or loads a
 checkpoint of a fit of it) and prints which half of the contact readout
 loses F1: the fitted hand (its surfels, or the corrected mesh they are bound
 to) or the fitted object; plus opacity, surface-error and object pose-error
-statistics of the surfels.
+statistics of the surfels; and where the held-out views' error lies (the
+outlines of the true hand and object, their interiors), which tells what
+limits the held-out PSNR.
 
     .venv/bin/python bench/contact_oracles.py [--object cylinder] [--scenario grasp] [--frames 16]
         [--seed 0] [--fit-seed 0] [--preset cpu] [--set KEY=VALUE ...] [--save fit.pt] [--load fit.pt]
@@ -19,7 +21,7 @@ import time
 from pathlib import Path
 
 from dytact_core.capture import load_capture
-from dytact_core.diagnose import decomposition, format_decomposition
+from dytact_core.diagnose import decomposition, format_decomposition, format_error_regions, heldout_error_regions
 from dytact_core.evaluate import heldout_metrics
 from dytact_core.fit import preset
 from dytact_core.fit.cli import parse_overrides
@@ -45,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--stats-every", type=int, default=1,
                    help="measure the surfel statistics on every n-th frame (they render the true scene)")
     p.add_argument("--no-render", action="store_true", help="skip the rendered (MANUS) F1")
+    p.add_argument("--no-regions", action="store_true", help="skip the held-out error by image region")
     p.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     args = p.parse_args(argv)
     t0 = time.perf_counter()
@@ -75,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"fit: {seconds:.0f} s, held-out PSNR {views['psnr']:.2f} dB, SSIM {views['ssim']:.3f}, "
           f"{state.model.num_surfels()} surfels (diagnosis {time.perf_counter() - t0:.0f} s)")
     print(format_decomposition(result))
+    if not args.no_regions:
+        result["heldout_regions"] = heldout_error_regions(capture, state.model, backend=state.config.backend,
+                                                          convention=state.config.convention)
+        print()
+        print(format_error_regions(result["heldout_regions"]))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=1))
     return 0

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 import trimesh
@@ -46,6 +47,7 @@ from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.evaluate import contact_metrics, mesh_contact_map
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, posed_vertices
+from dytact_core.fit.window import render_views
 from dytact_core.geometry import MeshDistance
 from dytact_core.hands import load_hand_model
 from dytact_core.metrics import binary_iou_f1
@@ -377,6 +379,94 @@ def decomposition(capture: Capture, model: DyTactModel, config: FitConfig, rende
             "surfels": stats}
 
 
+# Where the held-out images' error lies. The regions are taken in this order, each
+# pixel in the first it belongs to; an outline is `band` pixels either side of the
+# boundary of the true hand or object in the image.
+ERROR_REGIONS = ("hand-object border", "hand outline", "object outline", "hand interior", "object interior",
+                 "background")
+
+
+@torch.no_grad()
+def heldout_error_regions(capture: Capture, model: DyTactModel, frames: list[int] | None = None, band: int = 2,
+                          backend: str = "auto", convention: str | None = None) -> dict:
+    """Where the held-out views' squared error lies, by the true scene's layout.
+
+    Each held-out pixel is labelled from z-buffers of the true hands and object:
+    "hand-object border" where the outlines of both meet, "hand outline" and
+    "object outline" on the rest of their outlines (both sides, `band` pixels
+    each way), their interiors, and the background. The targets are the
+    held-out images with the background masked black, as in
+    :func:`dytact_core.evaluate.heldout_metrics`.
+
+    Returns {"psnr": PSNR of all the views' pixels pooled, "regions": {name:
+    {"pixels": share of the pixels, "error": share of the squared error,
+    "psnr_without": the pooled PSNR with that region's error removed}}}. The
+    pooled PSNR is not the benchmark's (a mean of per-view PSNRs), but close.
+    """
+    gt = _require_gt(capture)
+    if not gt.heldout_cameras:
+        raise CaptureError(f"{capture.source}: ground truth has no held-out cameras")
+    if band < 1:
+        raise ConfigError(f"heldout_error_regions: band must be >= 1 pixel, got {band}")
+    frames = list(range(capture.num_frames)) if frames is None else list(frames)
+    cams = gt.heldout_cameras
+    w, h = cams[0].width, cams[0].height
+    viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
+    Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
+    kernel = np.ones((2 * band + 1, 2 * band + 1), np.uint8)
+
+    def outline(region: np.ndarray) -> np.ndarray:
+        r = region.astype(np.uint8)
+        return (cv2.dilate(r, kernel) > 0) & ~(cv2.erode(r, kernel) > 0)
+
+    sse = dict.fromkeys(ERROR_REGIONS, 0.0)
+    pixels = dict.fromkeys(ERROR_REGIONS, 0)
+    total = 0
+    for j in frames:
+        renders = render_views(model, j, viewmats, Ks, w, h, backend=backend, convention=convention).cpu().numpy()
+        obj = _true_object(capture, j)
+        for c, cam in enumerate(cams):
+            target = gt.heldout_images[j][c].astype(np.float64) / 255.0
+            if gt.heldout_masks is not None:
+                target = target * (gt.heldout_masks[j][c][..., None] > 127)
+            err = ((renders[c].astype(np.float64) - target) ** 2).sum(axis=-1)
+            d_obj = rasterize_mesh(obj, gt.object_faces, cam).depth
+            d_hand = np.full((h, w), np.inf)
+            for side in sorted(gt.hand_vertices):
+                d_hand = np.minimum(d_hand, rasterize_mesh(gt.hand_vertices[side][j], gt.hand_faces[side], cam).depth)
+            hand = np.isfinite(d_hand) & (d_hand < d_obj)
+            objm = np.isfinite(d_obj) & ~hand
+            hand_edge, obj_edge = outline(hand), outline(objm)
+            taken = np.zeros((h, w), dtype=bool)
+            masks = {"hand-object border": hand_edge & obj_edge, "hand outline": hand_edge, "object outline": obj_edge,
+                     "hand interior": hand, "object interior": objm, "background": np.ones((h, w), dtype=bool)}
+            for name in ERROR_REGIONS:
+                sel = masks[name] & ~taken
+                taken |= sel
+                sse[name] += float(err[sel].sum())
+                pixels[name] += int(sel.sum())
+            total += err.size
+    channels = 3
+    whole = sum(sse.values())
+
+    def pooled(error: float) -> float:
+        mse = error / (total * channels)
+        return float("inf") if mse <= 0 else float(-10.0 * np.log10(mse))
+
+    regions = {name: {"pixels": pixels[name] / total, "error": sse[name] / whole if whole > 0 else 0.0,
+                      "psnr_without": pooled(whole - sse[name])} for name in ERROR_REGIONS}
+    return {"psnr": pooled(whole), "regions": regions}
+
+
+def format_error_regions(result: dict) -> str:
+    """A markdown table of :func:`heldout_error_regions`'s result."""
+    lines = [f"held-out error by region (pooled PSNR {result['psnr']:.2f} dB)", "",
+             "| region | pixels | share of the error | PSNR without it |", "|---|---|---|---|"]
+    for name, r in result["regions"].items():
+        lines.append(f"| {name} | {r['pixels']:.3f} | {r['error']:.3f} | {r['psnr_without']:.2f} |")
+    return "\n".join(lines)
+
+
 def format_decomposition(result: dict) -> str:
     """Markdown tables of :func:`decomposition`'s result."""
     cols = ("F1", "vertex F1", "vertex P", "vertex R", "instant F1", "instant P", "instant R")
@@ -392,5 +482,6 @@ def format_decomposition(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["READOUTS", "baseline_maps", "decomposition", "format_decomposition", "instant_f1", "model_frames", "oracle_maps",
-           "score_maps", "surfel_statistics", "TrueDepths", "visible_mask"]
+__all__ = ["ERROR_REGIONS", "READOUTS", "baseline_maps", "decomposition", "format_decomposition", "format_error_regions",
+           "heldout_error_regions", "instant_f1", "model_frames", "oracle_maps", "score_maps", "surfel_statistics",
+           "TrueDepths", "visible_mask"]

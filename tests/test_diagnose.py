@@ -7,11 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from dytact_core.diagnose import (TrueDepths, decomposition, format_decomposition, model_frames, oracle_maps,
-                                  surfel_statistics, visible_mask)
-from dytact_core.errors import CaptureError
+from dytact_core.diagnose import (ERROR_REGIONS, TrueDepths, decomposition, format_decomposition, format_error_regions,
+                                  heldout_error_regions, model_frames, oracle_maps, surfel_statistics, visible_mask)
+from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.evaluate import mano_baseline
 from dytact_core.fit import init_state, preset
+from dytact_core.fit.window import render_views
+from dytact_core.synth.mesh_render import rasterize_mesh
 from dytact_core.synth import SynthConfig, generate_capture
 
 
@@ -126,3 +128,41 @@ def test_diagnosis_needs_ground_truth(capture, model):
     bare = capture.__class__(**{**capture.__dict__, "gt": None})
     with pytest.raises(CaptureError, match=r"needs ground truth \(gt.npz\)"):
         oracle_maps(bare, model, preset("tiny"))
+
+
+def test_heldout_error_regions_split_the_whole_error(capture, model):
+    frames = [0, 2]
+    result = heldout_error_regions(capture, model, frames=frames)
+    regions = result["regions"]
+    assert list(regions) == list(ERROR_REGIONS)
+    assert sum(r["pixels"] for r in regions.values()) == pytest.approx(1.0)
+    assert sum(r["error"] for r in regions.values()) == pytest.approx(1.0)
+    # The pooled PSNR, computed here directly from the renders and masked targets.
+    gt = capture.gt
+    cams = gt.heldout_cameras
+    viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
+    Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
+    errors, near_anything = [], []
+    for j in frames:
+        renders = render_views(model, j, viewmats, Ks, cams[0].width, cams[0].height).numpy()
+        pose = gt.object_poses[j]
+        meshes = [(gt.object_vertices @ pose[:3, :3].T + pose[:3, 3], gt.object_faces)]
+        meshes += [(gt.hand_vertices[s][j], gt.hand_faces[s]) for s in gt.hand_vertices]
+        for c, cam in enumerate(cams):
+            target = gt.heldout_images[j][c] / 255.0 * (gt.heldout_masks[j][c][..., None] > 127)
+            errors.append((renders[c] - target) ** 2)
+            covered = np.any([np.isfinite(rasterize_mesh(v, f, cam).depth) for v, f in meshes], axis=0)
+            # background: farther than the outline band (2 pixels) from anything the true scene covers
+            ys, xs = np.nonzero(covered)
+            far = np.ones(covered.shape, dtype=bool)
+            for y, x in zip(ys, xs):
+                far[max(0, y - 2):y + 3, max(0, x - 2):x + 3] = False
+            near_anything.append(~far)
+    assert result["psnr"] == pytest.approx(-10 * np.log10(np.mean(errors)), abs=1e-6)
+    assert regions["background"]["pixels"] == pytest.approx(1.0 - np.mean(near_anything), abs=1e-9)
+    for r in regions.values():
+        assert r["psnr_without"] >= result["psnr"] - 1e-9
+    table = format_error_regions(result)
+    assert "| hand outline |" in table and f"{result['psnr']:.2f} dB" in table
+    with pytest.raises(ConfigError, match="band must be >= 1"):
+        heldout_error_regions(capture, model, frames=frames, band=0)
