@@ -10,10 +10,9 @@ per pixel with the chosen backend and assembles the maps:
 - ``"auto"``: gsplat for CUDA tensors when it is installed, else the CPU kernel.
 
 ``convention`` picks the rendering function. ``"gsplat"`` is exactly what
-gsplat's ``rasterization_2dgs`` computes (filter centre and size, alpha clamp,
-centre depth, distortion); ``"projected"`` is this project's function: a
-screen-space filter half as wide as gsplat's (standard deviation 0.35 px
-against 0.71 px) around the projected centre K mu / z, alpha clamped at
+gsplat's ``rasterization_2dgs`` computes (filter centre, alpha clamp, centre
+depth, distortion); ``"projected"`` is this project's original function: the
+screen-space filter around the projected centre K mu / z, alpha clamped at
 0.99, ray-splat intersection depths and 2DGS's distortion. The CPU backends
 compute either and default to ``DEFAULT_CONVENTION``; the gsplat backend only
 ``"gsplat"``. The module docstrings of ``_project`` and ``_torch`` give the

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dytact_core.render._project import ALPHA_MIN, Projection, filter_inv_var
+from dytact_core.render._project import ALPHA_MIN, Projection
 from dytact_core.render._torch import ALPHA_MAX, ALPHA_MAX_GSPLAT, MEDIAN_T, T_MIN, RasterMaps
 
 # Tile side in pixels, read at each call (bench/fit_step.py --tiles compares sizes).
@@ -102,7 +102,7 @@ def _sort_tiles(offsets, ids, depths, n_tiles):
 
 
 @_jit()
-def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max, inv_var):
+def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max):
     """One surfel at one pixel, exactly as ``_torch._composite`` does it.
 
     ``gsplat`` selects that convention (centre depth, skip where p_z = 0).
@@ -117,7 +117,7 @@ def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_ma
     p_y = huz * hvx - hux * hvz
     p_z = hux * hvy - huy * hvx
     dx, dy = f2[c, n, 0] - px, f2[c, n, 1] - py
-    rho2d = inv_var * (dx * dx + dy * dy)
+    rho2d = 2.0 * (dx * dx + dy * dy)
     u = 0.0
     v = 0.0
     use3d = False
@@ -135,7 +135,7 @@ def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_ma
 @_jit(parallel=True)
 def _forward(
     Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
-    near, far, gsplat, alpha_max, inv_var, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
+    near, far, gsplat, alpha_max, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
 ):
     C = depths.shape[0]
     D = colors.shape[1]
@@ -161,7 +161,7 @@ def _forward(
                     if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
                         continue
                     valid, alpha, _, depth, _, _, _, _, _, _ = _evaluate(
-                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max, inv_var
+                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
                     )
                     if not valid:
                         continue
@@ -199,7 +199,7 @@ def _forward(
 @_jit(parallel=True)
 def _backward(
     Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
-    near, far, gsplat, alpha_max, inv_var, trans, last, median_at, sum_wm, sum_wm2,
+    near, far, gsplat, alpha_max, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
 ):
     C = depths.shape[0]
@@ -229,7 +229,7 @@ def _backward(
                     if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
                         continue
                     valid, alpha, raw, depth, use3d, u, v, p_z, hu, hv = _evaluate(
-                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max, inv_var
+                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
                     )
                     if not valid:
                         continue
@@ -303,9 +303,9 @@ def _backward(
                             px * ghu2 + py * ghv2 + g_zi - ghu2 * m2[c, n, 0] - ghv2 * m2[c, n, 1]
                         )
                     else:
-                        # rho2d = |(px, py) - f|^2 / sigma^2.
-                        g_isect[k, _G_F2 + 0] += 2.0 * inv_var * (f2[c, n, 0] - px) * g_rho
-                        g_isect[k, _G_F2 + 1] += 2.0 * inv_var * (f2[c, n, 1] - py) * g_rho
+                        # rho2d = 2 |(px, py) - f|^2.
+                        g_isect[k, _G_F2 + 0] += 4.0 * (f2[c, n, 0] - px) * g_rho
+                        g_isect[k, _G_F2 + 1] += 4.0 * (f2[c, n, 1] - py) * g_rho
                     T = T_before
 
 
@@ -336,13 +336,12 @@ class _RasterizeCPU(torch.autograd.Function):
         sum_wm = np.empty((C, height, width))
         sum_wm2 = np.empty((C, height, width))
         alpha_max = ALPHA_MAX_GSPLAT if gsplat else ALPHA_MAX
-        inv_var = filter_inv_var(gsplat)
         _forward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max, inv_var,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
             features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
         )
         ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
-        ctx.config = (width, height, near, far, gsplat, alpha_max, inv_var)
+        ctx.config = (width, height, near, far, gsplat, alpha_max)
         # Copies: the outputs must not alias the arrays saved for backward.
         out = (features, trans, median, distortion)
         return tuple(torch.from_numpy(a).to(dtype=colors.dtype, copy=True) for a in out)
@@ -350,12 +349,12 @@ class _RasterizeCPU(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_features, g_trans, g_median, g_distortion):
         arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
-        width, height, near, far, gsplat, alpha_max, inv_var = ctx.config
+        width, height, near, far, gsplat, alpha_max = ctx.config
         C, N = arrays[4].shape
         D = arrays[7].shape[1]
         g_isect = np.zeros((ids.shape[0], _G_COL + D))
         _backward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max, inv_var,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
             trans, last, median_at, sum_wm, sum_wm2,
             _numpy64(g_features), _numpy64(g_trans), _numpy64(g_median), _numpy64(g_distortion),
             g_isect,

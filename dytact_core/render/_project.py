@@ -15,8 +15,8 @@ projected centre ``m = means2d`` and its depth ``z_c``, so that the gradient
 reaching ``means2d`` is the gradient with respect to the projected centre in
 pixels at fixed depth and fixed tangent axes (2DGS's densification proxy).
 
-The screen-space low-pass filter is a Gaussian around ``centres2d``, whose
-size (``filter_inv_var``) and centre are what ``convention`` changes here:
+The screen-space low-pass filter is a disk around ``centres2d``, whose
+definition is the one thing ``convention`` changes here:
 - ``"projected"``: the projected centre, ``centres2d = means2d``;
 - ``"gsplat"``: the centre of the conic bounding the image of the unit circle
   u^2 + v^2 = 1 (gsplat's ``means2d``, the 2DGS CUDA code's ``point_image``):
@@ -45,20 +45,6 @@ ALPHA_MIN = 1.0 / 255.0
 BBOX_PAD = 1.0
 # Values of ``convention`` (see the module docstring and ``_torch``).
 CONVENTIONS = ("projected", "gsplat")
-# The screen-space filter is a Gaussian of standard deviation sigma pixels around
-# the filter centre: rho2d = |(px, py) - f|^2 / sigma^2, stored here as 1 / sigma^2.
-# 2DGS and gsplat use sigma = 1/sqrt(2). The projected convention uses half that
-# (about 0.35 px, near the 0.29 px of a box-filtered pixel): at 1/sqrt(2) the
-# filter blurred every outline by about a pixel (the first pixel outside the true
-# silhouette rendered a mean alpha of 0.41 on the benchmark sphere), and the fit
-# moved surfels inside the true surfaces to make up for it.
-FILTER_INV_VAR_GSPLAT = 2.0
-FILTER_INV_VAR_PROJECTED = 8.0
-
-
-def filter_inv_var(gsplat: bool) -> float:
-    """1 / sigma^2 of the screen-space filter of a convention (``gsplat``: gsplat's)."""
-    return FILTER_INV_VAR_GSPLAT if gsplat else FILTER_INV_VAR_PROJECTED
 
 
 class Projection(NamedTuple):
@@ -155,7 +141,6 @@ def project_surfels(
     with torch.no_grad():
         bbox, radii = _footprint_bbox(
             Mu, Mv, means2d, centres2d, depths, opacities, width, height, near, far, has_centre,
-            filter_inv_var(gsplat),
         )
     return Projection(Mu, Mv, means2d, centres2d, depths, normals, bbox, radii)
 
@@ -172,7 +157,6 @@ def _footprint_bbox(
     near: float,
     far: float,
     has_centre: Tensor,  # [C, N] bool
-    inv_var: float,  # the filter's 1 / sigma^2
 ) -> tuple[Tensor, Tensor]:
     """Pixel ranges covering every pixel where a surfel's alpha can reach 1/255.
 
@@ -182,7 +166,7 @@ def _footprint_bbox(
     (the same construction as 2DGS/gsplat's AABB, which uses a fixed cutoff
     instead of the opacity-aware one). When the disk reaches the camera plane the
     image is unbounded and the whole image is used. The rho2d part is the disk
-    of radius sqrt(r2 / inv_var) around the filter centre. Computed in float64.
+    of radius sqrt(r2 / 2) around the filter centre. Computed in float64.
     """
     Mu, Mv, m2, z = Mu.double(), Mv.double(), means2d.double(), depths.double()
     f2 = centres2d.double()
@@ -207,7 +191,7 @@ def _footprint_bbox(
     x1 = torch.where(bounded, cx + hx, full + width)
     y0 = torch.where(bounded, cy - hy, full)
     y1 = torch.where(bounded, cy + hy, full + height)
-    rf = torch.sqrt(torch.clamp(r2 / inv_var, min=0.0))
+    rf = torch.sqrt(torch.clamp(r2 / 2.0, min=0.0))
     x0 = torch.minimum(x0, f2[..., 0] - rf) - BBOX_PAD
     x1 = torch.maximum(x1, f2[..., 0] + rf) + BBOX_PAD
     y0 = torch.minimum(y0, f2[..., 1] - rf) - BBOX_PAD

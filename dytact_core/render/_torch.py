@@ -9,7 +9,7 @@ Per pixel centre (px, py) and surfel, in depth order of the surfel centres,
 with a, b, c the x, y and z rows of K WH (the columns M_u, M_v, M_w of M) and
 f the filter centre (``Projection.centres2d``):
   h_u = px c - a, h_v = py c - b, p = h_u x h_v, (u, v) = (p_x, p_y) / p_z
-  rho3d = u^2 + v^2, rho2d = |(px, py) - f|^2 / sigma^2
+  rho3d = u^2 + v^2, rho2d = 2 |(px, py) - f|^2
   rho = min(rho3d, rho2d); alpha = min(alpha_max, o exp(-rho / 2))
 A surfel is skipped where alpha < 1/255, where its depth is not beyond
 ``near``, or where the pixel lies outside its bounding box (which only ever
@@ -18,8 +18,7 @@ the first surfel that would bring the transmittance below 1e-4 (3DGS/gsplat).
 
 What ``convention`` changes (``"projected"``, the default, against ``"gsplat"``,
 which is what gsplat's ``rasterization_2dgs`` computes, CUDA kernel and all):
-- the filter centre f and the filter's size sigma: 0.35 px against gsplat's
-  1/sqrt(2) (see ``_project``);
+- the filter centre f (see ``_project``);
 - alpha_max: 0.99 (2DGS's CUDA code) against 0.999 (gsplat);
 - depth: the ray-splat intersection ``c . (u, v, 1)`` where rho3d wins and the
   centre depth z_c where the filter wins (the filter stands for the splat as a
@@ -40,7 +39,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from dytact_core.render._project import ALPHA_MIN, Projection, filter_inv_var
+from dytact_core.render._project import ALPHA_MIN, Projection
 
 ALPHA_MAX = 0.99
 ALPHA_MAX_GSPLAT = 0.999
@@ -153,7 +152,7 @@ def _composite(
     u, v = p[..., 0] / pz, p[..., 1] / pz  # [P, N]
     rho3d = torch.where(has_hit, u * u + v * v, torch.full_like(u, float("inf")))
     d2 = centres2d[None] - torch.cat([px, py], dim=-1)  # [P, N, 2]
-    rho2d = filter_inv_var(gsplat) * (d2 * d2).sum(-1)
+    rho2d = 2.0 * (d2 * d2).sum(-1)
     use3d = rho3d <= rho2d
     rho = torch.where(use3d, rho3d, rho2d)
     if gsplat:
