@@ -417,7 +417,8 @@ def moving_capture():
                                         width=64, height=64, seed=2))
 
 
-def test_object_track_starts_the_object_poses(moving_capture):
+def test_object_track_starts_the_object_poses(moving_capture, monkeypatch):
+    from dytact_core.fit import window
     from dytact_core.fit.window import _begin_window
 
     T = moving_capture.num_frames
@@ -432,8 +433,12 @@ def test_object_track_starts_the_object_poses(moving_capture):
     _begin_window(state, 0, T, data)
     assert max(_pose_error_mm(state.model, cap, j) for j in range(T) if valid[j]) < 1e-3  # float32 poses
     # Re-tracking weighs it against the fitted pose: a pose moved off the track is put back.
+    # The candidates are judged by a perfect judge (the true pose error) here: this tiny
+    # model's renders at 32 x 32 cannot tell a pose 20 mm off (2 pixels) from the true one.
     from dytact_core.fit.window import retrack_objects
 
+    monkeypatch.setattr(window, "_image_error", lambda model, data, frame, config: (
+        lambda: _pose_error_mm(model, cap, frame)))
     with torch.no_grad():
         state.model.objects[0].pose_trans[3] += torch.tensor([0.02, 0.0, 0.0]).to(state.model.objects[0].pose_trans)
     retrack_objects(state, data, 0, T)

@@ -167,22 +167,30 @@ def _rel_err(a: torch.Tensor, b: torch.Tensor) -> float:
 # ---------------------------------------------------------------- reference vs geometry
 
 
-def test_reference_single_fronto_surfel_matches_closed_form():
+# The screen-space filter's standard deviation in pixels: 2DGS's and gsplat's
+# 1/sqrt(2), in both conventions.
+FILTER_SIGMA = {"gsplat": 2 ** -0.5, "projected": 2 ** -0.5}
+
+
+@pytest.mark.parametrize("convention", ["projected", "gsplat"])
+@pytest.mark.parametrize("s", [0.1, 0.02])  # pixel-sized (the splat decides), sub-pixel (the filter decides)
+def test_reference_single_fronto_surfel_matches_closed_form(convention, s):
     """A fronto-parallel surfel: alpha and depth at each pixel from first principles."""
-    f, z, s, o = 20.0, 2.0, 0.1, 0.8
+    f, z, o = 20.0, 2.0, 0.8
     K = torch.tensor([[[f, 0, 8.0], [0, f, 8.0], [0, 0, 1]]], dtype=torch.float64)
     out = rasterize(
         torch.tensor([[0.0, 0.0, z]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
         torch.tensor([[s, s]], dtype=torch.float64), torch.tensor([o], dtype=torch.float64),
         torch.ones(1, 1, dtype=torch.float64), torch.eye(4, dtype=torch.float64)[None], K, 16, 16,
-        backend="torch",
+        backend="torch", convention=convention,
     )
     xs = torch.arange(16, dtype=torch.float64) + 0.5
     # World offset of a pixel's ray on the plane z: (px - cx) z / f; in sigmas: / s.
     dx = (xs - 8.0) * z / f / s
     rho3d = dx[None, :] ** 2 + dx[:, None] ** 2
-    rho2d = 2 * ((xs - 8.0)[None, :] ** 2 + (xs - 8.0)[:, None] ** 2)
-    alpha = torch.clamp(o * torch.exp(-0.5 * torch.minimum(rho3d, rho2d)), max=0.99)
+    rho2d = ((xs - 8.0)[None, :] ** 2 + (xs - 8.0)[:, None] ** 2) / FILTER_SIGMA[convention] ** 2
+    alpha_max = 0.999 if convention == "gsplat" else 0.99
+    alpha = torch.clamp(o * torch.exp(-0.5 * torch.minimum(rho3d, rho2d)), max=alpha_max)
     alpha = torch.where(alpha >= 1 / 255, alpha, torch.zeros_like(alpha))
     torch.testing.assert_close(out.alphas[0, ..., 0], alpha)
     hit = alpha > 0
@@ -190,6 +198,14 @@ def test_reference_single_fronto_surfel_matches_closed_form():
     # Facing the camera at the origin: the camera-frame normal is -z.
     n = out.normals[0][hit] / out.alphas[0][hit]
     torch.testing.assert_close(n, torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64).expand_as(n))
+    # The CPU kernel renders the same alphas.
+    cpu = rasterize(
+        torch.tensor([[0.0, 0.0, z]], dtype=torch.float64), torch.tensor([[1.0, 0, 0, 0]], dtype=torch.float64),
+        torch.tensor([[s, s]], dtype=torch.float64), torch.tensor([o], dtype=torch.float64),
+        torch.ones(1, 1, dtype=torch.float64), torch.eye(4, dtype=torch.float64)[None], K, 16, 16,
+        backend="cpu", convention=convention,
+    )
+    torch.testing.assert_close(cpu.alphas[0, ..., 0], alpha)
 
 
 def test_reference_tilted_surfel_depth_is_ray_plane_intersection():
