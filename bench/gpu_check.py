@@ -142,12 +142,10 @@ def timing(repeats: int) -> bool:
 
 # -- fit ------------------------------------------------------------------------------------
 def fit(steps: int, deadline: float) -> bool:
-    import numpy as np
-
     from dytact_core.benchmark import default_cases
+    from dytact_core.evaluate import heldout_metrics
     from dytact_core.fit import fit_window, init_state, preset
-    from dytact_core.fit.window import FitData, render_views
-    from dytact_core.metrics import psnr
+    from dytact_core.fit.window import FitData
     from dytact_core.synth import generate_capture
 
     t0 = time.perf_counter()
@@ -168,22 +166,10 @@ def fit(steps: int, deadline: float) -> bool:
         fit_window(capture, (0, capture.num_frames), state, data=data, progress=False, stop_after=1)
         _sync()
         times.append(time.perf_counter() - t)
-    gt = capture.gt
-    cams = gt.heldout_cameras
-    viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
-    Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
-    scores = []
-    for j in range(capture.num_frames):
-        renders = render_views(state.model, j, viewmats, Ks, cams[0].width, cams[0].height,
-                               backend="gsplat").cpu().numpy()
-        for c in range(len(cams)):
-            target = gt.heldout_images[j][c].astype(np.float64) / 255.0
-            if gt.heldout_masks is not None:
-                target = target * (gt.heldout_masks[j][c][..., None] > 127)
-            scores.append(psnr(renders[c], target))
+    heldout = heldout_metrics(state.model, capture, backend="gsplat")
     print(f"  {len(times)} steps, {statistics.median(times[1:] or times):.3f} s/step (median, first "
           f"{times[0]:.1f} s), {state.model.num_surfels()} surfels; held-out PSNR "
-          f"{float(np.mean(scores)):.2f} dB", flush=True)
+          f"{heldout['psnr']:.2f} dB", flush=True)
     return True
 
 

@@ -44,7 +44,7 @@ import trimesh
 from dytact_core.capture import Capture
 from dytact_core.contact import contact_values, frame_maps, nearest_kdtree, surface_distance_kdtree
 from dytact_core.errors import CaptureError, ConfigError
-from dytact_core.evaluate import contact_metrics, mesh_contact_map
+from dytact_core.evaluate import contact_metrics, heldout_target, mesh_contact_map
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, posed_vertices
 from dytact_core.fit.window import render_views
@@ -395,8 +395,8 @@ def heldout_error_regions(capture: Capture, model: DyTactModel, frames: list[int
     "hand-object border" where the outlines of both meet, "hand outline" and
     "object outline" on the rest of their outlines (both sides, `band` pixels
     each way), their interiors, and the background. The targets are the
-    held-out images with the background masked black, as in
-    :func:`dytact_core.evaluate.heldout_metrics`.
+    held-out images with the background masked black
+    (:func:`dytact_core.evaluate.heldout_target`).
 
     Returns {"psnr": PSNR of all the views' pixels pooled, "regions": {name:
     {"pixels": share of the pixels, "error": share of the squared error,
@@ -426,10 +426,7 @@ def heldout_error_regions(capture: Capture, model: DyTactModel, frames: list[int
         renders = render_views(model, j, viewmats, Ks, w, h, backend=backend, convention=convention).cpu().numpy()
         obj = _true_object(capture, j)
         for c, cam in enumerate(cams):
-            target = gt.heldout_images[j][c].astype(np.float64) / 255.0
-            if gt.heldout_masks is not None:
-                target = target * (gt.heldout_masks[j][c][..., None] > 127)
-            err = ((renders[c].astype(np.float64) - target) ** 2).sum(axis=-1)
+            err = ((renders[c].astype(np.float64) - heldout_target(gt, j, c)) ** 2).mean(axis=-1)
             d_obj = rasterize_mesh(obj, gt.object_faces, cam).depth
             d_hand = np.full((h, w), np.inf)
             for side in sorted(gt.hand_vertices):
@@ -446,11 +443,10 @@ def heldout_error_regions(capture: Capture, model: DyTactModel, frames: list[int
                 sse[name] += float(err[sel].sum())
                 pixels[name] += int(sel.sum())
             total += err.size
-    channels = 3
     whole = sum(sse.values())
 
     def pooled(error: float) -> float:
-        mse = error / (total * channels)
+        mse = error / total
         return float("inf") if mse <= 0 else float(-10.0 * np.log10(mse))
 
     regions = {name: {"pixels": pixels[name] / total, "error": sse[name] / whole if whole > 0 else 0.0,

@@ -119,6 +119,15 @@ def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: st
 
 
 # -- novel views -----------------------------------------------------------------------
+def heldout_target(gt, frame: int, camera: int) -> np.ndarray:
+    """(H, W, 3) float64 in [0, 1]: held-out image `camera` of `frame` with the background
+    (mask 0) set black, as the model is rendered on black."""
+    target = gt.heldout_images[frame][camera].astype(np.float64) / 255.0
+    if gt.heldout_masks is not None:
+        target = target * (gt.heldout_masks[frame][camera][..., None] > 127)
+    return target
+
+
 def heldout_metrics(
     model: DyTactModel,
     capture: Capture,
@@ -148,9 +157,7 @@ def heldout_metrics(
     for j in frames:
         renders = render_views(model, j, viewmats, Ks_t, w, h, backend=backend, convention=convention).cpu().numpy()
         for c in range(len(cams)):
-            target = gt.heldout_images[j][c].astype(np.float64) / 255.0
-            if gt.heldout_masks is not None:
-                target = target * (gt.heldout_masks[j][c][..., None] > 127)
+            target = heldout_target(gt, j, c)
             if target.shape[:2] != (h, w):
                 target = cv2.resize(target, (w, h), interpolation=cv2.INTER_AREA)
             psnrs.append(psnr(renders[c], target))
