@@ -275,6 +275,7 @@ def penetration_loss(
     radius: float,
     scale: float,
     margin: float = 0.0,
+    weights: Tensor | None = None,  # [M] per-point weights (no gradient), e.g. opacities
 ) -> Tensor:
     """Mean depth beyond `margin` of object points inside the hand, over the points
     within `radius` of it.
@@ -283,7 +284,8 @@ def penetration_loss(
     that vertex's outward normal; negative means inside the skin. Skin gives
     way where it presses on an object, so the template mesh may sink `margin`
     metres into it unpenalised. Depths are in units of `scale` (the contact
-    threshold), so 1 means tau deep. The
+    threshold), so 1 means tau deep; with `weights`, each point's depth is
+    multiplied by its weight before the mean. The
     nearest vertex is found without gradient; the loss moves the points and
     the mesh apart along the normal. Points deeper than `radius` are not
     judged (the nearest vertex may then be on the far side of a finger).
@@ -301,7 +303,10 @@ def penetration_loss(
         return points.sum() * 0.0 + vertices.sum() * 0.0
     p, i = points[near], idx[near]
     signed = ((p - vertices[i]) * normals[i]).sum(-1)
-    return F.relu(-signed - margin).mean() / scale
+    depth = F.relu(-signed - margin)
+    if weights is not None:
+        depth = depth * weights.detach()[near]
+    return depth.mean() / scale
 
 
 def temporal_smoothness(values: Tensor) -> Tensor:  # [T, D] -> scalar
@@ -336,6 +341,16 @@ class LossWeights:
     (held-out PSNR +2.0 / +1.3 dB on the benchmark's sphere grasp and
     handover, vertex F1 0.839 -> 0.894 and 0.745 -> 0.834, one fit each).
 
+    With `penetration_opacity` (default) each object surfel's depth counts
+    times its opacity. The surfels that end up inside a hand are mostly
+    faint ones off the object's surface (on the benchmark's handover, opacity
+    below 0.1: median 0.4 mm, p90 3.1 mm outside the true surface; above
+    0.9: 0.5 mm inside, p90 1.0 mm outside), and unweighted they pushed the
+    hand away: its mesh sat a median 1.4 mm farther from the object than the
+    true hand at every distance up to 8 mm, 0.8 mm with the weights
+    (held-out PSNR 27.80 -> 28.32 dB, the fitted mesh against the true
+    object F1 0.738 -> 0.787, one fit).
+
     `mask` is ours too: the mean |alpha - mask| of the rendered silhouette
     against the capture's foreground masks (skipped for a capture without
     masks). The colour loss sees a missing or extra silhouette only through
@@ -357,6 +372,7 @@ class LossWeights:
     mask: float = 0.5
     penetration_radius: float = 0.006
     penetration_margin: float = 0.002
+    penetration_opacity: bool = True
     lambda_dssim: float = 0.2
     position_threshold: float = 1.0
     scale_threshold: float = 0.6

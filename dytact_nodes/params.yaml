@@ -39,7 +39,7 @@ dytact_contact:
     # disk radius in standard deviations of the surfel (>= 0)
     readout_extent: 1.0
     # object surfels fainter than this are left out (>= 0)
-    readout_min_opacity: 0.0
+    readout_min_opacity: 0.1
     # hand side of the readout: the fitted hand mesh or the hand surfels
     hand_readout: mesh
     # seconds to wait for the last frame after the fitting node's end of stream and the last surfels

@@ -391,6 +391,49 @@ def test_fit_renders_with_the_configured_convention(tiny_capture, monkeypatch, c
     assert seen and set(seen) == {convention}
 
 
+def test_cycled_frame_order_visits_every_frame_once_per_round():
+    from dytact_core.fit.window import _cycled_frame
+
+    rounds = [[_cycled_frame(7, r * 5 + k, 5) for k in range(5)] for r in range(4)]
+    assert all(sorted(r) == [0, 1, 2, 3, 4] for r in rounds)
+    assert len({tuple(r) for r in rounds}) > 1  # a fresh order each round
+    assert [_cycled_frame(7, s, 5) for s in range(20)] == [x for r in rounds for x in r]  # no hidden state
+
+
+@pytest.mark.parametrize("order", ["cycle", "random"])
+def test_fit_samples_frames_by_the_configured_order(tiny_capture, order):
+    cfg = preset("tiny", iterations=8, log_every=1, threads=1, frame_order=order, retrack=())
+    state = fit_window(tiny_capture, (1, 5), init_state(tiny_capture, cfg), progress=False)
+    frames = [r["frame"] for r in state.history]
+    assert all(1 <= f < 5 for f in frames)
+    if order == "cycle":
+        assert sorted(frames[:4]) == sorted(frames[4:]) == [1, 2, 3, 4]
+
+
+def test_coarse_steps_render_at_the_coarse_scale(tiny_capture, monkeypatch):
+    import dytact_core.fit.window as window
+    from dytact_core.render import rasterize
+
+    sizes = []
+
+    def spy(*args, **kwargs):
+        sizes.append((args[7], args[8]))  # width, height
+        return rasterize(*args, **kwargs)
+
+    monkeypatch.setattr(window, "rasterize", spy)
+    cfg = preset("tiny", iterations=5, threads=1, coarse_steps=2, coarse_scale=0.5, retrack=())
+    data = FitData.from_capture(tiny_capture, cfg)
+    assert (data.coarse.width, data.coarse.height) == (32, 32) and data.coarse.coarse is None
+    # The coarse images are the capture resized to the coarse size, like any image_scale.
+    plain = FitData.from_capture(tiny_capture, preset("tiny", image_scale=0.5))
+    torch.testing.assert_close(data.coarse.images, plain.images, rtol=0, atol=0)
+    torch.testing.assert_close(data.coarse.Ks, plain.Ks, rtol=0, atol=0)
+    fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), data=data, progress=False)
+    assert sizes == [(32, 32)] * 2 + [(64, 64)] * 3
+    with pytest.raises(ConfigError, match=r"field 'coarse_scale' must be in \(0, 1\], got 1.5"):
+        preset("tiny", coarse_scale=1.5)
+
+
 def _with_true_track(capture, valid):
     """`capture` carrying its ground-truth object poses as a dataset's track (valid where `valid`)."""
     import dataclasses

@@ -261,6 +261,12 @@ def test_penetration_loss_by_hand():
     # With a 1.5 mm margin only the 0.5 mm beyond it counts.
     margin = penetration_loss(pts.detach(), v, n, radius=0.006, scale=0.004, margin=0.0015)
     torch.testing.assert_close(margin, torch.tensor(0.0005 / 2 / 0.004, dtype=torch.float64), atol=1e-9, rtol=0)
+    # Weighted (opacities): each judged point's depth times its weight, over the same two points.
+    w = torch.tensor([0.25, 0.9, 1.0], dtype=torch.float64, requires_grad=True)
+    weighted = penetration_loss(pts.detach(), v, n, radius=0.006, scale=0.004, weights=w)
+    torch.testing.assert_close(weighted, torch.tensor(0.25 * 0.002 / 2 / 0.004, dtype=torch.float64),
+                               atol=1e-9, rtol=0)
+    assert not weighted.requires_grad  # the weights steer the points, they are not pushed themselves
 
 
 def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():

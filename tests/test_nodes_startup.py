@@ -271,3 +271,22 @@ def test_sample_bag_replay_processes_16_of_16(tmp_path, ros_domain, run, capfd):
     assert "16 frames, 1 windows" in printed.out and "0 frames dropped" in printed.out
     assert "ERROR" not in printed.err
     assert _stamps(out, CONTACT_INSTANT) == _stamps(SAMPLE, "/hand/right/mano")
+
+
+def test_node_readout_defaults_are_the_library_defaults():
+    # The contact node, the launch arguments and the offline stage read contacts
+    # like the library does unless told otherwise.
+    import inspect
+
+    from dytact_core.fit import FitConfig
+    from dytact_nodes.nodes.contact import PARAMS
+    from dytact_nodes.stages.contact import ContactStage
+
+    lib = FitConfig()
+    names = ("tau", "readout", "readout_extent", "readout_min_opacity", "hand_readout")
+    params = {p.name: p.default for p in PARAMS}
+    launch = {a.name: a.default for a in ARGUMENTS}
+    stage = inspect.signature(ContactStage).parameters
+    for name in names:
+        want = getattr(lib, name)
+        assert params[name] == want and launch[name] == want and stage[name].default == want, name

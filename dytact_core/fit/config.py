@@ -109,6 +109,12 @@ class FitConfig:
         previous frame, by the training images (default (0.3, 0.6); () = never)
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
+    coarse_steps, coarse_scale : the first `coarse_steps` steps of each window
+        render and compare at `coarse_scale` times the fitting resolution
+        (default 0: none)
+    frame_order : which frame of the window each step fits: "random" (default)
+        draws each step's frame independently; "cycle" visits every frame
+        once per len(window) steps, in a fresh random order each round
     tau : contact threshold (metres, MANUS: 4 mm)
     readout : what a hand surfel's distance d is measured to: "disks" (default),
         the nearest object surfel's disk of radius `readout_extent` standard
@@ -116,7 +122,12 @@ class FitConfig:
         object surfel centre (MANUS), which overstates d by up to half the
         spacing of the object surfels
     readout_min_opacity : object surfels fainter than this are left out of the
-        readout (floaters); 0 keeps every surfel
+        readout (default 0.1); 0 keeps every surfel. Faint surfels are the
+        ones off the surface: on the benchmark's handover, 37% of those below
+        opacity 0.1 lie over 1 mm outside the true object, 10% of those above
+        0.9. Every frame, they bring the object a little closer to the hand
+        skin that is near it but not touching, and the accumulated map sums
+        those small contact values into false contact
     hand_readout : where the hand side of d is measured from: "mesh" (default),
         six points per face (corners and edge midpoints) of the hand mesh the
         surfels are bound to, posed with the fit's pose and shape corrections;
@@ -158,10 +169,13 @@ class FitConfig:
     retrack: tuple[float, ...] = (0.3, 0.6)
     cameras_per_step: int = 0
     image_scale: float = 1.0
+    coarse_steps: int = 0
+    coarse_scale: float = 0.5
+    frame_order: str = "random"
     tau: float = 0.004
     readout: str = "disks"
     readout_extent: float = 1.0
-    readout_min_opacity: float = 0.0
+    readout_min_opacity: float = 0.1
     hand_readout: str = "mesh"
     lr: LearningRates = field(default_factory=LearningRates)
     losses: LossWeights = field(default_factory=LossWeights)
@@ -181,7 +195,7 @@ class FitConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be positive, got {value!r}")
-        for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads"):
+        for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads", "coarse_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
         for name in ("hand_opacity_init", "object_opacity_init"):
@@ -191,6 +205,10 @@ class FitConfig:
             raise ConfigError(f"FitConfig: field 'stride' must be in [1, window={self.window}], got {self.stride}")
         if self.hand_model not in ("procedural", "mano"):
             raise ConfigError(f"FitConfig: field 'hand_model' must be 'procedural' or 'mano', got {self.hand_model!r}")
+        if self.frame_order not in FRAME_ORDERS:
+            raise ConfigError(f"FitConfig: field 'frame_order' must be one of {FRAME_ORDERS}, got {self.frame_order!r}")
+        if not 0.0 < self.coarse_scale <= 1.0:
+            raise ConfigError(f"FitConfig: field 'coarse_scale' must be in (0, 1], got {self.coarse_scale!r}")
         if self.readout not in ("centres", "disks"):
             raise ConfigError(f"FitConfig: field 'readout' must be 'centres' or 'disks', got {self.readout!r}")
         if self.hand_readout not in ("mesh", "surfels"):
@@ -321,5 +339,6 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
 
 
 PRESETS = ("paper", "cpu", "tiny")
+FRAME_ORDERS = ("cycle", "random")
 
 __all__ = ["DensityConfig", "FitConfig", "LearningRates", "PRESETS", "apply_overrides", "preset"]

@@ -13,7 +13,7 @@ import random
 import sys
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -69,6 +69,7 @@ class FitData:
     height: int
     stamps_ns: np.ndarray
     object_track: np.ndarray | None = None
+    coarse: "FitData | None" = None
 
     def track_pose(self, frame: int) -> np.ndarray | None:
         """The first object's pose at `frame` relative to frame 0 from the capture's track, or None."""
@@ -113,6 +114,9 @@ class FitData:
             height=height,
             stamps_ns=capture.stamps_ns,
             object_track=_relative_track(capture) if config.use_object_track else None,
+            coarse=(cls.from_capture(capture, replace(config, image_scale=config.image_scale * config.coarse_scale,
+                                                      coarse_steps=0))
+                    if config.coarse_steps else None),
         )
 
 
@@ -516,7 +520,12 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     cfg, model = state.config, state.model
     gen = state.generator
     # -- schedule: one frame of the window and a subset of its cameras ----------------
-    frame = start + int(torch.randint(stop - start, (1,), generator=gen))
+    if cfg.frame_order == "cycle":
+        frame = start + _cycled_frame(cfg.seed, state.window_step, stop - start)
+    else:
+        frame = start + int(torch.randint(stop - start, (1,), generator=gen))
+    if data.coarse is not None and state.window_step < cfg.coarse_steps:
+        data = data.coarse
     C = data.viewmats.shape[0]
     k = cfg.cameras_per_step or C
     cams = torch.randperm(C, generator=gen)[: min(k, C)].sort().values
@@ -604,20 +613,31 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     return record
 
 
+def _cycled_frame(seed: int, step: int, frames: int) -> int:
+    """The frame of window step `step` when every frame is visited once per cycle of
+    `frames` steps, in an order drawn afresh for each cycle (from the seed and the cycle)."""
+    cycle, k = divmod(step, frames)
+    order = torch.randperm(frames, generator=torch.Generator().manual_seed(seed * 1_000_003 + cycle))
+    return int(order[k])
+
+
 # Translation corrections are compared with rotation corrections (radians) in
 # centimetres: 1 cm of drift weighs like 1 rad of joint rotation.
 _TRANSL_UNIT = 0.01
 
 
 def _penetration(model: DyTactModel, scene: Scene, cfg: FitConfig) -> Tensor:
-    """Depth of the object surfels inside each hand's posed mesh, in units of tau."""
+    """Depth of the object surfels inside each hand's posed mesh, in units of tau
+    (each surfel's depth times its opacity with `LossWeights.penetration_opacity`)."""
     objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
+    weights = (torch.cat([scene.opacities[g.start:g.stop] for g in scene.groups if g.kind == "object"])
+               if cfg.losses.penetration_opacity else None)
     parts = []
     for side in model.sides:
         verts = scene.hand_vertices[f"hand_{side}"]
         normals = mesh_vertex_normals(verts, model.hands[side].faces)
         parts.append(penetration_loss(objects, verts, normals, cfg.losses.penetration_radius, cfg.tau,
-                                      cfg.losses.penetration_margin))
+                                      cfg.losses.penetration_margin, weights))
     return torch.stack(parts).mean()
 
 

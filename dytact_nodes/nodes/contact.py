@@ -45,7 +45,7 @@ PARAMS = (
     Param("readout", "disks", "distance to the object surfels' disks or to their centres",
           one_of("disks", "centres")),
     Param("readout_extent", 1.0, "disk radius in standard deviations of the surfel (>= 0)", at_least(0.0)),
-    Param("readout_min_opacity", 0.0, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
+    Param("readout_min_opacity", 0.1, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
     Param("hand_readout", "mesh", "hand side of the readout: the fitted hand mesh or the hand surfels",
           one_of("mesh", "surfels")),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream and the "

@@ -72,7 +72,7 @@ ARGUMENTS = (
     Argument("tau", 0.004, "contact threshold in metres (> 0)"),
     Argument("readout", "disks", "contact readout: disks | centres"),
     Argument("readout_extent", 1.0, "disk radius in standard deviations of the surfel"),
-    Argument("readout_min_opacity", 0.0, "object surfels fainter than this are left out"),
+    Argument("readout_min_opacity", 0.1, "object surfels fainter than this are left out"),
     Argument("hand_readout", "mesh", "hand side of the readout: mesh (the fitted hand mesh) | surfels"),
 )
 _BY_NAME = {a.name: a for a in ARGUMENTS}

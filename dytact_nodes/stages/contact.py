@@ -40,7 +40,7 @@ class ContactStage:
     """
 
     def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
-                 readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.0,
+                 readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.1,
                  hand_readout: str = "mesh") -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
