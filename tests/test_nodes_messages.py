@@ -133,7 +133,9 @@ def test_contact_stage_matches_direct_computation(surfels, readout):
         published, contacts = stage.add(hand, obj, 100 + frame)
         o = {f: np.concatenate([moved["object0"][f], moved["object1"][f]])
              for f in ("positions", "normals", "scales", "opacity")}
-        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout)
+        kind, extent, min_opacity = stage.readout  # the stage's defaults: the library's
+        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], kind,
+                                 extent=extent, min_opacity=min_opacity)
         for side in ("left", "right"):
             g = moved[f"hand_{side}"]
             want, values = instant_contacts(g["positions"], g["normals"], g["face_id"], surface.centres, side,
