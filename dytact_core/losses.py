@@ -349,7 +349,7 @@ class LossWeights:
     hand away: its mesh sat a median 1.4 mm farther from the object than the
     true hand at every distance up to 8 mm, 0.8 mm with the weights
     (held-out PSNR 27.80 -> 28.32 dB, the fitted mesh against the true
-    object F1 0.738 -> 0.787, one fit).
+    object F1 0.738 -> 0.787, one fit each with frame_order="cycle").
 
     `mask` is ours too: the mean |alpha - mask| of the rendered silhouette
     against the capture's foreground masks (skipped for a capture without
