@@ -629,9 +629,9 @@ _TRANSL_UNIT = 0.01
 def _penetration(model: DyTactModel, scene: Scene, cfg: FitConfig) -> Tensor:
     """Depth of the object surfels inside each hand's posed mesh, in units of tau
     (each surfel's depth times its opacity with `LossWeights.penetration_opacity`)."""
-    objects = torch.cat([scene.means[g.start:g.stop] for g in scene.groups if g.kind == "object"])
-    weights = (torch.cat([scene.opacities[g.start:g.stop] for g in scene.groups if g.kind == "object"])
-               if cfg.losses.penetration_opacity else None)
+    groups = [slice(g.start, g.stop) for g in scene.groups if g.kind == "object"]
+    objects = torch.cat([scene.means[sl] for sl in groups])
+    weights = torch.cat([scene.opacities[sl] for sl in groups]) if cfg.losses.penetration_opacity else None
     parts = []
     for side in model.sides:
         verts = scene.hand_vertices[f"hand_{side}"]
