@@ -27,6 +27,7 @@ from dytact_core.evaluate import (
     mano_baseline,
     mean_over_sides,
 )
+from dytact_core.errors import ConfigError
 from dytact_core.diagnose import TrueDepths, baseline_maps, instant_f1, oracle_maps, surfel_statistics
 from dytact_core.fit import FitConfig, preset
 from dytact_core.fit.window import render_views
@@ -141,10 +142,15 @@ def view_panel(state, capture: Capture, frame: int) -> np.ndarray:
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
-    cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1]))
+    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
+        raise OSError(f"{path}: could not write the image")
 
 
 SEEDS = (0, 1, 2)
+# Two fits at a time: a fit keeps about one core busy between its parallel
+# rasterizer calls, and on this 2-core machine two sharing the cores finished
+# in 1.2x the time of one alone (1.7x the throughput).
+DEFAULT_WORKERS = 2
 
 
 def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tuple[int, ...] = SEEDS
@@ -155,56 +161,134 @@ def run_case(case: BenchCase, config: FitConfig, out: Path, log=print, seeds: tu
     the medians (each seed's row under "seeds"); each ablation is fitted once,
     with the first seed.
     """
-    t0 = time.perf_counter()
-    capture = generate_capture(case.synth)
-    mm = capture.meta.get("mm_per_pixel_at_hand", {}).get("max", float("nan"))
-    log(f"[{case.name}] synthesized {capture.num_frames} frames x {capture.num_cameras} views at "
-        f"{capture.cameras[0].width}x{capture.cameras[0].height} in {time.perf_counter() - t0:.1f} s")
-    rows: dict[str, dict] = {}
-    base = mano_baseline(capture, config.hand_model, config.mano_dir)
-    m = contact_metrics(base, capture, hand_model=config.hand_model, mano_dir=config.mano_dir)
-    rows["MANO baseline"] = _row(m, instant=instant_f1(capture, baseline_maps(capture, config.tau, config.hand_model,
-                                                                 config.mano_dir)))
-    log(f"[{case.name}] MANO baseline: F1 {rows['MANO baseline']['F1']:.3f}, "
-        f"instant F1 {rows['MANO baseline']['instant F1']:.3f}")
-    slug = case.name.replace(" ", "_")
-    fits = [("DyTact full", config.override(seed=s)) for s in seeds]
-    fits += [(name, cfg.override(seed=seeds[0])) for name, cfg in ablations(config).items() if name != "DyTact full"]
-    per_seed: list[dict] = []
-    depths = TrueDepths(capture)
-    for name, cfg in fits:
-        t0 = time.perf_counter()
-        result = estimate_contacts(capture, cfg, progress=False)
-        seconds = time.perf_counter() - t0
-        pred = {s: a.per_vertex for s, a in result.accumulated.items()}
-        m = contact_metrics(pred, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
-        views = heldout_metrics(result.state.model, capture, backend=cfg.backend, convention=cfg.convention)
-        model = result.state.model
-        maps = oracle_maps(capture, model, cfg, readouts=("DyTact",))["DyTact"]
-        stats = surfel_statistics(capture, model, frames=list(range(0, capture.num_frames, STATS_EVERY)),
-                                  depths=depths)
-        row = _row(m, views, model.num_surfels(), model.size_bytes() / 2**20, seconds / capture.num_frames,
-                   instant=instant_f1(capture, maps), stats=stats)
-        row["seed"] = cfg.seed
-        log(f"[{case.name}] {name} (seed {cfg.seed}): F1 {row['F1']:.3f}, vertex F1 {row['vertex F1']:.3f}, "
-            f"instant F1 {row['instant F1']:.3f}, PSNR {views['psnr']:.2f} dB, opacity {row['opacity']:.2f}, "
-            f"{seconds:.0f} s ({seconds / capture.num_frames:.1f} s/frame)")
-        if name == "DyTact full":
-            per_seed.append(row)
-            if len(per_seed) == 1:
-                for side in pred:
-                    panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model,
-                                          f1=m[side]["f1"])
-                    _write_png(out / f"{slug}_{side}_contact.png", panel)
-                grasp = int(np.argmax([c.sum() for c in capture.gt.contact["right" if "right" in pred else "left"]]))
-                _write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))
-        else:
-            rows[name] = row
-    rows["DyTact full"] = _median_row(per_seed)
-    rows["_meta"] = {"frames": capture.num_frames, "views": capture.num_cameras,
-                     "resolution": f"{capture.cameras[0].width}x{capture.cameras[0].height}",
-                     "mm_per_pixel": mm, "slug": slug}
+    return run_cases([case], config, out, log, seeds)[case.name]
+
+
+def fit_jobs(config: FitConfig, seeds: tuple[int, ...] = SEEDS) -> list[tuple[str, FitConfig]]:
+    """One capture's fits in table order: the full method per seed, then each ablation
+    with the first seed."""
+    jobs = [("DyTact full", config.override(seed=s)) for s in seeds]
+    return jobs + [(name, cfg.override(seed=seeds[0])) for name, cfg in ablations(config).items()
+                   if name != "DyTact full"]
+
+
+def run_cases(cases: list[BenchCase], config: FitConfig, out: Path, log=print, seeds: tuple[int, ...] = SEEDS,
+              workers: int = 1) -> dict[str, dict[str, dict]]:
+    """Every row of every case, `workers` fits at a time.
+
+    Each fit is independent and seeded, so the rows do not depend on `workers`
+    (only the timings do: fits that share the machine's cores each take
+    longer). With workers > 1 the fits run in that many fresh processes, each
+    synthesizing the captures it needs once; the log lines arrive as fits
+    finish.
+    """
+    if workers < 1:
+        raise ConfigError(f"run_cases: workers must be >= 1, got {workers}")
+    out.mkdir(parents=True, exist_ok=True)
+    # (index in the capture's fits, -1 for the baseline; the job's arguments)
+    jobs: list[tuple[int, tuple]] = [(-1, (case, "MANO baseline", config, out, False)) for case in cases]
+    per_case = {case.name: fit_jobs(config, seeds) for case in cases}
+    # Interleaved over the cases, so the last fits to finish are not all one capture's.
+    for i in range(max(len(j) for j in per_case.values())):
+        for case in cases:
+            if i < len(per_case[case.name]):
+                name, cfg = per_case[case.name][i]
+                jobs.append((i, (case, name, cfg, out, i == 0)))
+    results: dict[str, dict[int, dict]] = {case.name: {} for case in cases}
+
+    def collect(job: tuple[int, tuple], done: tuple[dict, list[str]]) -> None:
+        for line in done[1]:
+            log(line)
+        results[job[1][0].name][job[0]] = done[0]
+
+    if workers == 1:
+        try:
+            for job in jobs:
+                collect(job, _run_job(*job[1]))
+        finally:
+            _CAPTURES.clear()
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: a forked child inherits the parent's numba and torch thread pools.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = {pool.submit(_run_job, *job[1]): job for job in jobs}
+            try:
+                for future in as_completed(futures):
+                    collect(futures[future], future.result())
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    return {case.name: _assemble(results[case.name], per_case[case.name]) for case in cases}
+
+
+def _assemble(done: dict[int, dict], jobs: list[tuple[str, FitConfig]]) -> dict[str, dict]:
+    """One capture's rows in table order from its finished jobs (by index in `jobs`, -1: the baseline)."""
+    rows = {"MANO baseline": dict(done[-1])}
+    meta = rows["MANO baseline"].pop("_meta")
+    rows["DyTact full"] = _median_row([done[i] for i, (name, _) in enumerate(jobs) if name == "DyTact full"])
+    for i, (name, _) in enumerate(jobs):
+        if name != "DyTact full":
+            rows[name] = done[i]
+    rows["_meta"] = meta
     return rows
+
+
+# Per process: captures and their true depth maps, synthesized once for all of a
+# capture's fits (deterministic, so every process gets the same capture).
+_CAPTURES: dict[BenchCase, tuple[Capture, TrueDepths]] = {}
+
+
+def _case_capture(case: BenchCase) -> tuple[Capture, TrueDepths, list[str]]:
+    lines = []
+    if case not in _CAPTURES:
+        t0 = time.perf_counter()
+        capture = generate_capture(case.synth)
+        _CAPTURES[case] = (capture, TrueDepths(capture))
+        lines.append(f"[{case.name}] synthesized {capture.num_frames} frames x {capture.num_cameras} views at "
+                     f"{capture.cameras[0].width}x{capture.cameras[0].height} in {time.perf_counter() - t0:.1f} s")
+    return (*_CAPTURES[case], lines)
+
+
+def _run_job(case: BenchCase, name: str, cfg: FitConfig, out: Path, panels: bool) -> tuple[dict, list[str]]:
+    """One row of one capture: the MANO baseline, or one fit scored every way.
+    With `panels`, also writes the capture's heatmap and held-out view PNGs."""
+    capture, depths, lines = _case_capture(case)
+    slug = case.name.replace(" ", "_")
+    if name == "MANO baseline":
+        base = mano_baseline(capture, cfg.hand_model, cfg.mano_dir)
+        m = contact_metrics(base, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
+        row = _row(m, instant=instant_f1(capture, baseline_maps(capture, cfg.tau, cfg.hand_model, cfg.mano_dir)))
+        row["_meta"] = {"frames": capture.num_frames, "views": capture.num_cameras,
+                        "resolution": f"{capture.cameras[0].width}x{capture.cameras[0].height}",
+                        "mm_per_pixel": capture.meta.get("mm_per_pixel_at_hand", {}).get("max", float("nan")),
+                        "slug": slug}
+        lines.append(f"[{case.name}] MANO baseline: F1 {row['F1']:.3f}, instant F1 {row['instant F1']:.3f}")
+        return row, lines
+    t0 = time.perf_counter()
+    result = estimate_contacts(capture, cfg, progress=False)
+    seconds = time.perf_counter() - t0
+    pred = {s: a.per_vertex for s, a in result.accumulated.items()}
+    m = contact_metrics(pred, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
+    views = heldout_metrics(result.state.model, capture, backend=cfg.backend, convention=cfg.convention)
+    model = result.state.model
+    maps = oracle_maps(capture, model, cfg, readouts=("DyTact",))["DyTact"]
+    stats = surfel_statistics(capture, model, frames=list(range(0, capture.num_frames, STATS_EVERY)),
+                              depths=depths)
+    row = _row(m, views, model.num_surfels(), model.size_bytes() / 2**20, seconds / capture.num_frames,
+               instant=instant_f1(capture, maps), stats=stats)
+    row["seed"] = cfg.seed
+    lines.append(f"[{case.name}] {name} (seed {cfg.seed}): F1 {row['F1']:.3f}, vertex F1 {row['vertex F1']:.3f}, "
+                 f"instant F1 {row['instant F1']:.3f}, PSNR {views['psnr']:.2f} dB, opacity {row['opacity']:.2f}, "
+                 f"{seconds:.0f} s ({seconds / capture.num_frames:.1f} s/frame)")
+    if panels:
+        for side in pred:
+            panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model, f1=m[side]["f1"])
+            _write_png(out / f"{slug}_{side}_contact.png", panel)
+        grasp = int(np.argmax([c.sum() for c in capture.gt.contact["right" if "right" in pred else "left"]]))
+        _write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))
+    return row, lines
 
 
 # Surfel statistics are measured on every n-th frame: their visibility test
@@ -262,20 +346,21 @@ def table(results: dict[str, dict]) -> str:
 
 
 def run_benchmark(out: Path, config: FitConfig | None = None, cases: list[BenchCase] | None = None,
-                  log=print, seeds: tuple[int, ...] = SEEDS) -> dict[str, dict]:
-    """Run every case, print the table and write `out/report.md` with its PNGs."""
+                  log=print, seeds: tuple[int, ...] = SEEDS, workers: int = 1) -> dict[str, dict]:
+    """Run every case (`workers` fits at a time, :func:`run_cases`), print the table and
+    write `out/report.md` with its PNGs."""
     config = config or preset("cpu")
     cases = cases or default_cases()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    results = {c.name: run_case(c, config, out, log, seeds) for c in cases}
+    results = run_cases(cases, config, out, log, seeds, workers)
     total = time.perf_counter() - t0
     text = table(results)
     log(text)
     log(f"benchmark took {total / 60:.1f} min")
     (out / "results.json").write_text(json.dumps({"config": config.to_dict(), "results": results,
-                                                  "seconds": total}, indent=1, default=str))
-    (out / "report.md").write_text(_report(results, config, total, text, out))
+                                                  "seconds": total, "workers": workers}, indent=1, default=str))
+    (out / "report.md").write_text(_report(results, config, total, text, out, workers))
     return results
 
 
@@ -356,10 +441,11 @@ def rewrite_report(out: Path) -> None:
     saved = json.loads((out / "results.json").read_text())
     config = FitConfig.from_dict(saved["config"])
     results = saved["results"]
-    (out / "report.md").write_text(_report(results, config, saved["seconds"], table(results), out))
+    (out / "report.md").write_text(_report(results, config, saved["seconds"], table(results), out,
+                                           saved.get("workers", 1)))
 
 
-def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path) -> str:
+def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path, workers: int = 1) -> str:
     mlp = f"refinement MLP {config.refine.depth}x{config.refine.width}" if config.use_refine else "no refinement MLP"
     readout = "corrected hand mesh" if config.hand_readout == "mesh" else "hand surfels"
     lines = [
@@ -367,7 +453,8 @@ def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Pa
         f"Preset `{config.preset}`: {config.iterations} steps per window, {config.cameras_per_step or 'all'} "
         f"cameras per step, {mlp}, {config.surfels_per_face} surfels per face, "
         f"contacts read on the {readout}, tau = {config.tau * 1e3:.1f} mm. "
-        f"Total time {seconds / 60:.1f} min on this machine.", "",
+        f"Total time {seconds / 60:.1f} min on this machine, "
+        f"{'one fit' if workers == 1 else f'{workers} fits'} at a time.", "",
     ]
     for case, rows in results.items():
         meta = rows["_meta"]
@@ -382,7 +469,9 @@ def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Pa
               "true scene's depth); hand mm and object mm are the median distances of the visible hand "
               "surfels and of the object surfels to the true surfaces. The full row is the median over "
               f"fitting seeds {', '.join(str(s['seed']) for s in next(iter(results.values()))['DyTact full'].get('seeds', []))}"
-              " (spread: max - min); the ablations use the first seed.", ""]
+              " (spread: max - min); the ablations use the first seed. Fit s/frame is each fit's wall time"
+              + (" while other fits shared the machine's cores, so longer than the same fit alone." if workers > 1
+                 else "."), ""]
     lines += targets(results, seconds) + [""] + ablation_lines(results) + [""]
     for case, rows in results.items():
         slug = rows["_meta"]["slug"]
@@ -405,6 +494,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
     p.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), help="fitting seeds of the full row")
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
+                   help=f"fits run at a time, each in its own process (default {DEFAULT_WORKERS}); the rows do not "
+                        "depend on it")
     p.add_argument("--report-only", action="store_true",
                    help="rewrite OUT/report.md from OUT/results.json without fitting")
     args = p.parse_args(argv)
@@ -415,6 +507,9 @@ def main(argv: list[str] | None = None) -> int:
         rewrite_report(args.out)
         print(f"wrote {args.out / 'report.md'}")
         return 0
+    if args.workers < 1:
+        print(f"--workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
     from dytact_core.fit.cli import parse_overrides
 
     overrides = parse_overrides(args.set)
@@ -422,5 +517,5 @@ def main(argv: list[str] | None = None) -> int:
         overrides["iterations"] = args.iterations
     cfg = preset(args.preset, **overrides)
     run_benchmark(args.out, cfg, default_cases(args.frames, args.views),
-                  log=lambda s: print(s, flush=True, file=sys.stdout), seeds=tuple(args.seeds))
+                  log=lambda s: print(s, flush=True, file=sys.stdout), seeds=tuple(args.seeds), workers=args.workers)
     return 0

@@ -6,6 +6,7 @@ loads when the command runs.
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from dytact_core.fit.cli import add_fit_options, config_from_args
@@ -21,6 +22,8 @@ def register(subparsers) -> None:
     e.add_argument("--out", type=Path, default=Path("bench_out/contact"), help="report folder")
     e.add_argument("--frames", type=int, default=12, help="frames per capture (default 12)")
     e.add_argument("--views", type=int, default=8, help="training views per capture (default 8)")
+    e.add_argument("--workers", type=int, default=2,
+                   help="fits run at a time, each in its own process (default 2); the rows do not depend on it")
     add_fit_options(e)
     e.set_defaults(func=run_eval)
 
@@ -28,6 +31,9 @@ def register(subparsers) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     from dytact_core.benchmark import default_cases, run_benchmark
 
-    run_benchmark(args.out, config_from_args(args), default_cases(args.frames, args.views))
+    if args.workers < 1:
+        print(f"dytact eval: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    run_benchmark(args.out, config_from_args(args), default_cases(args.frames, args.views), workers=args.workers)
     print(f"report: {args.out / 'report.md'}")
     return 0

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from dytact_core.benchmark import (ROWS, BenchCase, ablation_lines, ablations, error_closed, rewrite_report,
-                                   row_names, run_benchmark, targets)
+                                   row_names, run_benchmark, run_cases, targets)
+from dytact_core.errors import ConfigError
 from dytact_core.fit import preset
 from dytact_core.synth import SynthConfig
 
@@ -75,6 +76,33 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     (tmp_path / "report.md").unlink()
     rewrite_report(tmp_path)
     assert (tmp_path / "report.md").read_text() == report
+
+
+def test_fits_in_worker_processes_give_the_same_rows_as_one_at_a_time(tmp_path):
+    # Every fit is seeded, so running them in two spawned processes, in another order,
+    # must change nothing but the timings.
+    case = BenchCase("tiny grasp", SynthConfig(frames=5, views=3, heldout_views=1, width=40, height=40, seed=5))
+    cfg = preset("tiny", iterations=3)
+    one = run_cases([case], cfg, tmp_path / "one", log=lambda s: None, seeds=(0, 1))
+    logged: list[str] = []
+    two = run_cases([case], cfg, tmp_path / "two", log=logged.append, seeds=(0, 1), workers=2)
+
+    def untimed(rows: dict) -> dict:
+        out = {}
+        for name, row in rows.items():
+            row = {k: v for k, v in row.items() if k != "fit s/frame"}
+            if "seeds" in row:
+                row["seeds"] = [{k: v for k, v in r.items() if k != "fit s/frame"} for r in row["seeds"]]
+            out[name] = row
+        return out
+
+    assert untimed(two["tiny grasp"]) == untimed(one["tiny grasp"])
+    assert list(two["tiny grasp"]) == list(one["tiny grasp"])
+    # One log line per fit and for the baseline, and the synthesis in each process that ran a job.
+    assert sum("(seed " in line for line in logged) == 4 and sum("MANO baseline:" in line for line in logged) == 1
+    assert (tmp_path / "two" / "tiny_grasp_views.png").read_bytes() == (tmp_path / "one" / "tiny_grasp_views.png").read_bytes()
+    with pytest.raises(ConfigError, match="workers must be >= 1, got 0"):
+        run_cases([case], cfg, tmp_path / "none", seeds=(0,), workers=0)
 
 
 def test_the_refinement_ablation_switches_the_mlp_against_the_config():
