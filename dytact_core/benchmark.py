@@ -188,7 +188,11 @@ def run_cases(cases: list[BenchCase], config: FitConfig, out: Path, log=print, s
     # (index in the capture's fits, -1 for the baseline; the job's arguments)
     baselines: list[tuple[int, tuple]] = [(-1, (case, "MANO baseline", config, out, False)) for case in cases]
     per_case = {case.name: fit_jobs(config, seeds) for case in cases}
-    fits = [(i, (case, name, cfg, out, i == 0)) for case in cases for i, (name, cfg) in enumerate(per_case[case.name])]
+    # Interleaved over the cases: on this 2-core machine a large capture's fit shares
+    # the cores better with a small one's than with another large one's (two handover
+    # fits side by side took 471 s each, one beside a sphere or mug fit 360-379 s).
+    fits = [(i, (case, *per_case[case.name][i], out, i == 0))
+            for i in range(max(len(j) for j in per_case.values())) for case in cases if i < len(per_case[case.name])]
     results: dict[str, dict[int, dict]] = {case.name: {} for case in cases}
 
     def collect(job: tuple[int, tuple], done: tuple[dict, list[str]]) -> None:
@@ -209,25 +213,13 @@ def run_cases(cases: list[BenchCase], config: FitConfig, out: Path, log=print, s
         # spawn, not fork: a forked child inherits the parent's numba and torch thread pools.
         with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
             try:
-                futures = {pool.submit(_run_job, *job[1]): job for job in baselines}
-                for future in as_completed(futures):
-                    collect(futures[future], future.result())
-                # The baselines tell each capture's size: the largest captures' fits go
-                # first, so the fits left at the end, when cores may idle, are short ones.
-                fits.sort(key=lambda job: -_pixels(results[job[1][0].name][-1]["_meta"]))
-                futures = {pool.submit(_run_job, *job[1]): job for job in fits}
+                futures = {pool.submit(_run_job, *job[1]): job for job in baselines + fits}
                 for future in as_completed(futures):
                     collect(futures[future], future.result())
             except BaseException:
                 pool.shutdown(wait=False, cancel_futures=True)
                 raise
     return {case.name: _assemble(results[case.name], per_case[case.name]) for case in cases}
-
-
-def _pixels(meta: dict) -> int:
-    """Training pixels per frame of a capture, from its baseline row's metadata."""
-    width, height = (int(v) for v in meta["resolution"].split("x"))
-    return width * height * meta["views"]
 
 
 def _assemble(done: dict[int, dict], jobs: list[tuple[str, FitConfig]]) -> dict[str, dict]:

@@ -100,7 +100,8 @@ def test_fits_in_worker_processes_give_the_same_rows_as_one_at_a_time(tmp_path):
     assert list(two["tiny grasp"]) == list(one["tiny grasp"])
     # One log line per fit and for the baseline, and the synthesis in each process that ran a job.
     assert sum("(seed " in line for line in logged) == 4 and sum("MANO baseline:" in line for line in logged) == 1
-    assert (tmp_path / "two" / "tiny_grasp_views.png").read_bytes() == (tmp_path / "one" / "tiny_grasp_views.png").read_bytes()
+    for png in ("tiny_grasp_views.png", "tiny_grasp_right_contact.png"):
+        assert (tmp_path / "two" / png).read_bytes() == (tmp_path / "one" / png).read_bytes()
     with pytest.raises(ConfigError, match="workers must be >= 1, got 0"):
         run_cases([case], cfg, tmp_path / "none", seeds=(0,), workers=0)
 
