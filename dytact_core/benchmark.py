@@ -350,7 +350,6 @@ def run_benchmark(out: Path, config: FitConfig | None = None, cases: list[BenchC
     write `out/report.md` with its PNGs."""
     config = config or preset("cpu")
     cases = cases or default_cases()
-    out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     results = run_cases(cases, config, out, log, seeds, workers)
     total = time.perf_counter() - t0

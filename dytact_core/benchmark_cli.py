@@ -6,7 +6,6 @@ loads when the command runs.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from dytact_core.fit.cli import add_fit_options, config_from_args
@@ -31,9 +30,6 @@ def register(subparsers) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     from dytact_core.benchmark import default_cases, run_benchmark
 
-    if args.workers < 1:
-        print(f"dytact eval: --workers must be >= 1, got {args.workers}", file=sys.stderr)
-        return 2
     run_benchmark(args.out, config_from_args(args), default_cases(args.frames, args.views), workers=args.workers)
     print(f"report: {args.out / 'report.md'}")
     return 0
