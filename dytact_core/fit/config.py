@@ -305,13 +305,28 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
     - "cpu": sized for a 2-core CPU: no refinement MLP (the per-frame hand
       pose correction does its job: in 300 steps a 4 x 64 MLP with the
       paper's encodings lowered the contact F1 on every benchmark capture,
-      3 seeds each; `use_refine=true` brings it back), fewer steps, densification compressed into them, 3 surfels
-      per face (the procedural hand has 2336 faces against MANO's 1538, so
-      this is the paper's surfel density per hand: 7k against 7.7k), and
-      one torch thread: the numba kernel is the parallel part, and torch's
-      thread pool spends more time waking threads for the many small
-      tensor ops than it saves (6x slower per step with 2 threads on a
-      loaded 2-core machine, bench/fit_step.py).
+      3 seeds each; `use_refine=true` brings it back), 3 surfels per face
+      (the procedural hand has 2336 faces against MANO's 1538, so this is
+      the paper's surfel density per hand: 7k against 7.7k), and one torch
+      thread: the numba kernel is the parallel part, and torch's thread
+      pool spends more time waking threads for the many small tensor ops
+      than it saves (6x slower per step with 2 threads on a loaded 2-core
+      machine, bench/fit_step.py).
+      Steps: 500 of one camera each, densifying at steps 170 and 340. A
+      step's cost is mostly fixed (posing, projection, losses), so more
+      steps of one camera each take about the time of 300 steps of two,
+      and every frame's pose corrections get 42 updates instead of 25. On
+      the benchmark's sphere, mug and handover (one fit each) the held-out
+      PSNR went from 27.68 / 26.38 / 27.63 dB (300 steps of two cameras,
+      densifying at 100 and 200) to 29.13 / 27.59 / 28.58 dB in the same
+      time, with fewer surfels. The opacity rate is lowered with the
+      longer run (`lr.opacities` 0.03 instead of 0.05), or the visible
+      hand surfels' median opacity fell below 0.5 (0.40 / 0.47 / 0.46);
+      with it the sphere scored 28.64 dB at 0.62 and the mug 27.74 dB at
+      0.68. 400 steps of one camera densifying at 100, 200 and 300 gave
+      26.40 dB on the mug (20k surfels), and changing the rates of the old
+      schedule did not help either (mug: all of them doubled 25.21 dB,
+      decayed tenfold over the fit 23.36 dB, colours 4x 26.33 dB).
     - "tiny": seconds-long fits for tests and smoke runs.
     """
     if name == "paper":
@@ -319,13 +334,14 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
     elif name == "cpu":
         cfg = FitConfig(
             preset="cpu",
-            iterations=300,
+            iterations=500,
             surfels_per_face=3,
             threads=1,
             use_refine=False,
             refine=RefineConfig.preset("cpu"),
-            cameras_per_step=2,
-            density=DensityConfig(refine_start_iter=100, refine_stop_iter=10**9, refine_every=100,
+            cameras_per_step=1,
+            lr=LearningRates(opacities=0.03),
+            density=DensityConfig(refine_start_iter=170, refine_stop_iter=10**9, refine_every=170,
                                   reset_every=10**9),
         )
     elif name == "tiny":  # the cpu preset, shrunk

@@ -13,7 +13,7 @@
 
 The configuration (:data:`DEMO_CONFIG`) is sized to finish well within
 five minutes on two CPU cores: the "cpu" preset at full resolution, two
-windows of 8 frames, 150 steps each.
+windows of 8 frames, 250 steps of one camera each.
 """
 from __future__ import annotations
 
@@ -28,7 +28,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "sample.mcap"
 # The sample bag's synthesis (bags/make_sample_bags.py), for when the file is missing.
 SAMPLE_SYNTH = dict(views=8, heldout_views=2, frames=16, width=192, height=192, object="sphere",
                     scenario="grasp", seed=0)
-DEMO_CONFIG = dict(iterations=150, window=8, stride=8)
+DEMO_CONFIG = dict(iterations=250, window=8, stride=8)
 
 
 def synthetic_bag(path: str | Path, **synth) -> Path:
