@@ -6,7 +6,7 @@ tile sizes side by side, with the "cpu" preset at the benchmark's resolution
 (one pixel <= 1.4 mm at the hand). Every row fits the same capture from the
 same start, so the rows differ only in the setting.
 
-    .venv/bin/python bench/fit_step.py [--steps 8] [--cameras 2] [--threads 1 2] [--tiles 8 16]
+    .venv/bin/python bench/fit_step.py [--steps 8] [--cameras 1] [--threads 1 2] [--tiles 8 16]
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from dytact_core.synth import SynthConfig, generate_capture
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=8)
-    p.add_argument("--cameras", type=int, default=2, help="cameras rendered per step")
+    p.add_argument("--cameras", type=int, default=1, help="cameras rendered per step (the cpu preset: 1)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     p.add_argument("--tiles", type=int, nargs="+", default=[_cpu.TILE],
                    help="tile sides of the CPU kernel to compare (default: the kernel's)")

@@ -446,10 +446,10 @@ def rewrite_report(out: Path) -> None:
 def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path, workers: int = 1) -> str:
     mlp = f"refinement MLP {config.refine.depth}x{config.refine.width}" if config.use_refine else "no refinement MLP"
     readout = "corrected hand mesh" if config.hand_readout == "mesh" else "hand surfels"
+    cameras = {0: "all cameras", 1: "1 camera"}.get(config.cameras_per_step, f"{config.cameras_per_step} cameras")
     lines = [
         "# DyTact contact benchmark", "",
-        f"Preset `{config.preset}`: {config.iterations} steps per window, {config.cameras_per_step or 'all'} "
-        f"cameras per step, {mlp}, {config.surfels_per_face} surfels per face, "
+        f"Preset `{config.preset}`: {config.iterations} steps per window, {cameras} per step, {mlp}, {config.surfels_per_face} surfels per face, "
         f"contacts read on the {readout}, tau = {config.tau * 1e3:.1f} mm. "
         f"Total time {seconds / 60:.1f} min on this machine, "
         f"{'one fit' if workers == 1 else f'{workers} fits'} at a time.", "",
