@@ -191,8 +191,12 @@ def run_cases(cases: list[BenchCase], config: FitConfig, out: Path, log=print, s
     # Interleaved over the cases: on this 2-core machine a large capture's fit shares
     # the cores better with a small one's than with another large one's (two handover
     # fits side by side took 471 s each, one beside a sphere or mug fit 360-379 s).
-    fits = [(i, (case, *per_case[case.name][i], out, i == 0))
-            for i in range(max(len(j) for j in per_case.values())) for case in cases if i < len(per_case[case.name])]
+    fits: list[tuple[int, tuple]] = []
+    for i in range(max(len(j) for j in per_case.values())):
+        for case in cases:
+            if i < len(per_case[case.name]):
+                name, cfg = per_case[case.name][i]
+                fits.append((i, (case, name, cfg, out, i == 0)))
     results: dict[str, dict[int, dict]] = {case.name: {} for case in cases}
 
     def collect(job: tuple[int, tuple], done: tuple[dict, list[str]]) -> None:
@@ -446,10 +450,12 @@ def rewrite_report(out: Path) -> None:
 def _report(results: dict, config: FitConfig, seconds: float, text: str, out: Path, workers: int = 1) -> str:
     mlp = f"refinement MLP {config.refine.depth}x{config.refine.width}" if config.use_refine else "no refinement MLP"
     readout = "corrected hand mesh" if config.hand_readout == "mesh" else "hand surfels"
-    cameras = {0: "all cameras", 1: "1 camera"}.get(config.cameras_per_step, f"{config.cameras_per_step} cameras")
+    k = config.cameras_per_step
+    cameras = "all cameras" if k == 0 else f"{k} camera{'s' if k > 1 else ''}"
     lines = [
         "# DyTact contact benchmark", "",
-        f"Preset `{config.preset}`: {config.iterations} steps per window, {cameras} per step, {mlp}, {config.surfels_per_face} surfels per face, "
+        f"Preset `{config.preset}`: {config.iterations} steps per window, {cameras} per step, {mlp}, "
+        f"{config.surfels_per_face} surfels per face, "
         f"contacts read on the {readout}, tau = {config.tau * 1e3:.1f} mm. "
         f"Total time {seconds / 60:.1f} min on this machine, "
         f"{'one fit' if workers == 1 else f'{workers} fits'} at a time.", "",

@@ -322,8 +322,8 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
       time, with fewer surfels. The opacity rate is lowered with the
       longer run (`lr.opacities` 0.03 instead of 0.05), or the visible
       hand surfels' median opacity fell below 0.5 (0.40 / 0.47 / 0.46);
-      with it the sphere scored 28.64 dB at 0.62 and the mug 27.74 dB at
-      0.68. 400 steps of one camera densifying at 100, 200 and 300 gave
+      with it the sphere scored 28.64 dB at 0.62, the mug 27.74 dB at 0.68
+      and the handover 28.57 dB at 0.68. 400 steps of one camera densifying at 100, 200 and 300 gave
       26.40 dB on the mug (20k surfels), and changing the rates of the old
       schedule did not help either (mug: all of them doubled 25.21 dB,
       decayed tenfold over the fit 23.36 dB, colours 4x 26.33 dB).
