@@ -9,12 +9,14 @@ outlines of the true hand and object, their interiors), which tells what
 limits the held-out PSNR.
 
     .venv/bin/python bench/contact_oracles.py [--object cylinder] [--scenario grasp] [--frames 16]
-        [--seed 0] [--fit-seed 0] [--preset cpu] [--set KEY=VALUE ...] [--save fit.pt] [--load fit.pt]
+        [--seed 0] [--synth KEY=VALUE ...] [--fit-seed 0] [--preset cpu] [--set KEY=VALUE ...]
+        [--save fit.pt] [--load fit.pt]
         [--capture DIR] [--json out.json]
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -22,6 +24,7 @@ from pathlib import Path
 
 from dytact_core.capture import load_capture
 from dytact_core.diagnose import decomposition, format_decomposition, format_error_regions, heldout_error_regions
+from dytact_core.errors import DytactError
 from dytact_core.evaluate import heldout_metrics
 from dytact_core.fit import preset
 from dytact_core.fit.cli import parse_overrides
@@ -37,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scenario", default="grasp")
     p.add_argument("--frames", type=int, default=16)
     p.add_argument("--seed", type=int, default=0, help="synthetic capture seed")
+    p.add_argument("--synth", action="append", default=[], metavar="KEY=VALUE",
+                   help="another SynthConfig field for the synthesized capture, e.g. noise_rot_deg=0 (a perfect "
+                        "tracker: what the fit makes of an exact starting pose)")
     p.add_argument("--fit-seed", type=int, default=0)
     p.add_argument("--preset", default="cpu")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -54,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.capture is not None:
         capture = load_capture(args.capture)
     else:
+        synth = _synth_overrides(p, args.synth)
         capture = generate_capture(SynthConfig(object=args.object, scenario=args.scenario, frames=args.frames,
-                                               seed=args.seed, width=None, height=None))
+                                               seed=args.seed, width=None, height=None, **synth))
     print(f"capture: {capture.num_frames} frames x {capture.num_cameras} views at "
           f"{capture.cameras[0].width}x{capture.cameras[0].height} ({time.perf_counter() - t0:.0f} s)", flush=True)
     if args.load is not None:
@@ -88,5 +95,25 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _synth_overrides(parser: argparse.ArgumentParser, items: list[str]) -> dict:
+    """--synth KEY=VALUE pairs as SynthConfig fields of their own types (numbers only)."""
+    own = {"frames", "seed"}  # given by their own flags
+    types = {f.name: f.type for f in dataclasses.fields(SynthConfig) if f.name not in own}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in types or types[key] not in ("int", "float", int, float):
+            numeric = sorted(k for k, t in types.items() if t in ("int", "float", int, float))
+            parser.error(f"--synth {item!r}: expected KEY=VALUE with KEY one of {numeric}")
+        try:
+            out[key] = (int if types[key] in ("int", int) else float)(value)
+        except ValueError:
+            parser.error(f"--synth {item!r}: {value!r} is not a number")
+    return out
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except DytactError as exc:
+        sys.exit(f"contact_oracles: {exc}")

@@ -28,7 +28,9 @@ pair, each frame's map binarised at 0.5 like the accumulated one.
 Surfel statistics: opacity distributions (all hand surfels, those visible in
 some training view, object surfels), distances of hand surfels to the true
 hand surface (visible and hidden apart), of object surfels to the true object
-surface (and the share inside it), and the object's per-frame pose error.
+surface (and the share inside it), the mean vertex error of the tracked and
+of the corrected hand mesh against the true hand, and the object's
+per-frame pose error.
 `bench/contact_oracles.py` prints all of it; `dytact_core.benchmark` reports
 a subset.
 """
@@ -328,6 +330,20 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         pose = gt.object_poses[j]
         moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
         pose_err.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
+    # The mesh the hand surfels are bound to, against the true hand vertex by
+    # vertex (same topology): what the pose and shape corrections took out of
+    # the tracker's error, over all vertices and over those a training camera sees.
+    mesh_err = {(k, part): [] for k in ("tracked", "fitted") for part in ("all", "visible")}
+    with torch.no_grad():
+        for side in model.sides:
+            for j in frames:
+                true = gt.hand_vertices[side][j]
+                seen = visible_mask(capture, true, j, depths)
+                for k, mesh in (("tracked", getattr(model, f"vertices_{side}")[j]),
+                                ("fitted", model.hand_vertices(side, j))):
+                    err = np.linalg.norm(mesh.double().numpy() - true, axis=-1) * 1e3
+                    mesh_err[k, "all"].append(err)
+                    mesh_err[k, "visible"].append(err[seen])
     hand_op = np.concatenate([np.concatenate(vis_op), np.concatenate(hid_op)])
     vis_op, d_vis, d_hid, d_obj = (np.concatenate(x) for x in (vis_op, d_vis, d_hid, d_obj))
     obj_op = np.concatenate([surfels[j].object_opacities for j in frames])
@@ -342,6 +358,8 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         "visible hand surfel to true hand mm p90": _quantiles(d_vis)["p90"],
         "hidden hand surfel to true hand mm median": _quantiles(d_hid)["median"],
         "hidden hand surfel to true hand mm p90": _quantiles(d_hid)["p90"],
+        **{f"{k} mesh to true hand mm mean{'' if part == 'all' else ', visible'}": float(np.mean(np.concatenate(v)))
+           for (k, part), v in mesh_err.items()},
         "object surfel to true object mm median": _quantiles(d_obj)["median"],
         "object surfel to true object mm p90": _quantiles(d_obj)["p90"],
         "object surfels inside true object": float(np.mean(np.concatenate(inside))),

@@ -166,3 +166,34 @@ def test_heldout_error_regions_split_the_whole_error(capture, model):
     assert "| hand outline |" in table and f"{result['psnr']:.2f} dB" in table
     with pytest.raises(ConfigError, match="band must be >= 1"):
         heldout_error_regions(capture, model, frames=frames, band=0)
+
+
+def test_mesh_error_rows_measure_the_tracker_and_the_correction(capture, model):
+    stats = surfel_statistics(capture, model, frames=[0, 3])
+    # Before any step the corrections are zero: the corrected mesh is the tracked one.
+    assert stats["fitted mesh to true hand mm mean"] == pytest.approx(stats["tracked mesh to true hand mm mean"])
+    # The tracked mesh against the truth, vertex by vertex, recomputed here.
+    side = model.sides[0]
+    errs = [np.linalg.norm(getattr(model, f"vertices_{side}")[j].double().numpy() - capture.gt.hand_vertices[side][j],
+                           axis=-1) for j in (0, 3)]
+    assert len(model.sides) == 1
+    assert stats["tracked mesh to true hand mm mean"] == pytest.approx(1e3 * np.mean(np.concatenate(errs)))
+    assert stats["tracked mesh to true hand mm mean"] > 1.0  # the synthetic tracker's noise is millimetres
+    # A correction that moves the hand by 5 mm along x moves every vertex by 5 mm.
+    moved = init_state(capture, preset("tiny")).model
+    with torch.no_grad():
+        moved.transl_delta[side][:] = torch.tensor([0.005, 0.0, 0.0])
+    shifted = surfel_statistics(capture, moved, frames=[0, 3])
+    truth_shift = [np.linalg.norm(getattr(model, f"vertices_{side}")[j].double().numpy() + [0.005, 0, 0]
+                                  - capture.gt.hand_vertices[side][j], axis=-1) for j in (0, 3)]
+    assert shifted["fitted mesh to true hand mm mean"] == pytest.approx(1e3 * np.mean(np.concatenate(truth_shift)),
+                                                                        rel=1e-4)
+    assert 0 < shifted["fitted mesh to true hand mm mean, visible"]
+
+
+def test_an_exact_tracker_has_no_mesh_error():
+    exact = generate_capture(SynthConfig(views=3, heldout_views=1, frames=5, width=64, height=64, seed=3,
+                                         noise_rot_deg=0.0, noise_transl_mm=0.0, noise_betas=0.0))
+    stats = surfel_statistics(exact, init_state(exact, preset("tiny")).model, frames=[0])
+    # Only the true hand's detail and soft tissue, which the template cannot express, remain.
+    assert stats["tracked mesh to true hand mm mean"] < 0.5
