@@ -318,7 +318,8 @@ def temporal_smoothness(values: Tensor) -> Tensor:  # [T, D] -> scalar
     return ((values[1:] - values[:-1]) ** 2).sum(-1).mean()
 
 
-TERMS = ("rgb", "distortion", "normal", "position", "scale", "isotropy", "penetration", "pose_smooth", "mask")
+TERMS = ("rgb", "distortion", "normal", "position", "scale", "isotropy", "penetration", "pose_smooth", "root_smooth",
+         "mask")
 
 
 @dataclass(frozen=True)
@@ -330,16 +331,30 @@ class LossWeights:
     fractions of the fit's iteration count: a term is active when
     step > round(start * total_steps).
 
-    Two terms are ours, not the paper's: `penetration` keeps the object
+    Three terms are ours, not the paper's: `penetration` keeps the object
     surfels out of the posed hand meshes beyond `penetration_margin` metres
     of give in the skin (judged within `penetration_radius`), and
-    `pose_smooth` keeps consecutive frames' hand pose corrections close.
-    Both only act on what the pose correction and the object fit can move.
+    `pose_smooth` and `root_smooth` keep consecutive frames' hand pose
+    corrections close: `pose_smooth` those of the finger joints,
+    `root_smooth` those of the wrist (its rotation, and its translation
+    with 1 cm weighing like 1 rad). They only act on what the pose
+    correction and the object fit can move.
     A tracker's error is partly new in every frame, so the smoothness prior
     must stay weak: at 1.0 it held the corrections almost equal across frames
     and the per-frame part of the error stayed; 0.1 lets it be corrected
     (held-out PSNR +2.0 / +1.3 dB on the benchmark's sphere grasp and
     handover, vertex F1 0.839 -> 0.894 and 0.745 -> 0.834, one fit each).
+    The wrist's pose moves the whole hand, which the cameras see, and its
+    error is most of the tracker's (on the benchmark's mug the tracked
+    translation alone, with the rest of the pose and the shape exact, leaves
+    a mean vertex error of 5.4 mm; 7.4 mm with all of it tracked), so it
+    needs no prior. With `root_smooth` 0 instead of 0.1 the fitted mesh's
+    mean error on the vertices a training camera sees fell from 4.8 to
+    3.9 mm on the mug, and the held-out PSNR rose from 27.74 to 29.00 dB
+    (handover 28.57 -> 30.23; one fit each).
+    The fingers keep the prior: hidden fingertips have only it and the
+    penetration term to go by, and with both priors at 0 the mug's contact F1
+    fell further (0.896 -> 0.784; 0.812 with the fingers' prior kept).
 
     With `penetration_opacity` (default) each object surfel's depth counts
     times its opacity. The surfels that end up inside a hand are mostly
@@ -369,6 +384,7 @@ class LossWeights:
     isotropy: float = 0.1
     penetration: float = 1.0
     pose_smooth: float = 0.1
+    root_smooth: float = 0.0
     mask: float = 0.5
     penetration_radius: float = 0.006
     penetration_margin: float = 0.002

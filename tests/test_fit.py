@@ -10,7 +10,7 @@ import torch
 
 from dytact_core.errors import ConfigError, FitError
 from dytact_core.fit import FitConfig, fit_window, init_state, load_checkpoint, preset, save_checkpoint
-from dytact_core.fit.window import FitData
+from dytact_core.fit.window import FitData, pose_smoothness
 from dytact_core.pipeline import estimate_contacts, windows
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -309,7 +309,7 @@ def test_window_fit_moves_its_hand_corrections_and_freezes_the_rest(tiny_capture
 
 def test_shape_correction_and_geometric_priors_take_part_in_the_fit(tiny_capture):
     cfg = preset("tiny", iterations=10, hand_pose_refine=True, hand_shape_refine=True, threads=1,
-                 **{"losses.penetration": 1.0, "losses.pose_smooth": 1.0})
+                 **{"losses.penetration": 1.0, "losses.pose_smooth": 1.0, "losses.root_smooth": 1.0})
     state = init_state(tiny_capture, cfg)
     model = state.model
     hand = model.hand_models["right"]
@@ -325,9 +325,28 @@ def test_shape_correction_and_geometric_priors_take_part_in_the_fit(tiny_capture
     fit_window(tiny_capture, (0, 3), state, data=FitData.from_capture(tiny_capture, cfg), progress=False)
     assert not torch.equal(model.shape_delta["right"].detach(), before), "the shape correction never moved"
     logged = state.history[-1]
-    assert "penetration" in logged and "pose_smooth" in logged
+    assert "penetration" in logged and "pose_smooth" in logged and "root_smooth" in logged
     # Without the pose correction the tracked MANO is used as it is, shape included.
     assert init_state(tiny_capture, preset("tiny", hand_pose_refine=False)).model.shape_delta is None
+
+
+def test_pose_smoothness_splits_the_joints_from_the_root(tiny_capture):
+    model = init_state(tiny_capture, preset("tiny", hand_pose_refine=True)).model
+    d, t = model.pose_delta["right"], model.transl_delta["right"]
+    with torch.no_grad():
+        d[1, 5] = 0.2  # a finger joint of frame 1 only
+    joints, root = pose_smoothness(model, 0, 3)
+    # Frames 0-1 and 1-2 differ by 0.2 on one joint: mean squared difference 0.04.
+    assert float(joints) == pytest.approx(0.04) and float(root) == 0.0
+    with torch.no_grad():
+        d.zero_()
+        d[1, 0] = 0.1  # the wrist's rotation
+        t[2, 1] = 0.002  # and 2 mm of translation, counted in centimetres
+    joints, root = pose_smoothness(model, 0, 3)
+    assert float(joints) == 0.0
+    assert float(root) == pytest.approx(((0.1 ** 2) + (0.1 ** 2 + 0.2 ** 2)) / 2)
+    # Outside the window nothing counts.
+    assert float(pose_smoothness(model, 0, 1)[1]) == 0.0
 
 
 @pytest.mark.parametrize("truth", ["current", "copied"])

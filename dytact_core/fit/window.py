@@ -563,11 +563,12 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     terms["isotropy"] = isotropy_loss(scene.scales, iso_mask, cfg.losses.isotropy_ratio)
     if cfg.losses.penetration > 0:
         terms["penetration"] = _penetration(model, scene, cfg)
-    if cfg.losses.pose_smooth > 0 and model.pose_delta is not None:
-        terms["pose_smooth"] = torch.stack([
-            temporal_smoothness(torch.cat([model.pose_delta[s][start:stop],
-                                           model.transl_delta[s][start:stop] / _TRANSL_UNIT], dim=1))
-            for s in model.sides]).mean()
+    if model.pose_delta is not None and (cfg.losses.pose_smooth > 0 or cfg.losses.root_smooth > 0):
+        joints, root = pose_smoothness(model, start, stop)
+        if cfg.losses.pose_smooth > 0:
+            terms["pose_smooth"] = joints
+        if cfg.losses.root_smooth > 0:
+            terms["root_smooth"] = root
     # Warm-up runs on the global step: geometry terms stay on after the first window.
     loss, logged = combine_losses(terms, cfg.losses, state.step + 1, cfg.iterations)
     if not torch.isfinite(loss):
@@ -624,6 +625,19 @@ def _cycled_frame(seed: int, step: int, frames: int) -> int:
 # Translation corrections are compared with rotation corrections (radians) in
 # centimetres: 1 cm of drift weighs like 1 rad of joint rotation.
 _TRANSL_UNIT = 0.01
+
+
+def pose_smoothness(model: DyTactModel, start: int, stop: int) -> tuple[Tensor, Tensor]:
+    """Temporal smoothness of the hand pose corrections over frames [start, stop), averaged
+    over the hands: of the finger joints' rotations, and of the root (wrist rotation and
+    translation, the translation in _TRANSL_UNIT). The losses weigh them apart
+    (LossWeights.pose_smooth, root_smooth)."""
+    joints, root = [], []
+    for s in model.sides:
+        d = model.pose_delta[s][start:stop]
+        joints.append(temporal_smoothness(d[:, 3:]))
+        root.append(temporal_smoothness(torch.cat([d[:, :3], model.transl_delta[s][start:stop] / _TRANSL_UNIT], 1)))
+    return torch.stack(joints).mean(), torch.stack(root).mean()
 
 
 def _penetration(model: DyTactModel, scene: Scene, cfg: FitConfig) -> Tensor:
