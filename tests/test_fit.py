@@ -335,18 +335,23 @@ def test_pose_smoothness_splits_the_joints_from_the_root(tiny_capture):
     d, t = model.pose_delta["right"], model.transl_delta["right"]
     with torch.no_grad():
         d[1, 5] = 0.2  # a finger joint of frame 1 only
-    joints, root = pose_smoothness(model, 0, 3)
+        joints, root = pose_smoothness(model, 0, 3)
     # Frames 0-1 and 1-2 differ by 0.2 on one joint: mean squared difference 0.04.
     assert float(joints) == pytest.approx(0.04) and float(root) == 0.0
     with torch.no_grad():
         d.zero_()
         d[1, 0] = 0.1  # the wrist's rotation
         t[2, 1] = 0.002  # and 2 mm of translation, counted in centimetres
-    joints, root = pose_smoothness(model, 0, 3)
+        joints, root = pose_smoothness(model, 0, 3)
+        single = pose_smoothness(model, 0, 1)[1]
     assert float(joints) == 0.0
     assert float(root) == pytest.approx(((0.1 ** 2) + (0.1 ** 2 + 0.2 ** 2)) / 2)
-    # Outside the window nothing counts.
-    assert float(pose_smoothness(model, 0, 1)[1]) == 0.0
+    # A one-frame window has nothing to compare.
+    assert float(single) == 0.0
+    # The smoothness is differentiable in the corrections, which the fit needs.
+    joints, root = pose_smoothness(model, 0, 3)
+    root.backward()
+    assert t.grad is not None and t.grad[2, 1] > 0
 
 
 @pytest.mark.parametrize("truth", ["current", "copied"])
