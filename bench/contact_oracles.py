@@ -16,7 +16,6 @@ limits the held-out PSNR.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import time
@@ -28,6 +27,7 @@ from dytact_core.errors import DytactError
 from dytact_core.evaluate import heldout_metrics
 from dytact_core.fit import preset
 from dytact_core.fit.cli import parse_overrides
+from dytact_core.fit.fields import field_types, typed_value
 from dytact_core.fit.window import load_checkpoint, save_checkpoint
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
@@ -96,19 +96,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _synth_overrides(parser: argparse.ArgumentParser, items: list[str]) -> dict:
-    """--synth KEY=VALUE pairs as SynthConfig fields of their own types (numbers only)."""
-    own = {"frames", "seed"}  # given by their own flags
-    types = {f.name: f.type for f in dataclasses.fields(SynthConfig) if f.name not in own}
+    """--synth KEY=VALUE pairs as SynthConfig fields, each parsed by its field's type."""
+    # The script sets these itself (flags, or the benchmark's automatic resolution).
+    keys = sorted(set(field_types(SynthConfig)) - {"object", "scenario", "frames", "seed", "width", "height"})
     out = {}
     for item in items:
         key, sep, value = item.partition("=")
-        if not sep or key not in types or types[key] not in ("int", "float", int, float):
-            numeric = sorted(k for k, t in types.items() if t in ("int", "float", int, float))
-            parser.error(f"--synth {item!r}: expected KEY=VALUE with KEY one of {numeric}")
-        try:
-            out[key] = (int if types[key] in ("int", int) else float)(value)
-        except ValueError:
-            parser.error(f"--synth {item!r}: {value!r} is not a number")
+        if not sep or key not in keys:
+            parser.error(f"--synth {item!r}: expected KEY=VALUE with KEY one of {keys}")
+        out[key] = typed_value(SynthConfig, key, value, "--synth", key, text=True)
     return out
 
 

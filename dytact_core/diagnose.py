@@ -308,6 +308,10 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
     obj_dist = _object_distance(capture, STAT_DISTANCE_CAP)
     centroid = gt.object_vertices.mean(axis=0)
     vis_op, hid_op, d_vis, d_hid, d_obj, inside, pose_err = [], [], [], [], [], [], []
+    # The mesh the hand surfels are bound to, against the true hand vertex by
+    # vertex (same topology): what the pose and shape corrections took out of
+    # the tracker's error, over all vertices and over those a training camera sees.
+    mesh_all, mesh_seen = {"tracked": [], "fitted": []}, {"tracked": [], "fitted": []}
     for j in frames:
         fs = surfels[j]
         for side, (means, _, opac) in fs.hands.items():
@@ -318,6 +322,14 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
             hid_op.append(opac[~seen])
             d_vis.append(d[seen])
             d_hid.append(d[~seen])
+            true = gt.hand_vertices[side][j]
+            vertex_seen = visible_mask(capture, true, j, depths)
+            with torch.no_grad():
+                meshes = {"tracked": getattr(model, f"vertices_{side}")[j], "fitted": model.hand_vertices(side, j)}
+            for k, mesh in meshes.items():
+                err = np.linalg.norm(mesh.double().numpy() - true, axis=-1) * 1e3
+                mesh_all[k].append(err)
+                mesh_seen[k].append(err[vertex_seen])
         d_obj.append(np.minimum(obj_dist(fs.objects, j), STAT_DISTANCE_CAP) * 1e3)
         pose = gt.object_poses[j]
         local = (fs.objects - pose[:3, 3]) @ pose[:3, :3]
@@ -330,20 +342,6 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         pose = gt.object_poses[j]
         moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
         pose_err.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
-    # The mesh the hand surfels are bound to, against the true hand vertex by
-    # vertex (same topology): what the pose and shape corrections took out of
-    # the tracker's error, over all vertices and over those a training camera sees.
-    mesh_err = {(k, part): [] for k in ("tracked", "fitted") for part in ("all", "visible")}
-    with torch.no_grad():
-        for side in model.sides:
-            for j in frames:
-                true = gt.hand_vertices[side][j]
-                seen = visible_mask(capture, true, j, depths)
-                for k, mesh in (("tracked", getattr(model, f"vertices_{side}")[j]),
-                                ("fitted", model.hand_vertices(side, j))):
-                    err = np.linalg.norm(mesh.double().numpy() - true, axis=-1) * 1e3
-                    mesh_err[k, "all"].append(err)
-                    mesh_err[k, "visible"].append(err[seen])
     hand_op = np.concatenate([np.concatenate(vis_op), np.concatenate(hid_op)])
     vis_op, d_vis, d_hid, d_obj = (np.concatenate(x) for x in (vis_op, d_vis, d_hid, d_obj))
     obj_op = np.concatenate([surfels[j].object_opacities for j in frames])
@@ -358,8 +356,10 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         "visible hand surfel to true hand mm p90": _quantiles(d_vis)["p90"],
         "hidden hand surfel to true hand mm median": _quantiles(d_hid)["median"],
         "hidden hand surfel to true hand mm p90": _quantiles(d_hid)["p90"],
-        **{f"{k} mesh to true hand mm mean{'' if part == 'all' else ', visible'}": float(np.mean(np.concatenate(v)))
-           for (k, part), v in mesh_err.items()},
+        "tracked mesh to true hand mm mean": float(np.mean(np.concatenate(mesh_all["tracked"]))),
+        "tracked mesh to true hand mm mean, visible": float(np.mean(np.concatenate(mesh_seen["tracked"]))),
+        "fitted mesh to true hand mm mean": float(np.mean(np.concatenate(mesh_all["fitted"]))),
+        "fitted mesh to true hand mm mean, visible": float(np.mean(np.concatenate(mesh_seen["fitted"]))),
         "object surfel to true object mm median": _quantiles(d_obj)["median"],
         "object surfel to true object mm p90": _quantiles(d_obj)["p90"],
         "object surfels inside true object": float(np.mean(np.concatenate(inside))),

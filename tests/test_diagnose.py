@@ -173,10 +173,10 @@ def test_mesh_error_rows_measure_the_tracker_and_the_correction(capture, model):
     # Before any step the corrections are zero: the corrected mesh is the tracked one.
     assert stats["fitted mesh to true hand mm mean"] == pytest.approx(stats["tracked mesh to true hand mm mean"])
     # The tracked mesh against the truth, vertex by vertex, recomputed here.
+    assert len(model.sides) == 1
     side = model.sides[0]
     errs = [np.linalg.norm(getattr(model, f"vertices_{side}")[j].double().numpy() - capture.gt.hand_vertices[side][j],
                            axis=-1) for j in (0, 3)]
-    assert len(model.sides) == 1
     assert stats["tracked mesh to true hand mm mean"] == pytest.approx(1e3 * np.mean(np.concatenate(errs)))
     assert stats["tracked mesh to true hand mm mean"] > 1.0  # the synthetic tracker's noise is millimetres
     # A correction that moves the hand by 5 mm along x moves every vertex by 5 mm.
