@@ -202,7 +202,7 @@ def readout_maps(result, side: str, faces: np.ndarray, num_vertices: int,
         face_ids = result.surfels[f"hand_{side}"]["face_id"]
     values = np.zeros(len(face_ids))
     values[contact.surfel_index] = contact.value
-    return frame_maps(face_ids, values, faces, num_vertices)
+    return frame_maps(face_ids, values, faces, num_vertices, config.reduce)
 
 
 @dataclass

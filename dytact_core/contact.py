@@ -19,7 +19,11 @@ counts once for each of its face's three vertices, normalised by how many
 points touch the vertex);
 `reduce="max"` takes the maximum instead. The mean keeps a vertex's value
 close to the contact of the skin right at it; the max dilates contact by
-one ring of faces. Accumulated maps are the sums of these over frames.
+one ring of faces. `reduce="corners"` is for the mesh readout's face samples
+(:func:`face_samples`, corners first): a vertex takes the value of the
+samples at its own position, so nothing is averaged across the skin around
+it, which is how the ground truth is defined. Accumulated maps are the sums
+of these over frames.
 
 Arrays are numpy float64 (torch tensors are accepted and converted);
 time stamps are integer nanoseconds.
@@ -306,7 +310,11 @@ def frame_maps(
 ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's contact per face (F,) and per template vertex (V,) from surfel values (N,).
 
-    Faces and vertices without surfels get 0.
+    Faces and vertices without surfels get 0. With `reduce="corners"` the
+    points must be :func:`face_samples` of `faces` (N = 6F, in its order):
+    faces take the mean of their six samples, vertices the value at their
+    corner samples (all of a vertex's corner samples lie at the vertex, so
+    they agree; the maximum is taken).
     """
     faces = _np(faces).astype(np.int64)
     if faces.ndim != 2 or faces.shape[1] != 3:
@@ -317,6 +325,8 @@ def frame_maps(
     val = _vector(values, "values", n, np.float64)
     if n and (fid.min() < 0 or fid.max() >= num_faces):
         raise ConfigError(f"frame_maps: face_ids range [{fid.min()}, {fid.max()}] outside {num_faces} faces")
+    if reduce == "corners":
+        return _corner_maps(fid, val, faces, num_vertices)
     vid = faces[fid].reshape(-1)  # [3N], each surfel once per vertex of its face
     vval = np.repeat(val, 3)
     if reduce == "mean":
@@ -330,10 +340,29 @@ def frame_maps(
         per_vertex = np.zeros(num_vertices)
         np.maximum.at(per_vertex, vid, vval)
     else:
-        raise ConfigError(f"frame_maps: reduce must be 'mean' or 'max', got {reduce!r}")
+        raise ConfigError(f"frame_maps: reduce must be one of {REDUCE_RULES}, got {reduce!r}")
     if per_vertex.shape[0] != num_vertices:
         raise ConfigError(f"frame_maps: faces reference vertex {per_vertex.shape[0] - 1}, num_vertices is {num_vertices}")
     return per_face, per_vertex
+
+
+REDUCE_RULES = ("mean", "max", "corners")
+
+
+def _corner_maps(face_ids: np.ndarray, values: np.ndarray, faces: np.ndarray,
+                 num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`frame_maps` with reduce="corners": values (6F,) of :func:`face_samples` of faces (F, 3)."""
+    num_faces = faces.shape[0]
+    if face_ids.shape[0] != FACE_SAMPLES * num_faces or np.any(face_ids != np.repeat(np.arange(num_faces),
+                                                                                     FACE_SAMPLES)):
+        raise ConfigError(f"frame_maps: reduce 'corners' needs the {FACE_SAMPLES} face samples of each of the "
+                          f"{num_faces} faces in order, got {face_ids.shape[0]} points")
+    if faces.size and faces.max() >= num_vertices:
+        raise ConfigError(f"frame_maps: faces reference vertex {faces.max()}, num_vertices is {num_vertices}")
+    per_sample = values.reshape(num_faces, FACE_SAMPLES)
+    per_vertex = np.zeros(num_vertices)
+    np.maximum.at(per_vertex, faces.reshape(-1), per_sample[:, :3].reshape(-1))
+    return per_sample.mean(axis=1), per_vertex
 
 
 @dataclass(frozen=True)
@@ -386,14 +415,14 @@ class ContactAccumulator:
     faces : (F, 3) the hand template's faces (the binding's faces)
     num_vertices : V of the template
     side : "left" or "right"
-    reduce : "mean" or "max", see :func:`frame_maps`
+    reduce : "mean", "max" or "corners", see :func:`frame_maps`
     """
 
     def __init__(self, faces: Any, num_vertices: int, side: str, reduce: str = "mean") -> None:
         if side not in ("left", "right"):
             raise ConfigError(f"ContactAccumulator: side must be 'left' or 'right', got {side!r}")
-        if reduce not in ("mean", "max"):
-            raise ConfigError(f"ContactAccumulator: reduce must be 'mean' or 'max', got {reduce!r}")
+        if reduce not in REDUCE_RULES:
+            raise ConfigError(f"ContactAccumulator: reduce must be one of {REDUCE_RULES}, got {reduce!r}")
         self.faces = _np(faces).astype(np.int64)
         if self.faces.ndim != 2 or self.faces.shape[1] != 3:
             raise ConfigError(f"ContactAccumulator: faces must be [F, 3], got {self.faces.shape}")

@@ -4,7 +4,9 @@ A synthetic capture knows the true hand and object at every frame, so each
 half of DyTact's contact readout can be swapped for the truth:
 
 - ``MANO baseline``: the tracked mesh against the true object (the
-  benchmark's baseline);
+  benchmark's baseline), a vertex's value the mean of its faces; and
+  ``MANO baseline (per vertex)``, the value at the vertex itself, where the
+  truth is defined;
 - ``MANO vs fitted object``: the tracked mesh against the fitted object
   surfels (the comparison MANUS's own code makes);
 - ``DyTact``: the fit's readout (FitConfig.hand_readout: the corrected hand
@@ -169,33 +171,36 @@ def oracle_maps(capture: Capture, model: DyTactModel, config: FitConfig,
             means, fid, _ = fs.hands[side]
             fitted_obj = fs.object_distance
             surfel_readout = lambda: _surfel_vertex_map(fid, contact_values(fitted_obj(means), tau), faces, V)
-            mesh_readout = lambda: mesh_contact_map(fs.meshes[side], faces, fitted_obj, tau)
+            mesh_readout = lambda: mesh_contact_map(fs.meshes[side], faces, fitted_obj, tau, config.reduce)
             readout = {
                 "DyTact": mesh_readout if config.hand_readout == "mesh" else surfel_readout,
                 "fitted surfels vs fitted object": surfel_readout,
                 "fitted hand vs true object": lambda: _surfel_vertex_map(
                     fid, contact_values(true_dist(means, j), tau), faces, V),
                 "true hand vs fitted object": lambda: mesh_contact_map(gt.hand_vertices[side][j], faces,
-                                                                       fitted_obj, tau),
-                "MANO vs fitted object": lambda: mesh_contact_map(tracked[j], faces, fitted_obj, tau),
+                                                                       fitted_obj, tau, config.reduce),
+                "MANO vs fitted object": lambda: mesh_contact_map(tracked[j], faces, fitted_obj, tau, config.reduce),
                 "fitted mesh vs fitted object": mesh_readout,
                 "fitted mesh vs true object": lambda: mesh_contact_map(fs.meshes[side], faces,
-                                                                       lambda p: true_dist(p, j), tau),
+                                                                       lambda p: true_dist(p, j), tau,
+                                                                       config.reduce),
             }
             for k in wanted:
-                if k != "MANO baseline":
+                if k not in BASELINES:
                     maps[k][j] = readout[k]()
         for k in wanted:
             out[k][side] = maps[k]
-    if "MANO baseline" in wanted:
-        out["MANO baseline"] = baseline_maps(capture, tau, hand_model, mano_dir)
+    for name, reduce in BASELINES.items():
+        if name in wanted:
+            out[name] = baseline_maps(capture, tau, hand_model, mano_dir, reduce)
     return out
 
 
 def baseline_maps(capture: Capture, tau: float, hand_model: str = "procedural",
-                  mano_dir: str | None = None) -> dict[str, np.ndarray]:
+                  mano_dir: str | None = None, reduce: str = "mean") -> dict[str, np.ndarray]:
     """side -> (T, V) per-frame contact maps of the MANO baseline: the tracked mesh
-    against the true object, by the rule of `evaluate.mano_baseline` (which sums them)."""
+    against the true object, by the rule of `evaluate.mano_baseline` (which sums them;
+    `reduce` "corners": the per-vertex baseline)."""
     _require_gt(capture)
     true_dist = _object_distance(capture, tau)
     out = {}
@@ -203,12 +208,15 @@ def baseline_maps(capture: Capture, tau: float, hand_model: str = "procedural",
         hand = load_hand_model(side=side, kind=hand_model, mano_dir=mano_dir)
         tracked = posed_vertices(hand, mano, capture.source).double().numpy()
         faces = hand.faces.numpy()
-        out[side] = np.stack([mesh_contact_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau)
+        out[side] = np.stack([mesh_contact_map(tracked[j], faces, lambda p, _j=j: true_dist(p, _j), tau, reduce)
                               for j in range(capture.num_frames)])
     return out
 
 
-READOUTS = ("MANO baseline", "MANO vs fitted object", "DyTact", "fitted surfels vs fitted object",
+# The tracked mesh against the true object, read with a vertex's faces or at the vertex itself.
+BASELINES = {"MANO baseline": "mean", "MANO baseline (per vertex)": "corners"}
+READOUTS = ("MANO baseline", "MANO baseline (per vertex)", "MANO vs fitted object", "DyTact",
+            "fitted surfels vs fitted object",
             "fitted mesh vs fitted object", "fitted hand vs true object", "fitted mesh vs true object",
             "true hand vs fitted object")
 

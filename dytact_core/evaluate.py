@@ -7,7 +7,10 @@
 - The MANO-only baseline: the same contact rule on the tracked MANO mesh
   (each face sampled at its corners and edge midpoints, i.e. the subdivided
   mesh) against the true object surface at its true pose, the most
-  favourable object the baseline could get.
+  favourable object the baseline could get. Read two ways: a vertex takes
+  the mean of its faces, as DyTact's default readout does ("MANO
+  baseline"), or the value at the vertex itself, where the ground truth is
+  defined ("MANO baseline (per vertex)").
 - Novel views: PSNR / SSIM of the fitted model rendered from held-out cameras.
 """
 from __future__ import annotations
@@ -86,21 +89,29 @@ def mean_over_sides(metrics: dict[str, dict], key: str) -> float:
 
 
 # -- the MANO-only baseline ------------------------------------------------------------
-def mesh_contact_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float) -> np.ndarray:
-    """One frame's per-vertex contact (V,) of a hand mesh (V, 3): each face's value is the
-    mean c of its six samples (corners and edge midpoints) at `distance` (P, 3) -> (P,),
-    and a vertex takes the mean of its faces, as DyTact's surfels do."""
-    pts = face_samples(vertices, faces)[0]
-    per_face = contact_values(distance(pts), tau).reshape(-1, FACE_SAMPLES).mean(axis=1)
-    return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0])[1]
+def mesh_contact_map(vertices: np.ndarray, faces: np.ndarray, distance, tau: float,
+                     reduce: str = "mean") -> np.ndarray:
+    """One frame's per-vertex contact (V,) of a hand mesh (V, 3) from the contact values c of
+    its six samples per face (corners and edge midpoints) at `distance` (P, 3) -> (P,).
+
+    reduce "mean": each face's value is the mean c of its samples and a vertex takes the
+    mean of its faces, as DyTact's surfels do; "corners": a vertex takes c at itself."""
+    pts, _, fid = face_samples(vertices, faces)
+    c = contact_values(distance(pts), tau)
+    if reduce == "corners":
+        return frame_maps(fid, c, faces, vertices.shape[0], "corners")[1]
+    per_face = c.reshape(-1, FACE_SAMPLES).mean(axis=1)
+    return frame_maps(np.arange(len(faces)), per_face, faces, vertices.shape[0], reduce)[1]
 
 
-def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: str | None = None) -> dict[str, np.ndarray]:
+def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: str | None = None,
+                  reduce: str = "mean") -> dict[str, np.ndarray]:
     """Accumulated contact per template vertex from the tracked MANO meshes alone.
 
     Each face's value is the mean contact value c of its six samples
     (corners and edge midpoints) against the true object surface at its true
-    pose; a vertex takes the mean of its faces, as DyTact's surfels do.
+    pose; a vertex takes the mean of its faces, as DyTact's surfels do
+    (`reduce` "mean"), or its own value ("corners": the per-vertex baseline).
     """
     gt = _require_gt(capture, "the MANO baseline")
     distance = MeshDistance(gt.object_vertices, gt.object_faces, max_distance=gt.tau)
@@ -113,7 +124,8 @@ def mano_baseline(capture: Capture, hand_model: str = "procedural", mano_dir: st
         for j in range(capture.num_frames):
             pose = gt.object_poses[j]
             # Distances in the object's frame, where the true mesh is.
-            acc += mesh_contact_map(verts[j], faces, lambda p: distance((p - pose[:3, 3]) @ pose[:3, :3]), gt.tau)
+            acc += mesh_contact_map(verts[j], faces, lambda p: distance((p - pose[:3, 3]) @ pose[:3, :3]), gt.tau,
+                                    reduce)
         out[side] = acc
     return out
 

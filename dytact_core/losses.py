@@ -127,12 +127,19 @@ def distortion_loss(distortion: Tensor, mask: Tensor | None = None) -> Tensor:  
     return _weighted_mean(distortion, _mask_weights(mask, distortion))
 
 
-def mask_loss(alphas: Tensor, mask: Tensor) -> Tensor:  # [C, H, W, 1] each
-    """Mean |alpha - mask|: the rendered silhouette against the capture's foreground mask."""
+def mask_loss(alphas: Tensor, mask: Tensor, weights: Tensor | None = None) -> Tensor:  # [C, H, W, 1] each
+    """Mean |alpha - mask| over all pixels: the rendered silhouette against the capture's
+    foreground mask; with `weights`, each pixel's term times its weight (0 skips it)."""
     alphas, mask = _as_batch(alphas, "mask_loss"), _as_batch(mask, "mask_loss")
     if alphas.shape != mask.shape:
         raise ConfigError(f"mask_loss: shapes differ: {tuple(alphas.shape)} vs {tuple(mask.shape)}")
-    return (alphas - mask.to(alphas.dtype)).abs().mean()
+    err = (alphas - mask.to(alphas.dtype)).abs()
+    if weights is not None:
+        weights = _as_batch(weights, "mask_loss")
+        if weights.shape != err.shape:
+            raise ConfigError(f"mask_loss: weights {tuple(weights.shape)} do not match {tuple(err.shape)}")
+        err = err * weights.to(err.dtype)
+    return err.mean()
 
 
 def depth_to_normals(depth: Tensor, K: Tensor) -> Tensor:  # [H, W, 1] or [C, H, W, 1]; [3, 3] or [C, 3, 3]

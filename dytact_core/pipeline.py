@@ -154,7 +154,7 @@ def model_contacts(
     config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
-            side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side)
+            side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side, config.reduce)
             for side in model.sides
         }
     instant = []

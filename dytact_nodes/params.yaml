@@ -42,6 +42,8 @@ dytact_contact:
     readout_min_opacity: 0.1
     # hand side of the readout: the fitted hand mesh or the hand surfels
     hand_readout: mesh
+    # a vertex's contact: the mean over its faces, or the value at the vertex (corners, with hand_readout mesh)
+    vertex_values: faces
     # seconds to wait for the last frame after the fitting node's end of stream and the last surfels
     end_grace: 2.0
     # seconds to wait, before the first output, for the readers that said they are ready

@@ -40,6 +40,7 @@ def _set(*items: str) -> FitConfig:
     ("background=0,nan,0", r"field 'background\[1\]' must be a finite number"),
     ("losses.rgb=inf", r"field 'losses.rgb' must be a finite number, got 'inf'"),
     ("device=nonsense", r"field 'device' is 'nonsense', not a torch device; devices here: \['cpu'"),
+    ("vertex_values=mean", r"field 'vertex_values' must be one of \('faces', 'corners'\), got 'mean'"),
     ("nope=1", r"unknown field 'nope'"),
     ("=1", r"--set: expected KEY=VALUE, got '=1'"),
     ("tau", r"--set: expected KEY=VALUE, got 'tau'"),
@@ -47,6 +48,13 @@ def _set(*items: str) -> FitConfig:
 def test_bad_set_values_are_config_errors(item, match):
     with pytest.raises(ConfigError, match=match):
         _set(item)
+
+
+def test_corner_vertex_values_need_the_mesh_readout():
+    assert _set("vertex_values=corners").reduce == "corners"
+    assert _set("vertex_values=faces").reduce == "mean"
+    with pytest.raises(ConfigError, match="'vertex_values' 'corners' needs hand_readout 'mesh', got 'surfels'"):
+        _set("vertex_values=corners", "hand_readout=surfels")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

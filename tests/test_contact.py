@@ -12,6 +12,7 @@ from dytact_core.contact import (
     ContactAccumulator,
     InstantContact,
     contact_values,
+    face_samples,
     frame_maps,
     instant_contacts,
     nearest_bruteforce,
@@ -145,6 +146,36 @@ def test_frame_maps_by_hand():
     per_face, per_vertex = frame_maps(face_ids, values, faces, 5, reduce="max")
     np.testing.assert_allclose(per_face, [1.0, 0.2])
     np.testing.assert_allclose(per_vertex, [1.0, 1.0, 1.0, 0.2, 0.0])
+
+
+def test_corner_maps_take_each_vertex_value_at_the_vertex():
+    rng = np.random.default_rng(3)
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.01)
+    verts, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    points, _, face_ids = face_samples(verts, faces)
+    obj = rng.normal(size=(50, 3)) * 0.01 + np.array([0.012, 0.0, 0.0])
+    values = contact_values(nearest_bruteforce(points, obj)[0], 0.004)
+    per_face, per_vertex = frame_maps(face_ids, values, faces, len(verts), reduce="corners")
+    # The slow reference: each vertex's own contact value, and each face's mean over its six samples.
+    at_vertex = contact_values(np.array([np.linalg.norm(obj - v, axis=1).min() for v in verts]), 0.004)
+    np.testing.assert_allclose(per_vertex, at_vertex, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(per_face, [values[6 * f:6 * f + 6].mean() for f in range(len(faces))])
+    assert 0 < (per_vertex > 0).sum() < len(verts)
+    # The face-mean rule spreads the same contact over more vertices.
+    spread = frame_maps(face_ids, values, faces, len(verts))[1]
+    assert (spread > 0).sum() > (per_vertex > 0).sum()
+    acc = ContactAccumulator(faces, len(verts), "right", reduce="corners")
+    acc.add(face_ids, values)
+    acc.add(face_ids, values)
+    np.testing.assert_allclose(acc.result().per_vertex, 2 * at_vertex, atol=1e-12)
+
+
+def test_corner_maps_need_face_samples():
+    faces = np.array([[0, 1, 2], [1, 2, 3]])
+    with pytest.raises(ConfigError, match="reduce 'corners' needs the 6 face samples of each of the 2 faces"):
+        frame_maps([0, 0, 1], [1.0, 0.5, 0.2], faces, 4, reduce="corners")
+    with pytest.raises(ConfigError, match="reduce 'corners' needs"):
+        frame_maps(np.repeat([1, 0], 6), np.zeros(12), faces, 4, reduce="corners")
 
 
 def test_accumulator_sums_frames_and_round_trips():

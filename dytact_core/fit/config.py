@@ -134,6 +134,13 @@ class FitConfig:
         or "surfels", every hand surfel centre (the paper). The contact surface
         faces the object, so cameras rarely see it: there the corrected mesh
         is the better estimate, and the surfels' free offsets only add noise
+    vertex_values : how a frame's per-vertex contact is taken from the readout points:
+        "faces" (default), the mean over the points of the faces around the
+        vertex; or "corners" (needs hand_readout "mesh"), the value at the
+        vertex itself, the mesh samples at its position. The ground truth is
+        defined at the vertices; the face mean spreads every contact over a
+        ring of faces, and summed over frames those small values cross the
+        accumulated map's 0.5
     backend : rasterizer backend ("auto", "cpu", "torch", "gsplat")
     convention : the rendering function (dytact_core.render): None (default:
         "projected" on the CPU backends, "gsplat" on the gsplat backend),
@@ -145,6 +152,16 @@ class FitConfig:
     seed : seeds the initialisation, the frame/camera sampling and the splits
     threads : torch intra-op threads (0 = leave torch's default)
     background : colour behind the surfels, the same as the masked targets'
+    background_model : what the renders are composited over: "solid" (default),
+        the `background` colour, against targets masked to it; or "images",
+        each camera's background image, against the whole captured image: the
+        capture's plates where it has them, else a per-pixel median over the
+        frames where a pixel is background (by the masks grown by
+        `mask_tolerance` + 1 px; without masks, over all frames). Pixels no
+        frame shows as background keep the masked target
+    mask_tolerance : pixels (at the fitting resolution) a foreground mask may be
+        off: the silhouette term skips a band this wide either side of each
+        mask's boundary (default 0: none)
     log_every : progress-bar refresh period in steps
     """
 
@@ -177,6 +194,7 @@ class FitConfig:
     readout_extent: float = 1.0
     readout_min_opacity: float = 0.1
     hand_readout: str = "mesh"
+    vertex_values: str = "faces"
     lr: LearningRates = field(default_factory=LearningRates)
     losses: LossWeights = field(default_factory=LossWeights)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -186,6 +204,8 @@ class FitConfig:
     seed: int = 0
     threads: int = 0
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    background_model: str = "solid"
+    mask_tolerance: int = 0
     log_every: int = 10
 
     def __post_init__(self) -> None:
@@ -195,7 +215,8 @@ class FitConfig:
         for name, value in positive.items():
             if not value > 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be positive, got {value!r}")
-        for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads", "coarse_steps"):
+        for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads", "coarse_steps",
+                     "mask_tolerance"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
         for name in ("hand_opacity_init", "object_opacity_init"):
@@ -213,6 +234,12 @@ class FitConfig:
             raise ConfigError(f"FitConfig: field 'readout' must be 'centres' or 'disks', got {self.readout!r}")
         if self.hand_readout not in ("mesh", "surfels"):
             raise ConfigError(f"FitConfig: field 'hand_readout' must be 'mesh' or 'surfels', got {self.hand_readout!r}")
+        if self.vertex_values not in VERTEX_VALUES:
+            raise ConfigError(f"FitConfig: field 'vertex_values' must be one of {VERTEX_VALUES}, got "
+                              f"{self.vertex_values!r}")
+        if self.vertex_values == "corners" and self.hand_readout != "mesh":
+            raise ConfigError(f"FitConfig: field 'vertex_values' 'corners' needs hand_readout 'mesh', got "
+                              f"{self.hand_readout!r}")
         if not (0.0 <= self.readout_extent < float("inf")):
             raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
         if not 0.0 <= self.readout_min_opacity < 1.0:
@@ -223,8 +250,16 @@ class FitConfig:
         if self.convention not in (None, "projected", "gsplat"):
             raise ConfigError(f"FitConfig: field 'convention' must be projected|gsplat (or null), got "
                               f"{self.convention!r}")
+        if self.background_model not in BACKGROUND_MODELS:
+            raise ConfigError(f"FitConfig: field 'background_model' must be one of {BACKGROUND_MODELS}, got "
+                              f"{self.background_model!r}")
         if len(self.background) != 3:
             raise ConfigError(f"FitConfig: field 'background' must have 3 values, got {self.background!r}")
+
+    @property
+    def reduce(self) -> str:
+        """The :func:`dytact_core.contact.frame_maps` rule of `vertex_values`."""
+        return "corners" if self.vertex_values == "corners" else "mean"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -355,6 +390,8 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
 
 
 PRESETS = ("paper", "cpu", "tiny")
+VERTEX_VALUES = ("faces", "corners")
+BACKGROUND_MODELS = ("solid", "images")
 FRAME_ORDERS = ("cycle", "random")
 
 __all__ = ["DensityConfig", "FitConfig", "LearningRates", "PRESETS", "apply_overrides", "preset"]

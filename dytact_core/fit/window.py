@@ -25,6 +25,7 @@ from torch import Tensor
 
 from dytact_core.capture import Capture
 from dytact_core.errors import ConfigError, FitError
+from dytact_core.fit.background import boundary_weights, estimate_backgrounds, plate_backgrounds
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, Scene
 from dytact_core.losses import (
@@ -53,8 +54,15 @@ CHECKPOINT_VERSION = 2
 class FitData:
     """A capture's training views prepared for fitting (resized, float, masked).
 
-    images : [T, C, H, W, 3] float32 in [0, 1], background set to the config's
-        colour where a mask says background; masks : [T, C, H, W, 1] or None;
+    images : [T, C, H, W, 3] float32 in [0, 1], the targets. With
+        `backgrounds`, the captured images (masked only where the background
+        is unknown); without, the background set to the config's colour where
+        a mask says background; masks : [T, C, H, W, 1] or None;
+    mask_weights : [T, C, H, W, 1] the silhouette term's per-pixel weights
+        (0 within FitConfig.mask_tolerance of a mask's boundary), or None: all 1
+    backgrounds : [C, H, W, 3] what each camera sees behind the scene (a
+        render is composited over it), or None: the config's solid colour
+    background_source : "plate", "frames" or "solid"
     viewmats : [C, 4, 4]; Ks : [C, 3, 3] (scaled with the images).
     object_track : [T, 4, 4] float64 motion of the first object from frame 0
         to each frame, from the capture's ``object_poses``, NaN where the
@@ -70,6 +78,27 @@ class FitData:
     stamps_ns: np.ndarray
     object_track: np.ndarray | None = None
     coarse: "FitData | None" = None
+    mask_weights: Tensor | None = None
+    backgrounds: Tensor | None = None
+    background_source: str = "solid"
+
+    @property
+    def foreground(self) -> str:
+        """What told the fit the foreground from the background: "masks", "plate",
+        "masks and plate", "frames" (a background estimated from the frames alone) or "none"."""
+        masks = self.masks is not None
+        if self.background_source == "plate":
+            return "masks and plate" if masks else "plate"
+        if masks:
+            return "masks"
+        return "frames" if self.background_source == "frames" else "none"
+
+    def composite(self, colors: Tensor, alphas: Tensor, cams: Tensor) -> Tensor:
+        """Renders made over black ([K, H, W, 3], alphas [K, H, W, 1]) put in front of
+        cameras `cams`' backgrounds (unchanged without backgrounds)."""
+        if self.backgrounds is None:
+            return colors
+        return colors + (1.0 - alphas) * self.backgrounds[cams].to(colors)
 
     def track_pose(self, frame: int) -> np.ndarray | None:
         """The first object's pose at `frame` relative to frame 0 from the capture's track, or None."""
@@ -90,24 +119,29 @@ class FitData:
         Ks[:, 0] *= sx
         Ks[:, 1] *= sy
         bg = np.asarray(config.background, dtype=np.float32)
-        images, masks = [], []
-        for t in range(capture.num_frames):
-            frame = capture.frames[t]
-            imgs, ms = [], []
-            for c, img in enumerate(frame.images):
-                img = _resize(img, width, height).astype(np.float32) / 255.0
-                if frame.masks is not None:
-                    m = _resize(frame.masks[c], width, height).astype(np.float32)[..., None] / 255.0
-                    img = img * m + bg * (1.0 - m)
-                    ms.append(m)
-                imgs.append(img)
-            images.append(np.stack(imgs))
-            if frame.masks is not None:
-                masks.append(np.stack(ms))
-        has_masks = len(masks) == capture.num_frames
+        images = np.stack([[_resize(img, width, height).astype(np.float32) / 255.0 for img in frame.images]
+                           for frame in capture.frames])  # [T, C, H, W, 3]
+        has_masks = all(frame.masks is not None for frame in capture.frames)
+        masks = np.stack([[_resize(m, width, height).astype(np.float32)[..., None] / 255.0 for m in frame.masks]
+                          for frame in capture.frames]) if has_masks else None  # [T, C, H, W, 1]
+        masked = images * masks + bg * (1.0 - masks) if has_masks else images
+        backgrounds, source = None, "solid"
+        if config.background_model == "images":
+            plates = getattr(capture, "backgrounds", None)
+            est = (plate_backgrounds(plates, width, height) if plates is not None else
+                   estimate_backgrounds(images, masks[..., 0] if has_masks else None, config.mask_tolerance + 1))
+            known = est.known[..., None]  # [C, H, W, 1]
+            backgrounds = torch.from_numpy(np.where(known, est.images, bg).astype(np.float32))
+            masked = np.where(known[None], images, masked)
+            source = est.source
+        weights = (boundary_weights(masks[..., 0], config.mask_tolerance)[..., None]
+                   if has_masks and config.mask_tolerance > 0 else None)
         return cls(
-            images=torch.from_numpy(np.stack(images)),
-            masks=torch.from_numpy(np.stack(masks)) if has_masks else None,
+            images=torch.from_numpy(np.ascontiguousarray(masked, dtype=np.float32)),
+            masks=torch.from_numpy(masks) if has_masks else None,
+            mask_weights=torch.from_numpy(weights) if weights is not None else None,
+            backgrounds=backgrounds,
+            background_source=source,
             viewmats=torch.from_numpy(np.stack([c.viewmat for c in cams])).float(),
             Ks=torch.from_numpy(Ks).float(),
             width=width,
@@ -400,13 +434,17 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
     Ks = data.Ks[views].clone()
     Ks[:, 0] *= w / data.width
     Ks[:, 1] *= h / data.height
-    target = data.images[frame, views].permute(0, 3, 1, 2)
-    target = torch.nn.functional.interpolate(target, size=(h, w), mode="area").permute(0, 2, 3, 1)
+    def shrink(images: Tensor) -> Tensor:  # [K, H, W, 3] -> [K, h, w, 3]
+        return torch.nn.functional.interpolate(images.permute(0, 3, 1, 2), size=(h, w),
+                                               mode="area").permute(0, 2, 3, 1)
+
+    target = shrink(data.images[frame, views])
+    backgrounds = None if data.backgrounds is None else shrink(data.backgrounds[views])
 
     def score() -> float:
         with torch.no_grad():
             render = render_views(model, frame, data.viewmats[views], Ks, w, h, config.background, config.backend,
-                                  config.convention)
+                                  config.convention, backgrounds)
             return float((render - target.to(render)).abs().mean())
     return score
 
@@ -533,21 +571,24 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     # -- forward ----------------------------------------------------------------------
     scene = model.scene(frame)
     viewmats, Ks = data.viewmats[cams].to(cfg.device), data.Ks[cams].to(cfg.device)
-    bg = torch.tensor(cfg.background, dtype=torch.float32, device=cfg.device)
+    bg = torch.tensor(cfg.background if data.backgrounds is None else (0.0, 0.0, 0.0), dtype=torch.float32,
+                      device=cfg.device)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
                     viewmats, Ks, data.width, data.height, background=bg, backend=cfg.backend,
                     convention=cfg.convention)
+    colors = data.composite(out.colors, out.alphas, cams)
     target = data.images[frame, cams].to(cfg.device)
 
     # -- losses -----------------------------------------------------------------------
     hand_masks, object_masks = _contact_masks(state, scene)
     terms = {
-        "rgb": photometric_loss(out.colors, target, lambda_dssim=cfg.losses.lambda_dssim),
+        "rgb": photometric_loss(colors, target, lambda_dssim=cfg.losses.lambda_dssim),
         "distortion": distortion_loss(out.distortion),
         "normal": normal_consistency_loss(out.normals, out.depth_expected, out.alphas, Ks),
     }
     if cfg.losses.mask > 0 and data.masks is not None:
-        terms["mask"] = mask_loss(out.alphas, data.masks[frame, cams].to(cfg.device))
+        weights = None if data.mask_weights is None else data.mask_weights[frame, cams].to(cfg.device)
+        terms["mask"] = mask_loss(out.alphas, data.masks[frame, cams].to(cfg.device), weights)
     visible = visible_from_radii(out.radii)
     pos, scl = [], []
     for g in scene.groups:
@@ -608,7 +649,7 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
 
     # -- log --------------------------------------------------------------------------
     with torch.no_grad():
-        mse = float(((out.colors.detach().clamp(0, 1) - target) ** 2).mean())
+        mse = float(((colors.detach().clamp(0, 1) - target) ** 2).mean())
     record = {"frame": frame, "loss": float(loss.detach()), "psnr": _psnr(mse), **logged, **counts,
               "contact_surfels": int(iso_mask.sum())}
     return record
@@ -681,14 +722,17 @@ def render_views(
     background: Sequence[float] = (0.0, 0.0, 0.0),
     backend: str = "auto",
     convention: str | None = None,
+    backgrounds: Tensor | None = None,  # [C, H, W, 3]
 ) -> Tensor:  # [C, H, W, 3]
-    """Colour images of the fitted scene at `frame` from arbitrary cameras, clipped to [0, 1]."""
+    """Colour images of the fitted scene at `frame` from arbitrary cameras, clipped to [0, 1],
+    over the solid `background` colour or, when given, over per-camera `backgrounds`."""
     scene = model.scene(frame)
-    bg = torch.tensor(background, dtype=scene.means.dtype)
+    bg = torch.tensor(background if backgrounds is None else (0.0, 0.0, 0.0), dtype=scene.means.dtype)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
                     viewmats.to(scene.means), Ks.to(scene.means), width, height, background=bg, backend=backend,
                     convention=convention)
-    return out.colors.clamp(0, 1)
+    colors = out.colors if backgrounds is None else out.colors + (1.0 - out.alphas) * backgrounds.to(out.colors)
+    return colors.clamp(0, 1)
 
 
 # -- checkpoints -----------------------------------------------------------------------

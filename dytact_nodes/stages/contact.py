@@ -34,21 +34,25 @@ class ContactStage:
     ----------
     tau : contact threshold, metres
     hand_model, mano_dir : which template the fitting node bound the surfels to
-    readout, readout_extent, readout_min_opacity, hand_readout : as in FitConfig;
-        hand_readout "mesh" reads the hand side from ``/dytact/hand/mesh``
+    readout, readout_extent, readout_min_opacity, hand_readout, vertex_values : as in
+        FitConfig; hand_readout "mesh" reads the hand side from ``/dytact/hand/mesh``
         (six samples per template face), "surfels" from the hand surfel cloud
     """
 
     def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
                  readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.1,
-                 hand_readout: str = "mesh") -> None:
+                 hand_readout: str = "mesh", vertex_values: str = "faces") -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
         if readout not in ("centres", "disks"):
             raise ConfigError(f"contact stage: readout must be 'centres' or 'disks', got {readout!r}")
         if hand_readout not in ("mesh", "surfels"):
             raise ConfigError(f"contact stage: hand_readout must be 'mesh' or 'surfels', got {hand_readout!r}")
+        if vertex_values not in ("faces", "corners") or (vertex_values == "corners" and hand_readout != "mesh"):
+            raise ConfigError(f"contact stage: vertex_values must be 'faces' or (with hand_readout 'mesh') "
+                              f"'corners', got {vertex_values!r}")
         self.hand_readout = hand_readout
+        self.vertex_values = vertex_values
         self.tau = float(tau)
         self.readout = (readout, float(readout_extent), float(readout_min_opacity))
         self.hand_model = hand_model
@@ -62,7 +66,8 @@ class ContactStage:
         """What the contacts depend on, for ``/dytact/contact/config``."""
         readout, extent, min_opacity = self.readout
         return {"tau": self.tau, "hand_model": self.hand_model, "readout": readout, "readout_extent": extent,
-                "readout_min_opacity": min_opacity, "hand_readout": self.hand_readout}
+                "readout_min_opacity": min_opacity, "hand_readout": self.hand_readout,
+                "vertex_values": self.vertex_values}
 
     def _accumulator(self, side: str):
         from dytact_core.contact import ContactAccumulator
@@ -71,7 +76,8 @@ class ContactStage:
         if side not in self.accumulators:
             verts, faces = canonical_hand(side, self.hand_model, self.mano_dir)
             self.canonical[side] = verts
-            self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side)
+            reduce = "corners" if self.vertex_values == "corners" else "mean"
+            self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side, reduce)
         return self.accumulators[side]
 
     @property
