@@ -9,6 +9,7 @@ On disk a capture is a folder::
     masks/<cam>/<t:06d>.png  optional foreground masks (0 / 255)
     mano.npz                 tracked MANO parameters, keys "<side>_<field>"
     object_init.ply          object initialization points (+ optional colours)
+    backgrounds/<cam>.png    optional background plate per camera (the empty scene, RGB)
     gt.npz                   optional ground truth arrays
     gt/heldout_cameras.json  held-out cameras of the ground truth
     gt/heldout/<cam>/<t:06d>.png        held-out images
@@ -206,6 +207,9 @@ class Capture:
         Only the motion relative to the first frame is used (the object
         points are in the world at the first frame)
     object_pose_valid : (T,) bool, or None with `object_poses`
+    backgrounds : C x (H, W, 3) uint8 RGB, in camera order, or None: a background
+        plate per camera, the image of the empty scene (the cameras do not move),
+        the size of that camera's images
     meta : JSON-serializable dict (scenario, units, provenance)
     source : where the capture was loaded from (used in error messages)
     """
@@ -218,6 +222,7 @@ class Capture:
     gt: GroundTruth | None = None
     object_poses: np.ndarray | None = None
     object_pose_valid: np.ndarray | None = None
+    backgrounds: list[np.ndarray] | None = None
     meta: dict = field(default_factory=dict)
     source: str = field(default=_IN_MEMORY, compare=False, repr=False)
 
@@ -296,6 +301,7 @@ class Capture:
             gt=None if self.gt is None else self.gt.subset(fidx),
             object_poses=None if self.object_poses is None else self.object_poses[fidx],
             object_pose_valid=None if self.object_pose_valid is None else self.object_pose_valid[fidx],
+            backgrounds=None if self.backgrounds is None else [self.backgrounds[c] for c in cidx],
             meta=dict(self.meta),
             source=self.source,
         )
@@ -353,6 +359,8 @@ class Capture:
         _check_points(self.object_points, self.object_colors, f"{src}/object_init.ply")
         if self.object_poses is not None or self.object_pose_valid is not None:
             _check_object_track(self.object_poses, self.object_pose_valid, self.num_frames, f"{src}/{OBJECT_TRACK}")
+        if self.backgrounds is not None:
+            _check_backgrounds(self.backgrounds, self.cameras, src)
         if self.gt is not None:
             _validate_gt(self.gt, self.num_frames, src)
         try:
@@ -382,6 +390,28 @@ def _check_points(points: np.ndarray, colors: np.ndarray | None, where: str) -> 
         if not isinstance(colors, np.ndarray) or colors.shape != points.shape or colors.dtype != np.uint8:
             raise CaptureError(f"{where}: field 'colors' must be uint8 {points.shape}, got "
                                f"{getattr(colors, 'shape', None)} {getattr(colors, 'dtype', None)}")
+
+
+BACKGROUNDS = "backgrounds"  # optional: backgrounds/<cam>.png, one plate per training camera
+
+
+def _check_backgrounds(plates: object, cameras: list[Camera], src: str) -> None:
+    names = [c.name for c in cameras]
+    if not isinstance(plates, (list, tuple)):
+        raise CaptureError(f"{src}/{BACKGROUNDS}: field 'backgrounds' must be a list of one (H, W, 3) uint8 "
+                           f"image per camera, got {type(plates).__name__}")
+    if len(plates) != len(cameras):
+        raise CaptureError(f"{src}/{BACKGROUNDS}: field 'backgrounds' has {len(plates)} images, expected "
+                           f"{len(cameras)} (one per camera: {names})")
+    for cam, img in zip(cameras, plates):
+        where = f"{src}/{BACKGROUNDS}/{cam.name}.png"
+        want = (cam.height, cam.width, 3)
+        if not isinstance(img, np.ndarray) or img.dtype != np.uint8:
+            raise CaptureError(f"{where}: field 'backgrounds' of camera {cam.name!r} must be uint8 RGB, got "
+                               f"{getattr(img, 'dtype', type(img).__name__)}")
+        if img.shape != want:
+            raise CaptureError(f"{where}: field 'backgrounds' of camera {cam.name!r} has shape {img.shape}, "
+                               f"expected {want} (the camera is {cam.width}x{cam.height} in cameras.json)")
 
 
 OBJECT_TRACK = "object_track.npz"  # optional: the dataset's per-frame object poses (importers write it)
@@ -637,6 +667,9 @@ def save_capture(capture: Capture, directory: str | Path) -> Path:
     if capture.object_poses is not None:
         write_npz(root / OBJECT_TRACK, {"poses": np.asarray(capture.object_poses, dtype=np.float64),
                                         "valid": np.asarray(capture.object_pose_valid, dtype=bool)})
+    if capture.backgrounds is not None:
+        for cam, plate in zip(capture.cameras, capture.backgrounds):
+            write_png(root / BACKGROUNDS / f"{cam.name}.png", plate)
     if capture.gt is not None:
         _save_gt(capture.gt, root)
     return root
@@ -759,9 +792,12 @@ def load_capture(directory: str | Path, load_gt: bool = True) -> Capture:
             if key not in track:
                 raise CaptureError(f"{root / OBJECT_TRACK}: field {key!r} is missing (have {sorted(track)})")
         poses, valid = track["poses"], track["valid"]
+    # Optional, so found by its folder: then every camera needs its plate.
+    plates = [read_png(root / BACKGROUNDS / f"{n}.png", rgb=True) for n in names] \
+        if (root / BACKGROUNDS).is_dir() else None
     capture = Capture(cameras=cameras, frames=frames, hands=hands, object_points=points,
                       object_colors=colors, gt=gt, object_poses=poses, object_pose_valid=valid,
-                      meta=header.get("meta", {}), source=str(root))
+                      backgrounds=plates, meta=header.get("meta", {}), source=str(root))
     capture.validate()
     return capture
 

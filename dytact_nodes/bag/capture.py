@@ -8,7 +8,9 @@ A capture becomes, at each frame stamp (log time = header stamp = capture time):
 
 and once, at the first stamp, the latched ``/capture/<cam>/extrinsics``
 (TransformStamped world -> ``<cam>_optical_frame``), ``/object/init_cloud``
-(PointCloud2 x y z float64 + rgb) and ``/tf_static`` (all camera frames).
+(PointCloud2 x y z float64 + rgb) and ``/tf_static`` (all camera frames),
+and the latched ``/capture/<cam>/background`` (rgb8, the camera's background
+plate) when the capture has plates.
 
 What the topics cannot carry goes into the MCAP file itself:
 
@@ -76,6 +78,7 @@ MANO_KEYS = ("global_orient", "hand_pose", "betas", "transl")
 _CONTRACT_TYPES = {
     "image_raw": "sensor_msgs/msg/Image",
     "mask": "sensor_msgs/msg/Image",
+    "background": "sensor_msgs/msg/Image",
     "camera_info": "sensor_msgs/msg/CameraInfo",
     "extrinsics": "geometry_msgs/msg/TransformStamped",
     "mano": "sensor_msgs/msg/JointState",
@@ -88,7 +91,7 @@ MASK_ENCODINGS = ("mono8",)
 def camera_topics(name: str) -> dict[str, str]:
     """Topic names of one camera."""
     base = f"/capture/{name}"
-    return {k: f"{base}/{k}" for k in ("image_raw", "camera_info", "mask", "extrinsics")}
+    return {k: f"{base}/{k}" for k in ("image_raw", "camera_info", "mask", "extrinsics", "background")}
 
 
 def mano_topic(side: str) -> str:
@@ -125,6 +128,8 @@ def write_capture(writer: BagWriter, capture: Any, *, tf_static: bool = True) ->
     for cam in capture.cameras:
         topics = camera_topics(cam.name)
         writer.add_topic(topics["extrinsics"], "geometry_msgs/msg/TransformStamped")
+        if capture.backgrounds is not None:
+            writer.add_topic(topics["background"], "sensor_msgs/msg/Image")
         writer.add_topic(topics["camera_info"], "sensor_msgs/msg/CameraInfo")
         writer.add_topic(topics["image_raw"], "sensor_msgs/msg/Image")
         if has_masks:
@@ -136,6 +141,10 @@ def write_capture(writer: BagWriter, capture: Any, *, tf_static: bool = True) ->
     extrinsics = [extrinsics_msg(cam, first) for cam in capture.cameras]
     for cam, tf in zip(capture.cameras, extrinsics):
         writer.write(camera_topics(cam.name)["extrinsics"], tf, first)
+    if capture.backgrounds is not None:
+        for cam, plate in zip(capture.cameras, capture.backgrounds):
+            writer.write(camera_topics(cam.name)["background"], image_to_msg(plate, first, optical_frame(cam.name)),
+                         first)
     if tf_static:
         writer.add_topic(TF_STATIC, TF_MESSAGE)
         writer.write_raw(TF_STATIC, tf_message_cdr(extrinsics), first)
@@ -291,6 +300,11 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     if not sides:
         raise BagError(f"{where}: no /hand/<side>/mano topics (have {sorted(topics)})")
     has_masks = all(camera_topics(n)["mask"] in topics for n in names)
+    with_plate = [n for n in names if camera_topics(n)["background"] in topics]
+    if with_plate and len(with_plate) != len(names):
+        missing = [n for n in names if n not in with_plate]
+        raise BagError(f"{where}: cameras {with_plate} have a background plate topic, but {missing} have no "
+                       f"{camera_topics(missing[0])['background']!r} (a capture has a plate for every camera or none)")
 
     frame_topics = [camera_topics(n)[k] for n in names for k in
                     (("camera_info", "image_raw", "mask") if has_masks else ("camera_info", "image_raw"))]
@@ -298,25 +312,32 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     sync = Synchronizer(frame_topics, policy="approximate" if epsilon_ns else "exact",
                         epsilon_ns=epsilon_ns, queue_size=64)
     extrinsics: dict[str, Any] = {}
+    plates: dict[str, np.ndarray] = {}
     cloud = None
     sets = []
     skipped: Counter[str] = Counter()
-    camera_of = {camera_topics(n)[k]: n for n in names for k in ("camera_info", "extrinsics", "image_raw", "mask")}
+    camera_of = {camera_topics(n)[k]: n for n in names
+                 for k in ("camera_info", "extrinsics", "image_raw", "mask", "background")}
 
     wanted = set(frame_topics) | {camera_topics(n)["extrinsics"] for n in names} | {INIT_CLOUD}
+    wanted |= {camera_topics(n)["background"] for n in with_plate}
     for topic in sorted(wanted & set(topics)):
         expected = _CONTRACT_TYPES[topic.rsplit("/", 1)[1]]
         if topics[topic].type_name != expected:
             raise BagError(f"{where}: topic {topic!r} has type {topics[topic].type_name!r}, expected {expected!r}")
     for m in reader.messages(wanted):
         try:
-            if m.topic.endswith("/image_raw") or m.topic.endswith("/mask"):
-                allowed = COLOR_ENCODINGS if m.topic.endswith("/image_raw") else MASK_ENCODINGS
+            if m.topic.endswith(("/image_raw", "/mask", "/background")):
+                allowed = MASK_ENCODINGS if m.topic.endswith("/mask") else COLOR_ENCODINGS
                 view = image_from_cdr(m.data, where=f"{where}: topic {m.topic!r}")
                 if view.encoding not in allowed:
                     raise BagError(f"{where}: topic {m.topic!r} at {view.stamp_ns} ns: field 'encoding' is "
                                    f"{view.encoding!r}, expected one of {list(allowed)}")
-                sets += sync.add(m.topic, view.stamp_ns, np.array(view.image))
+                if m.topic.endswith("/background"):
+                    # Latched and static: the first plate of each camera is the one.
+                    plates.setdefault(camera_of[m.topic], np.array(view.image))
+                else:
+                    sets += sync.add(m.topic, view.stamp_ns, np.array(view.image))
                 continue
             msg = reader.decode(m)
             if m.topic.endswith("/camera_info"):
@@ -342,6 +363,9 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     for name in names:
         if name not in extrinsics:
             raise BagError(f"{where}: topic {camera_topics(name)['extrinsics']!r} has no message")
+    for name in with_plate:
+        if name not in plates:
+            raise BagError(f"{where}: topic {camera_topics(name)['background']!r} has no message")
 
     cameras, first_k = [], {}
     for name in names:
@@ -382,6 +406,7 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     points = cloud_points(cloud)
     colors = rgb_from_float(cloud["rgb"]) if "rgb" in (cloud.dtype.names or ()) else None
     capture = Capture(cameras=cameras, frames=frames, hands=hands, object_points=points, object_colors=colors,
+                      backgrounds=[plates[n] for n in names] if with_plate else None,
                       meta=record.get("meta", {}), source=where)
     try:
         capture.validate()

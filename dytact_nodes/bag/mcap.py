@@ -44,7 +44,7 @@ ROSBAG2_VERSION = 9
 ROS_DISTRO = "jazzy"
 
 # Topics whose publishers are latched (late subscribers still get the last message).
-LATCHED_SUFFIXES = ("/extrinsics", "/init_cloud", "/contact/accumulated", "/tf_static", "/config")
+LATCHED_SUFFIXES = ("/extrinsics", "/background", "/init_cloud", "/contact/accumulated", "/tf_static", "/config")
 
 # RMW_DURATION_INFINITE as rosbag2 writes it.
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
