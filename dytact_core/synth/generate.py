@@ -9,6 +9,11 @@ then soft tissue against the object), frame a camera dome on everything
 that moves, render training and held-out views with the mesh renderer,
 take exact distances for the ground truth, and make the tracked input by
 adding tracker noise to the true MANO parameters.
+
+The realism options (background, masks, ... see :class:`SynthConfig` and
+dytact_core.synth.realism) change only what a fit sees; they are all off
+by default, and a capture with them off is the same, byte for byte, as
+one made before they existed.
 """
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ from scipy.spatial.transform import Rotation
 from dytact_core.cameras import Camera, dome_rig
 from dytact_core.capture import Capture, Frame, GroundTruth, ManoSequence
 from dytact_core.errors import ConfigError
-from dytact_core.synth.mesh_render import SceneMesh, render_scene
+from dytact_core.synth import realism
+from dytact_core.synth.mesh_render import SceneMesh, render_background, render_scene
 from dytact_core.synth.shapes import OBJECT_NAMES, ObjectShape, make_object, sample_surface
 from dytact_core.synth.true_hand import (
     HandEvaluator,
@@ -36,6 +42,7 @@ from dytact_core.synth.true_hand import (
 )
 
 SCENARIOS = ("grasp", "handover")
+BACKGROUNDS = ("black", "texture")
 LABELS = {"right": 1, "left": 2, "object": 3}
 _STAMP0_NS = 1_765_584_000_000_000_000
 _GOLDEN_DEG = 180.0 * (3.0 - math.sqrt(5.0))
@@ -61,6 +68,20 @@ class SynthConfig:
     dome_radius : camera distance to the workspace centre (metres)
     fps : frame rate of the stamps
     supersample : renderer supersampling factor per axis
+
+    Realism options (the inputs only; the ground truth stays exact; all off by default):
+
+    background : "black" (a flat black scene) or "texture": a static, cluttered,
+        textured scene behind the workspace in the training views, drawn from the
+        seed, different per camera and the same in every frame (held-out views stay black)
+    background_plate : also store each training camera's empty scene in
+        Capture.backgrounds (with the same camera processing, its own noise draw)
+    masks : False: no masks (Frame.masks is None)
+    mask_error_px : N > 0: each training mask of each frame and camera is eroded or
+        dilated (equal chance) by a whole number of pixels drawn from 1..N
+    mask_holes, mask_blobs : per training mask, discs of background punched inside the
+        foreground and discs of spurious foreground added near it (radius 1 to
+        min(H, W) / 32 px, at least 2)
     """
 
     views: int = 8
@@ -81,6 +102,12 @@ class SynthConfig:
     dome_radius: float = 0.8
     fps: float = 30.0
     supersample: int = 2
+    background: str = "black"
+    background_plate: bool = False
+    masks: bool = True
+    mask_error_px: int = 0
+    mask_holes: int = 0
+    mask_blobs: int = 0
 
     def validate(self) -> None:
         """Raise ConfigError naming the first bad field and its value."""
@@ -109,6 +136,19 @@ class SynthConfig:
             raise ConfigError(f"synth: field 'scenario' is {self.scenario!r}, expected one of {SCENARIOS}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
             raise ConfigError(f"synth: field 'seed' must be a non-negative integer, got {self.seed!r}")
+        self._validate_realism()
+
+    def _validate_realism(self) -> None:
+        """The realism options: ConfigError naming the first bad field and its value."""
+        if self.background not in BACKGROUNDS:
+            raise ConfigError(f"synth: field 'background' is {self.background!r}, expected one of {BACKGROUNDS}")
+        for name in ("background_plate", "masks"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ConfigError(f"synth: field {name!r} must be true or false, got {getattr(self, name)!r}")
+        for name in ("mask_error_px", "mask_holes", "mask_blobs"):
+            val = getattr(self, name)
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 0:
+                raise ConfigError(f"synth: field {name!r} must be an integer >= 0, got {val!r}")
 
 
 @dataclass
@@ -206,7 +246,10 @@ def mm_per_pixel(cameras: list[Camera], points: np.ndarray) -> np.ndarray:
 
 
 def _render_views(cameras: list[Camera], hands: dict[str, np.ndarray], subjects: dict[str, _TrueHand],
-                  shape: ObjectShape, pose: np.ndarray, supersample: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+                  shape: ObjectShape, pose: np.ndarray, supersample: int,
+                  backgrounds: list[np.ndarray | None] | None = None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Images and 0 / 255 masks of every camera; `backgrounds` (one per camera, None = black) are
+    (s H, s W, 3) float images at the supersampled size."""
     R, t = pose[:3, :3], pose[:3, 3]
     meshes = [SceneMesh(np.einsum("vi,ji->vj", shape.vertices, R) + t, shape.faces, shape.vertices, albedo=shape.albedo,
                         normal=lambda a: np.einsum("pj,ij->pi", shape.normal(a), R), label=LABELS["object"])]
@@ -215,8 +258,10 @@ def _render_views(cameras: list[Camera], hands: dict[str, np.ndarray], subjects:
         meshes.append(SceneMesh(verts, ev.faces, subjects[side].attributes, albedo=skin_albedo,
                                 vertex_normals=vertex_normals(verts, ev.faces), label=LABELS[side]))
     images, masks = [], []
-    for cam in cameras:
-        img, lab = render_scene(meshes, cam, supersample=supersample)
+    for i, cam in enumerate(cameras):
+        bg = backgrounds[i] if backgrounds is not None else None
+        img, lab = render_scene(meshes, cam, supersample=supersample) if bg is None else \
+            render_scene(meshes, cam, supersample=supersample, background=bg)
         images.append(img)
         masks.append(np.where(lab > 0, 255, 0).astype(np.uint8))
     return images, masks
@@ -318,8 +363,11 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     """
     cfg = config
     cfg.validate()
-    seeds = np.random.SeedSequence(cfg.seed).spawn(3)
-    rng_subject, rng_tracker, rng_points = (np.random.default_rng(s) for s in seeds)
+    # spawn(4)[:3] are spawn(3): the subject, tracker and object streams are those of captures made
+    # before the realism options; the 4th child feeds the options, one stream each.
+    seeds = np.random.SeedSequence(cfg.seed).spawn(4)
+    rng_subject, rng_tracker, rng_points = (np.random.default_rng(s) for s in seeds[:3])
+    streams = realism.streams(seeds[3])
     scene = plan_scene(cfg, rng_subject)
     shape, subjects, motion, poses = scene.shape, scene.subjects, scene.motion, scene.motion.object_poses
     true_mano, true_verts, distance = scene.true_mano, scene.true_vertices, scene.distance
@@ -327,15 +375,21 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     sides, T = tuple(true_mano), cfg.frames
 
     # -- rendering ------------------------------------------------------------
+    scenery = _backgrounds(cfg, cameras, shape, streams["background"])
     frames, held_images, held_masks = [], [], []
     for t in range(T):
         hands_t = {s: true_verts[s][t] for s in sides}
-        images, masks = _render_views(cameras + heldout, hands_t, subjects, shape, poses[t], cfg.supersample)
+        images, masks = _render_views(cameras + heldout, hands_t, subjects, shape, poses[t], cfg.supersample,
+                                      None if scenery is None else scenery + [None] * len(heldout))
         C = len(cameras)
         stamp = _STAMP0_NS + int(round(t * 1e9 / cfg.fps))
-        frames.append(Frame(stamp_ns=stamp, images=images[:C], masks=masks[:C]))
+        frames.append(Frame(stamp_ns=stamp, images=images[:C], masks=_training_masks(cfg, masks[:C], streams)))
         held_images.append(images[C:])
         held_masks.append(masks[C:])
+    plates = None
+    if cfg.background_plate:
+        plates = [render_background(bg, cfg.supersample) for bg in scenery] if scenery is not None else \
+            [np.zeros((c.height, c.width, 3), np.uint8) for c in cameras]
 
     # -- tracked input and object initialization -----------------------------
     tracked = {s: _tracked(true_mano[s], cfg, rng_tracker) for s in sides}
@@ -361,7 +415,7 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     contact_fraction = {s: (distance[s] < cfg.tau).mean(axis=1).round(6).tolist() for s in sides}
     meta = {
         "generator": "dytact_core.synth",
-        "config": dataclasses.asdict(cfg),
+        "config": _config_record(cfg),
         "units": "metres, nanoseconds",
         "phases": motion.phases,
         "in_contact": {s: motion.hands[s].in_contact.tolist() for s in sides},
@@ -373,6 +427,42 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
         "object": {"name": shape.name, "mesh_tolerance_m": shape.mesh_tolerance},
     }
     capture = Capture(cameras=cameras, frames=frames, hands=tracked, object_points=obj_pts, object_colors=colors,
-                      gt=gt, meta=meta)
+                      gt=gt, backgrounds=plates, meta=meta)
     capture.validate()
     return capture
+
+
+# The realism options, all off at their defaults.
+REALISM_FIELDS = ("background", "background_plate", "masks", "mask_error_px", "mask_holes", "mask_blobs")
+
+
+def _config_record(cfg: SynthConfig) -> dict:
+    """The configuration for `meta`: realism options only where they are on, so that a clean
+    capture records what it recorded before they existed (and SynthConfig(**record) == cfg)."""
+    record = dataclasses.asdict(cfg)
+    defaults = SynthConfig()
+    for name in REALISM_FIELDS:
+        if record[name] == getattr(defaults, name):
+            del record[name]
+    return record
+
+
+def _backgrounds(cfg: SynthConfig, cameras: list[Camera], shape: ObjectShape,
+                 rng: np.random.Generator) -> list[np.ndarray] | None:
+    """Per training camera, its static scene at the supersampled size (s H, s W, 3); None when black."""
+    if cfg.background == "black":
+        return None
+    palette = realism.background_palette(shape.albedo(shape.vertices), rng)
+    s = cfg.supersample
+    return [realism.background_texture(c.height * s, c.width * s, palette, rng) for c in cameras]
+
+
+def _training_masks(cfg: SynthConfig, masks: list[np.ndarray],
+                    streams: dict[str, np.random.Generator]) -> list[np.ndarray] | None:
+    """The training masks a fit gets: none, exact, or with segmentation errors (one draw per mask)."""
+    if not cfg.masks:
+        return None
+    if not (cfg.mask_error_px or cfg.mask_holes or cfg.mask_blobs):
+        return masks
+    return [realism.segmentation_errors(m, cfg.mask_error_px, cfg.mask_holes, cfg.mask_blobs, streams["masks"])
+            for m in masks]

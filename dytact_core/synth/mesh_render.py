@@ -247,9 +247,15 @@ def render_scene(
     camera: Camera,
     lighting: Lighting = Lighting(),
     supersample: int = 2,
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    background: tuple[float, float, float] | np.ndarray = (0.0, 0.0, 0.0),
 ) -> tuple[np.ndarray, np.ndarray]:
     """Render meshes into one image.
+
+    Parameters
+    ----------
+    background : an RGB colour in [0, 1], or an (s H, s W, 3) float image in
+        [0, 1] at the supersampled resolution (s = `supersample`), so that
+        mesh edges are antialiased against it like a real camera's
 
     Returns
     -------
@@ -266,12 +272,13 @@ def render_scene(
     faces = np.concatenate([np.asarray(m.faces, dtype=np.int64) + o for m, o in zip(meshes, offsets[:-1])])
     frag = rasterize_mesh(verts, faces, camera, scale=supersample)
     Hs, Ws = frag.face.shape
+    plate = _background_samples(background, Hs, Ws)
     # Shade only the covered sub-pixels.
     hit = np.flatnonzero(frag.face.ravel() >= 0)
     fid = frag.face.ravel()[hit]
     bary_hit = frag.bary.reshape(-1, 3)[hit]
     color = np.empty((Hs * Ws, 3))
-    color[:] = np.asarray(background, dtype=np.float64)
+    color[:] = plate
     label = np.zeros(Hs * Ws, dtype=np.int64)
     light = np.asarray(lighting.direction, dtype=np.float64)
     light = light / np.linalg.norm(light)
@@ -297,8 +304,7 @@ def render_scene(
     label = label.reshape(Hs, Ws)
     s = supersample
     H, W = Hs // s, Ws // s
-    image = box_downsample(color, s)
-    image = np.clip(np.floor(image * 255.0 + 0.5), 0, 255).astype(np.uint8)
+    image = _to_uint8(box_downsample(color, s))
     # Majority label per pixel over its sub-samples; foreground needs more than half of them.
     max_label = int(label.max())
     cover = box_downsample(label > 0, s)
@@ -307,3 +313,23 @@ def render_scene(
     votes = np.stack([box_downsample(label == k, s) for k in range(1, max_label + 1)], axis=-1)
     labels = np.where(cover > 0.5, np.argmax(votes, axis=-1) + 1, 0).astype(np.uint8)
     return image, labels
+
+
+def _background_samples(background: tuple[float, float, float] | np.ndarray, Hs: int, Ws: int) -> np.ndarray:
+    """(3,) colour or (Hs * Ws, 3) per-sample colours of the background."""
+    bg = np.asarray(background, dtype=np.float64)
+    if bg.shape == (3,):
+        return bg
+    if bg.shape != (Hs, Ws, 3):
+        raise RenderError(f"render_scene: field 'background' has shape {bg.shape}, expected (3,) or the "
+                          f"supersampled image size {(Hs, Ws, 3)}")
+    return bg.reshape(-1, 3)
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    return np.clip(np.floor(image * 255.0 + 0.5), 0, 255).astype(np.uint8)
+
+
+def render_background(background: np.ndarray, supersample: int) -> np.ndarray:
+    """(H, W, 3) uint8: the empty scene, a (s H, s W, 3) background image filtered as render_scene does."""
+    return _to_uint8(box_downsample(np.asarray(background, dtype=np.float64), supersample))
