@@ -314,8 +314,7 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
     surfels = surfels or model_frames(model, range(capture.num_frames))
     obj_mesh = trimesh.Trimesh(gt.object_vertices, gt.object_faces, process=False)
     obj_dist = _object_distance(capture, STAT_DISTANCE_CAP)
-    centroid = gt.object_vertices.mean(axis=0)
-    vis_op, hid_op, d_vis, d_hid, d_obj, inside, pose_err = [], [], [], [], [], [], []
+    vis_op, hid_op, d_vis, d_hid, d_obj, inside = [], [], [], [], [], []
     # The mesh the hand surfels are bound to, against the true hand vertex by
     # vertex (same topology): what the pose and shape corrections took out of
     # the tracker's error, over all vertices and over those a training camera sees.
@@ -342,14 +341,7 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         pose = gt.object_poses[j]
         local = (fs.objects - pose[:3, 3]) @ pose[:3, :3]
         inside.append(obj_mesh.contains(local))
-    # The fitted object's canonical frame is the world at frame 0, so its pose
-    # moves the object's frame-0 centroid where the true pose moves it.
-    at0 = gt.object_poses[0][:3, :3] @ centroid + gt.object_poses[0][:3, 3]
-    for j in range(capture.num_frames):
-        fitted = model.objects[0].pose_matrix(j).detach().double().numpy()
-        pose = gt.object_poses[j]
-        moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
-        pose_err.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
+    pose_err = object_pose_errors(capture, model)
     hand_op = np.concatenate([np.concatenate(vis_op), np.concatenate(hid_op)])
     vis_op, d_vis, d_hid, d_obj = (np.concatenate(x) for x in (vis_op, d_vis, d_hid, d_obj))
     obj_op = np.concatenate([surfels[j].object_opacities for j in frames])
@@ -375,6 +367,23 @@ def surfel_statistics(capture: Capture, model: DyTactModel, surfels: list[FrameS
         "object pose error mm max": float(np.max(pose_err)),
         "object pose error mm per frame": pose_err,
     }
+
+
+def object_pose_errors(capture: Capture, model: DyTactModel) -> list[float]:
+    """Per frame, how far (mm) the fitted pose puts the true object's centroid from where
+    the true pose puts it."""
+    gt = _require_gt(capture)
+    centroid = gt.object_vertices.mean(axis=0)
+    # The fitted object's canonical frame is the world at frame 0, so its pose
+    # moves the object's frame-0 centroid where the true pose moves it.
+    at0 = gt.object_poses[0][:3, :3] @ centroid + gt.object_poses[0][:3, 3]
+    out = []
+    for j in range(capture.num_frames):
+        fitted = model.objects[0].pose_matrix(j).detach().double().numpy()
+        pose = gt.object_poses[j]
+        moved = fitted[:3, :3] @ at0 + fitted[:3, 3]
+        out.append(float(np.linalg.norm(moved - (pose[:3, :3] @ centroid + pose[:3, 3]))) * 1e3)
+    return out
 
 
 def _require_gt(capture: Capture):
@@ -505,5 +514,5 @@ def format_decomposition(result: dict) -> str:
 
 
 __all__ = ["ERROR_REGIONS", "READOUTS", "baseline_maps", "decomposition", "format_decomposition", "format_error_regions",
-           "heldout_error_regions", "instant_f1", "model_frames", "oracle_maps", "score_maps", "surfel_statistics",
+           "heldout_error_regions", "instant_f1", "model_frames", "object_pose_errors", "oracle_maps", "score_maps", "surfel_statistics",
            "TrueDepths", "visible_mask"]

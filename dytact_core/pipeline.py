@@ -13,7 +13,7 @@ revisits it, exactly as the live fitting node publishes them.
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Iterator, NamedTuple
 
 import numpy as np
@@ -23,6 +23,7 @@ from dytact_core.capture import Capture
 from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact, face_samples, instant_contacts
 from dytact_core.errors import ConfigError
 from dytact_core.fit import FitConfig, FitData, FitState, fit_window, init_state, preset
+from dytact_core.fit.health import fit_health
 from dytact_core.fit.model import DyTactModel
 
 
@@ -34,12 +35,16 @@ class ContactResult:
     accumulated : side -> AccumulatedContact (sum of c over frames, per face and template vertex)
     state : the final FitState (model, optimisers; checkpoint it to resume)
     stamps_ns : (T,) int64 frame stamps, nanoseconds
+    health : whether the fit can be trusted (:func:`dytact_core.fit.health.fit_health`:
+        training-view PSNR, the corrected hands' distance from the tracker, what
+        foreground information the fit had, and a warning for each check that failed)
     """
 
     instant: list[dict[str, InstantContact]]
     accumulated: dict[str, AccumulatedContact]
     state: FitState
     stamps_ns: np.ndarray
+    health: dict = field(default_factory=dict)
 
 
 def windows(num_frames: int, window: int, stride: int | None = None) -> list[tuple[int, int]]:
@@ -71,16 +76,18 @@ def fit_windows(
     capture: Capture,
     config: FitConfig | None = None,
     progress: bool = True,
+    data: FitData | None = None,
 ) -> Iterator[tuple[FitState, range]]:
     """Fit the windows of `config.window` frames every `config.stride` in order,
-    each warm-started from the last.
+    each warm-started from the last (`data`: the capture's prepared images, when
+    the caller has them).
 
     After each window, yields the state and the frames that no later window
     revisits: their contacts are final (what a live node publishes then).
     """
     config = config or preset("cpu")
     state = init_state(capture, config)
-    data = FitData.from_capture(capture, config)
+    data = data or FitData.from_capture(capture, config)
     ranges = windows(capture.num_frames, config.window, config.stride or None)
     for i, (a, b) in enumerate(ranges):
         if progress and len(ranges) > 1:
@@ -193,12 +200,18 @@ def estimate_contacts(
     config = config or preset("cpu")
     instant: list[dict[str, InstantContact]] = []
     acc = None
-    for state, final in fit_windows(capture, config, progress):
+    data = FitData.from_capture(capture, config)
+    for state, final in fit_windows(capture, config, progress, data):
         frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc, config)
         instant.extend(frames)
+    health = fit_health(state.model, data, range(capture.num_frames), config)
+    if progress:
+        for warning in health["warnings"]:
+            print(f"WARNING: {warning}", file=sys.stderr, flush=True)
     return ContactResult(
         instant=instant,
         accumulated={side: a.result() for side, a in acc.items()},
         state=state,
         stamps_ns=capture.stamps_ns,
+        health=health,
     )
