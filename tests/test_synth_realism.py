@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 from functools import lru_cache
 
 import numpy as np
@@ -10,9 +11,9 @@ from scipy import ndimage
 
 from dytact_core.errors import ConfigError
 from dytact_core.synth import SynthConfig, generate_capture
-from dytact_core.synth.generate import REALISM_FIELDS
+from dytact_core.synth.generate import REALISM, REALISM_FIELDS, _drifting, _tracked
 from dytact_core.synth.mesh_render import SceneMesh, render_background, render_scene
-from dytact_core.synth.realism import blemish_radius, grow_or_shrink, segmentation_errors
+from dytact_core.synth.realism import blemish_radius, grow_or_shrink, miscalibrated, segmentation_errors
 
 TINY = dict(frames=5, views=2, heldout_views=1, width=64, height=64, supersample=1, object_points=200)
 
@@ -69,7 +70,19 @@ OPTIONS = [
     dict(masks=False),
     dict(mask_error_px=3),
     dict(mask_holes=2, mask_blobs=2),
+    dict(read_noise=3.0),
+    dict(jpeg_quality=85),
+    dict(exposure_jitter=0.15),
+    dict(white_balance_jitter=0.15),
+    dict(calib_rot_deg=0.1, calib_transl_mm=0.5),
+    dict(tracker_model="drift"),
+    dict(tracker_drop_frames=0.5),
+    dict(tracker_swap_frames=0.5),
+    dict(object_texture="plain"),
+    dict(REALISM["rig"]),
+    dict(REALISM["rig"], masks=False, background_plate=True),
 ]
+TRACKER_OPTIONS = ("tracker_model", "tracker_drop_frames", "tracker_swap_frames")
 
 
 def assert_same_truth(a, b, heldout_images: bool = True):
@@ -114,9 +127,14 @@ def assert_same_inputs(a, b):
 @pytest.mark.parametrize("options", OPTIONS, ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()))
 def test_each_option_changes_only_the_inputs(options):
     clean, real = _clean(), tiny(**options)
-    assert_same_truth(clean, real)
-    assert_same_tracker(clean, real)
+    # A plain object is another scene: its held-out views show it plain (their masks are the same).
+    assert_same_truth(clean, real, heldout_images="object_texture" not in options)
+    if not set(TRACKER_OPTIONS) & set(options):
+        assert_same_tracker(clean, real)
+    else:
+        assert not np.array_equal(clean.hands["right"].transl, real.hands["right"].transl)
     np.testing.assert_array_equal(clean.object_points, real.object_points)
+    assert real.meta["config"] == {**clean.meta["config"], **options}
     assert real.meta["phases"] == clean.meta["phases"]
     assert real.meta["contact_fraction"] == clean.meta["contact_fraction"]
 
@@ -267,7 +285,214 @@ def test_segmentation_errors_draw_the_same_number_of_values_for_any_mask():
     ("mask_error_px", -1, r"field 'mask_error_px' must be an integer >= 0, got -1"),
     ("mask_holes", 1.5, r"field 'mask_holes' must be an integer >= 0, got 1.5"),
     ("mask_blobs", True, r"field 'mask_blobs' must be an integer >= 0, got True"),
+    ("read_noise", -1.0, r"field 'read_noise' must be a finite number >= 0, got -1.0"),
+    ("read_noise", float("nan"), r"field 'read_noise' must be a finite number >= 0, got nan"),
+    ("jpeg_quality", 101, r"field 'jpeg_quality' must be an integer in 0..100 \(0 = off\), got 101"),
+    ("jpeg_quality", 85.0, r"field 'jpeg_quality' must be an integer in 0..100 \(0 = off\), got 85.0"),
+    ("exposure_jitter", 1.0, r"field 'exposure_jitter' must be a finite number in \[0, 1\), got 1.0"),
+    ("white_balance_jitter", -0.1, r"field 'white_balance_jitter' must be a finite number in \[0, 1\)"),
+    ("calib_rot_deg", float("inf"), r"field 'calib_rot_deg' must be a finite number >= 0, got inf"),
+    ("calib_transl_mm", -0.5, r"field 'calib_transl_mm' must be a finite number >= 0, got -0.5"),
+    ("tracker_model", "kalman", r"field 'tracker_model' is 'kalman', expected one of \('bias_jitter', 'drift'\)"),
+    ("tracker_drift_frames", 0, r"field 'tracker_drift_frames' must be a finite number > 0, got 0"),
+    ("tracker_drop_frames", 1.5, r"field 'tracker_drop_frames' must be a finite number in \[0, 1\], got 1.5"),
+    ("tracker_swap_frames", "some", r"field 'tracker_swap_frames' must be a finite number in \[0, 1\]"),
+    ("object_texture", "wood", r"field 'object_texture' is 'wood', expected one of \('checker', 'plain'\)"),
 ])
 def test_bad_realism_fields_are_refused(field, value, match):
     with pytest.raises(ConfigError, match=match):
         SynthConfig(**{field: value}).validate()
+
+
+# -- camera response -------------------------------------------------------------------
+
+
+def _mid(img):
+    """Pixels whose every channel is far from 0 and 255 (no clipping)."""
+    return np.all((img > 20) & (img < 235), axis=-1)
+
+
+def test_read_noise_has_the_stated_std_and_plates_get_their_own_draw():
+    base = tiny(background="texture", background_plate=True)
+    real = tiny(background="texture", background_plate=True, read_noise=3.0)
+    diffs = []
+    for fb, fr in zip(base.frames, real.frames):
+        for a, b in zip(fb.images, fr.images):
+            ok = _mid(a)
+            diffs.append((b.astype(float) - a)[ok])
+    d = np.concatenate(diffs)
+    assert abs(d.mean()) < 0.1 and 2.8 < d.std() < 3.2
+    # The plate is noisy too, with its own noise: frame minus plate away from the foreground
+    # is the difference of two independent draws (std 3 sqrt 2).
+    fg = base.frames[0].masks[0] > 0
+    ok = ~ndimage.binary_dilation(fg, iterations=2) & _mid(base.backgrounds[0])
+    np.testing.assert_array_equal(base.frames[0].images[0][ok], base.backgrounds[0][ok])
+    rd = real.frames[0].images[0][ok].astype(float) - real.backgrounds[0][ok]
+    assert 3.6 < rd.std() < 4.9
+    np.testing.assert_array_equal(real.gt.heldout_images[0][0], base.gt.heldout_images[0][0])
+
+
+def test_jpeg_compresses_the_training_images_only():
+    import cv2
+
+    clean, real = _clean(), tiny(jpeg_quality=60)
+    img = clean.frames[1].images[0]
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 60])
+    np.testing.assert_array_equal(real.frames[1].images[0], cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    assert not np.array_equal(real.frames[1].images[0], img)
+    np.testing.assert_array_equal(real.frames[1].masks[0], clean.frames[1].masks[0])
+
+
+@pytest.mark.parametrize("field", ["exposure_jitter", "white_balance_jitter"])
+def test_exposure_and_white_balance_are_per_camera_gains_within_the_jitter(field):
+    clean, real = _clean(), tiny(**{field: 0.15})
+    gains = []
+    for c in range(2):
+        ok = [_mid(fc.images[c]) & _mid(fr.images[c]) for fc, fr in zip(clean.frames, real.frames)]
+        a = np.concatenate([f.images[c][m] for f, m in zip(clean.frames, ok)]).astype(float)
+        b = np.concatenate([f.images[c][m] for f, m in zip(real.frames, ok)])
+        g = (a * b).sum(axis=0) / (a * a).sum(axis=0)  # least-squares gain per channel
+        # One gain per camera and channel explains every frame to the rounding.
+        assert np.abs(b - a * g).max() <= 1.0 + 1e-9
+        gains.append(g)
+    gains = np.array(gains)
+    assert np.all((gains > 0.85 - 0.01) & (gains < 1.15 + 0.01))
+    assert not np.allclose(gains[0], gains[1], atol=1e-3)
+    if field == "exposure_jitter":
+        np.testing.assert_allclose(gains, gains[:, :1].repeat(3, axis=1), atol=0.01)  # grey: same in R, G, B
+    else:
+        assert np.ptp(gains, axis=1).max() > 0.02
+
+
+# -- calibration -----------------------------------------------------------------------
+
+
+def test_calibration_error_moves_cameras_by_the_stated_amount():
+    from scipy.spatial.transform import Rotation
+
+    from dytact_core.cameras import dome_rig
+
+    cams = dome_rig(400, 0.8, width=32, height=32)
+    moved = miscalibrated(cams, 0.1, 0.5, np.random.default_rng(3))
+    angle = np.array([np.degrees(Rotation.from_matrix(m.R @ c.R.T).magnitude()) for c, m in zip(cams, moved)])
+    shift = np.array([np.linalg.norm(m.center - c.center) * 1e3 for c, m in zip(cams, moved)])
+    assert 0.09 < np.sqrt((angle ** 2).mean()) < 0.11 and 0.45 < np.sqrt((shift ** 2).mean()) < 0.55
+    assert all(np.array_equal(c.K, m.K) and (c.width, c.height) == (m.width, m.height) for c, m in zip(cams, moved))
+
+
+def test_calibration_error_changes_the_cameras_not_the_images():
+    clean, real = _clean(), tiny(calib_rot_deg=0.1, calib_transl_mm=0.5)
+    for a, b in zip(clean.cameras, real.cameras):
+        assert a.name == b.name and not np.array_equal(a.R, b.R) and not np.array_equal(a.center, b.center)
+        assert np.linalg.norm(a.center - b.center) < 0.005
+    for fa, fb in zip(clean.frames, real.frames):
+        for x, y in zip(fa.images + fa.masks, fb.images + fb.masks):
+            np.testing.assert_array_equal(x, y)
+
+
+# -- tracker ---------------------------------------------------------------------------
+
+
+def _still_hand(T: int):
+    from dytact_core.capture import ManoSequence
+
+    return ManoSequence("right", np.zeros((T, 3)), np.zeros((T, 45)), np.zeros((T, 10)), np.zeros((T, 3)))
+
+
+def test_drift_has_the_same_std_as_bias_jitter_but_is_smooth():
+    T = 400
+    cfg = SynthConfig(noise_rot_deg=3.0, noise_transl_mm=3.0)
+    jitter = _tracked(_still_hand(T), cfg, np.random.default_rng(0))
+    drift = _drifting(_still_hand(T), cfg, np.random.default_rng(0))
+    for seq in (jitter, drift):
+        pose = seq.hand_pose.reshape(T, 15, 3)
+        angle = np.degrees(np.linalg.norm(pose, axis=-1))
+        assert 2.4 < np.sqrt((angle ** 2).mean()) < 3.6
+        assert 2.0 < seq.transl.std() * 1e3 < 4.0
+    step = {k: np.abs(np.diff(s.transl, axis=0)).mean() for k, s in (("jitter", jitter), ("drift", drift))}
+    assert step["drift"] < 0.3 * step["jitter"]
+    pose_step = {k: np.abs(np.diff(s.hand_pose, axis=0)).mean() for k, s in (("jitter", jitter), ("drift", drift))}
+    assert pose_step["drift"] < 0.3 * pose_step["jitter"]
+
+
+def test_dropped_frames_repeat_the_previous_frame():
+    clean, real = _clean(), tiny(tracker_drop_frames=0.5)
+    a, b = clean.hands["right"], real.hands["right"]
+    held = [t for t in range(1, 5) if np.array_equal(b.hand_pose[t], b.hand_pose[t - 1])]
+    assert len(held) == 2  # round(0.5 * 4)
+    np.testing.assert_array_equal(b.hand_pose[0], a.hand_pose[0])
+    for t in range(5):
+        if t not in held:
+            np.testing.assert_array_equal(b.transl[t], a.transl[t])
+
+
+def test_swapped_frames_exchange_adjacent_pairs():
+    clean, real = _clean(), tiny(tracker_swap_frames=0.5)
+    a, b = clean.hands["right"].transl, real.hands["right"].transl
+    swapped = [t for t in range(4) if np.array_equal(b[t], a[t + 1]) and np.array_equal(b[t + 1], a[t])]
+    assert len(swapped) == 2 and swapped[1] - swapped[0] >= 2
+    same = [t for t in range(5) if np.array_equal(a[t], b[t])]
+    assert len(same) == 1
+
+
+# -- plain objects ---------------------------------------------------------------------
+
+
+def test_plain_object_has_one_colour_and_low_image_variance():
+    checker, plain = _clean(), tiny(object_texture="plain")
+    assert plain.object_colors.astype(float).std(axis=0).max() < 4
+    assert checker.object_colors.astype(float).std(axis=0).max() > 40
+    # Where the two captures differ is the visible object; plain, it varies by its shading only.
+    ratios = []
+    for fc, fp in zip(checker.frames, plain.frames):
+        for a, b in zip(fc.images, fp.images):
+            obj = np.any(a != b, axis=-1) & ~ndimage.binary_dilation(np.all(a == b, axis=-1))
+            if obj.sum() > 20:
+                ratios.append(b[obj].astype(float).std(axis=0).mean() / a[obj].astype(float).std(axis=0).mean())
+    assert ratios and np.median(ratios) < 0.5
+
+
+# -- preset and command line -----------------------------------------------------------
+
+
+def test_rig_preset_combines_the_options_and_fields_override_it():
+    rig = SynthConfig.preset("rig", frames=7, mask_error_px=1)
+    assert rig.background == "texture" and rig.jpeg_quality == 85 and rig.tracker_model == "drift"
+    assert rig.read_noise == 3.0 and rig.exposure_jitter == rig.white_balance_jitter == 0.15
+    assert rig.calib_rot_deg == 0.1 and rig.calib_transl_mm == 0.5
+    assert rig.mask_error_px == 1 and rig.frames == 7
+    assert SynthConfig.preset("clean") == SynthConfig()
+    with pytest.raises(ConfigError, match=r"field 'realism' is 'lab', expected one of \('clean', 'rig'\)"):
+        SynthConfig.preset("lab")
+
+
+def test_cli_takes_a_realism_preset_and_field_settings(tmp_path, capsys):
+    from dytact_core.capture import load_capture
+    from dytact_nodes.cli import main
+
+    out = tmp_path / "cap"
+    rc = main(["synth", "--out", str(out), "--views", "2", "--heldout-views", "1", "--frames", "5",
+               "--resolution", "32", "--realism", "rig", "--set", "masks=false", "--set", "background_plate=yes",
+               "--set", "supersample=1", "--set", "object_points=100"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "realism: background=texture, background_plate=True, masks=False, mask_error_px=3" in text
+    cap = load_capture(out)
+    assert cap.frames[0].masks is None and len(cap.backgrounds) == 2
+    assert cap.meta["config"]["jpeg_quality"] == 85 and cap.meta["config"]["supersample"] == 1
+
+
+@pytest.mark.parametrize("args,match", [
+    (["--set", "colour=red"], r"--set 'colour=red': expected KEY=VALUE with KEY one of \["),
+    (["--set", "jpeg_quality=high"], r"field 'jpeg_quality' must be an integer, got 'high'"),
+    (["--set", "jpeg_quality=101"], r"field 'jpeg_quality' must be an integer in 0..100"),
+    (["--set", "masks=maybe"], r"field 'masks' must be true or false"),
+    (["--realism", "lab"], r"field 'realism' is 'lab'"),
+])
+def test_cli_reports_bad_realism_settings_in_one_line(tmp_path, capsys, args, match):
+    from dytact_nodes.cli import main
+
+    rc = main(["synth", "--out", str(tmp_path / "x"), *args])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and re.search(match, err)

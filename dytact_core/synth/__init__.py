@@ -10,6 +10,7 @@ from typing import Any
 _LAZY = {
     "SynthConfig": "dytact_core.synth.generate",
     "generate_capture": "dytact_core.synth.generate",
+    "REALISM": "dytact_core.synth.generate",
     "make_object": "dytact_core.synth.shapes",
     "OBJECT_NAMES": "dytact_core.synth.shapes",
     "render_scene": "dytact_core.synth.mesh_render",

@@ -41,7 +41,30 @@ def register(subparsers) -> None:
     p.add_argument("--noise-rot-deg", type=float, default=3.0, help="tracker rotation noise per joint (deg)")
     p.add_argument("--noise-transl-mm", type=float, default=3.0, help="tracker translation noise (mm)")
     p.add_argument("--noise-betas", type=float, default=0.5, help="tracker shape error (std per beta)")
+    p.add_argument("--realism", default="clean", metavar="NAME",
+                   help="a named set of realism options: clean (default) | rig (what a real rig adds: a cluttered "
+                        "background, masks up to 3 px off, read noise, JPEG, exposure and white balance, "
+                        "calibration error, a drifting tracker)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="overrides",
+                   help="set any SynthConfig field, after --realism and the options above (repeatable), e.g. "
+                        "--set background=texture --set mask_error_px=2 --set masks=false --set jpeg_quality=85")
     p.set_defaults(func=run)
+
+
+def _overrides(items: list[str]) -> dict:
+    """--set KEY=VALUE pairs as SynthConfig fields, each parsed by its field's type."""
+    from dytact_core.fit.fields import field_types, typed_value
+    from dytact_core.synth.generate import SynthConfig
+
+    keys = sorted(field_types(SynthConfig))
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or key not in keys:
+            raise ConfigError(f"synth: --set {item!r}: expected KEY=VALUE with KEY one of {keys}")
+        out[key] = typed_value(SynthConfig, key, value, "synth", key, text=True)
+    return out
 
 
 def _folder_size(root: Path) -> int:
@@ -56,17 +79,19 @@ def run(args: argparse.Namespace) -> int:
 
     from dytact_core.capture import save_capture
     from dytact_core.paths import atomic_output, refuse_existing
-    from dytact_core.synth.generate import SynthConfig, generate_capture, mm_per_pixel
+    from dytact_core.synth.generate import REALISM_FIELDS, SynthConfig, generate_capture, mm_per_pixel
     from dytact_core.synth.sheet import contact_sheet, grasp_frame
 
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"synth: field '--out' is {str(args.out)!r}, which exists and is not a folder")
     refuse_existing(args.out, args.overwrite)  # before synthesizing, which takes a while
     width, height = args.resolution if args.resolution else (None, None)
-    cfg = SynthConfig(views=args.views, heldout_views=args.heldout_views, frames=args.frames, width=width,
-                      height=height, object=args.object, scenario=args.scenario, seed=args.seed,
-                      noise_rot_deg=args.noise_rot_deg, noise_transl_mm=args.noise_transl_mm,
-                      noise_betas=args.noise_betas)
+    fields = dict(views=args.views, heldout_views=args.heldout_views, frames=args.frames, width=width,
+                  height=height, object=args.object, scenario=args.scenario, seed=args.seed,
+                  noise_rot_deg=args.noise_rot_deg, noise_transl_mm=args.noise_transl_mm,
+                  noise_betas=args.noise_betas)
+    cfg = SynthConfig.preset(args.realism, **{**fields, **_overrides(args.overrides)})
+    cfg.validate()
     start = time.perf_counter()
     capture = generate_capture(cfg)
     t_gen = time.perf_counter() - start
@@ -86,6 +111,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"  frames {capture.num_frames}, views {capture.num_cameras} training + {len(gt.heldout_cameras)} held out, "
           f"resolution {cam.width}x{cam.height}")
     print(f"  mm per pixel at the hand: max {footprint.max():.3f}, median {np.median(footprint):.3f}")
+    realism = {k: v for k, v in capture.meta["config"].items() if k in REALISM_FIELDS}
+    print("  realism: " + (", ".join(f"{k}={v}" for k, v in realism.items()) if realism else "none (clean)"))
     print(f"  contact (tau = {gt.tau * 1e3:.1f} mm), fraction of hand vertices per frame:")
     phases = capture.meta["phases"]
     sides = sorted(gt.distance)

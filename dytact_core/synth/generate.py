@@ -43,6 +43,8 @@ from dytact_core.synth.true_hand import (
 
 SCENARIOS = ("grasp", "handover")
 BACKGROUNDS = ("black", "texture")
+TRACKER_MODELS = ("bias_jitter", "drift")
+OBJECT_TEXTURES = ("checker", "plain")
 LABELS = {"right": 1, "left": 2, "object": 3}
 _STAMP0_NS = 1_765_584_000_000_000_000
 _GOLDEN_DEG = 180.0 * (3.0 - math.sqrt(5.0))
@@ -82,6 +84,23 @@ class SynthConfig:
     mask_holes, mask_blobs : per training mask, discs of background punched inside the
         foreground and discs of spurious foreground added near it (radius 1 to
         min(H, W) / 32 px, at least 2)
+    read_noise : std of Gaussian read noise, in 1/255 units
+    jpeg_quality : 0 (off) or 1..100: training images JPEG-compressed at that quality
+    exposure_jitter, white_balance_jitter : x: a per-camera gain in [1 - x, 1 + x], and
+        per-camera per-channel gains in [1 - x, 1 + x] (training images and plates)
+    calib_rot_deg, calib_transl_mm : calibration error: the images are rendered with the
+        true cameras, but each of the capture's cameras turns about its centre by a random
+        rotation (angle std calib_rot_deg) and moves by a random shift (length std
+        calib_transl_mm); held-out cameras stay exact
+    tracker_model : "bias_jitter" (half constant bias, half white jitter per frame) or
+        "drift": the same std per parameter, as smooth noise over `tracker_drift_frames`
+        (the std of its Gaussian correlation, frames)
+    tracker_drop_frames : fraction of frames (never the first) where the tracker lost the
+        hand and repeats the previous frame's parameters
+    tracker_swap_frames : fraction of adjacent frame pairs whose tracked parameters come
+        out swapped (disjoint pairs)
+    object_texture : "checker" or "plain" (one matte colour, +-2% variation); this changes
+        the scene, so the held-out images show the plain object too
     """
 
     views: int = 8
@@ -108,6 +127,24 @@ class SynthConfig:
     mask_error_px: int = 0
     mask_holes: int = 0
     mask_blobs: int = 0
+    read_noise: float = 0.0
+    jpeg_quality: int = 0
+    exposure_jitter: float = 0.0
+    white_balance_jitter: float = 0.0
+    calib_rot_deg: float = 0.0
+    calib_transl_mm: float = 0.0
+    tracker_model: str = "bias_jitter"
+    tracker_drift_frames: float = 6.0
+    tracker_drop_frames: float = 0.0
+    tracker_swap_frames: float = 0.0
+    object_texture: str = "checker"
+
+    @classmethod
+    def preset(cls, name: str, **fields) -> "SynthConfig":
+        """A config with the realism options of REALISM[name], then `fields` on top."""
+        if name not in REALISM:
+            raise ConfigError(f"synth: field 'realism' is {name!r}, expected one of {tuple(REALISM)}")
+        return cls(**{**REALISM[name], **fields})
 
     def validate(self) -> None:
         """Raise ConfigError naming the first bad field and its value."""
@@ -149,6 +186,25 @@ class SynthConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < 0:
                 raise ConfigError(f"synth: field {name!r} must be an integer >= 0, got {val!r}")
+        q = self.jpeg_quality
+        if isinstance(q, bool) or not isinstance(q, (int, np.integer)) or not 0 <= q <= 100:
+            raise ConfigError(f"synth: field 'jpeg_quality' must be an integer in 0..100 (0 = off), got {q!r}")
+        checks = [(("read_noise", "calib_rot_deg", "calib_transl_mm"), lambda v: v >= 0, ">= 0"),
+                  (("exposure_jitter", "white_balance_jitter"), lambda v: 0 <= v < 1, "in [0, 1)"),
+                  (("tracker_drop_frames", "tracker_swap_frames"), lambda v: 0 <= v <= 1, "in [0, 1]"),
+                  (("tracker_drift_frames",), lambda v: v > 0, "> 0")]
+        for names, ok, expected in checks:
+            for name in names:
+                val = getattr(self, name)
+                if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val) \
+                        or not ok(val):
+                    raise ConfigError(f"synth: field {name!r} must be a finite number {expected}, got {val!r}")
+        if self.tracker_model not in TRACKER_MODELS:
+            raise ConfigError(f"synth: field 'tracker_model' is {self.tracker_model!r}, expected one of "
+                              f"{TRACKER_MODELS}")
+        if self.object_texture not in OBJECT_TEXTURES:
+            raise ConfigError(f"synth: field 'object_texture' is {self.object_texture!r}, expected one of "
+                              f"{OBJECT_TEXTURES}")
 
 
 @dataclass
@@ -198,6 +254,39 @@ def _tracked(true: ManoSequence, cfg: SynthConfig, rng: np.random.Generator) -> 
     transl = true.transl + math.sqrt(0.5) * (rng.normal(0, sig_t, (1, 3)) + rng.normal(0, sig_t, (T, 3)))
     betas = true.betas + rng.normal(0, cfg.noise_betas, (1, 10))
     return ManoSequence(true.side, noisy[:, 0].copy(), noisy[:, 1:].reshape(T, 45), betas, transl)
+
+
+def _drifting(true: ManoSequence, cfg: SynthConfig, rng: np.random.Generator) -> ManoSequence:
+    """The tracker as smooth drift: per parameter the same std as :func:`_tracked`, slowly varying.
+
+    Each joint's rotation error is a rotation vector whose three components are
+    smooth noise of std sigma / sqrt(3) (an RMS angle of sigma, as in bias_jitter),
+    the translation error is smooth noise of std sigma_t per axis, and the shape
+    error is constant.
+    """
+    T = true.num_frames
+    rot = np.concatenate([true.global_orient[:, None], true.hand_pose.reshape(T, 15, 3)], axis=1)
+    corr = cfg.tracker_drift_frames
+    err = realism.smooth_noise(T, (16, 3), corr, rng) * math.radians(cfg.noise_rot_deg) / math.sqrt(3.0)
+    R = Rotation.from_rotvec(err.reshape(-1, 3)) * Rotation.from_rotvec(rot.reshape(-1, 3))
+    noisy = R.as_rotvec().reshape(T, 16, 3)
+    transl = true.transl + realism.smooth_noise(T, (3,), corr, rng) * cfg.noise_transl_mm * 1e-3
+    betas = true.betas + rng.normal(0, cfg.noise_betas, (1, 10))
+    return ManoSequence(true.side, noisy[:, 0].copy(), noisy[:, 1:].reshape(T, 45), betas, transl)
+
+
+def _lost_and_swapped(seq: ManoSequence, cfg: SynthConfig, rng: np.random.Generator) -> ManoSequence:
+    """Tracker failures on top of its noise: dropped frames repeat the previous frame, then
+    adjacent pairs swap."""
+    if not (cfg.tracker_drop_frames or cfg.tracker_swap_frames):
+        return seq
+    T = seq.num_frames
+    order = np.arange(T)
+    for t in realism.lost_frames(T, cfg.tracker_drop_frames, rng):
+        order[t] = order[t - 1]
+    for t in realism.swapped_pairs(T, cfg.tracker_swap_frames, rng):
+        order[[t, t + 1]] = order[[t + 1, t]]
+    return seq.subset(order)
 
 
 def _frame_rig(
@@ -373,6 +462,8 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     true_mano, true_verts, distance = scene.true_mano, scene.true_vertices, scene.distance
     cameras, heldout, rig, footprint = scene.cameras, scene.heldout, scene.rig, scene.footprint
     sides, T = tuple(true_mano), cfg.frames
+    if cfg.object_texture == "plain":
+        shape = dataclasses.replace(shape, _albedo=realism.plain_albedo(shape.name))
 
     # -- rendering ------------------------------------------------------------
     scenery = _backgrounds(cfg, cameras, shape, streams["background"])
@@ -390,9 +481,15 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
     if cfg.background_plate:
         plates = [render_background(bg, cfg.supersample) for bg in scenery] if scenery is not None else \
             [np.zeros((c.height, c.width, 3), np.uint8) for c in cameras]
+    _camera_response(cfg, frames, plates, streams)
+    seen_cameras = cameras
+    if cfg.calib_rot_deg or cfg.calib_transl_mm:
+        seen_cameras = realism.miscalibrated(cameras, cfg.calib_rot_deg, cfg.calib_transl_mm, streams["calibration"])
 
     # -- tracked input and object initialization -----------------------------
-    tracked = {s: _tracked(true_mano[s], cfg, rng_tracker) for s in sides}
+    track = _tracked if cfg.tracker_model == "bias_jitter" else _drifting
+    tracked = {s: _lost_and_swapped(track(true_mano[s], cfg, rng_tracker), cfg, streams["tracker_events"])
+               for s in sides}
     pts, _ = sample_surface(shape, cfg.object_points, rng_points)
     colors = np.floor(shape.albedo(pts) * 255 + 0.5).astype(np.uint8)
     p0 = poses[0]
@@ -426,14 +523,26 @@ def generate_capture(config: SynthConfig = SynthConfig()) -> Capture:
         # GT distances are to the exact surface; the mesh is within this of it.
         "object": {"name": shape.name, "mesh_tolerance_m": shape.mesh_tolerance},
     }
-    capture = Capture(cameras=cameras, frames=frames, hands=tracked, object_points=obj_pts, object_colors=colors,
+    capture = Capture(cameras=seen_cameras, frames=frames, hands=tracked, object_points=obj_pts, object_colors=colors,
                       gt=gt, backgrounds=plates, meta=meta)
     capture.validate()
     return capture
 
 
 # The realism options, all off at their defaults.
-REALISM_FIELDS = ("background", "background_plate", "masks", "mask_error_px", "mask_holes", "mask_blobs")
+REALISM_FIELDS = ("background", "background_plate", "masks", "mask_error_px", "mask_holes", "mask_blobs",
+                  "read_noise", "jpeg_quality", "exposure_jitter", "white_balance_jitter", "calib_rot_deg",
+                  "calib_transl_mm", "tracker_model", "tracker_drift_frames", "tracker_drop_frames",
+                  "tracker_swap_frames", "object_texture")
+
+# Named rungs: SynthConfig.preset(name) and `dytact synth --realism NAME`. "rig" combines the ways a
+# real rig differs (masks up to 3 px off, a cluttered background, camera noise and JPEG, per-camera
+# exposure and white balance, calibration error, a drifting tracker).
+REALISM: dict[str, dict] = {
+    "clean": {},
+    "rig": dict(background="texture", mask_error_px=3, read_noise=3.0, jpeg_quality=85, exposure_jitter=0.15,
+                white_balance_jitter=0.15, calib_rot_deg=0.1, calib_transl_mm=0.5, tracker_model="drift"),
+}
 
 
 def _config_record(cfg: SynthConfig) -> dict:
@@ -466,3 +575,21 @@ def _training_masks(cfg: SynthConfig, masks: list[np.ndarray],
         return masks
     return [realism.segmentation_errors(m, cfg.mask_error_px, cfg.mask_holes, cfg.mask_blobs, streams["masks"])
             for m in masks]
+
+
+def _camera_response(cfg: SynthConfig, frames: list[Frame], plates: list[np.ndarray] | None,
+                     streams: dict[str, np.random.Generator]) -> None:
+    """Apply each training camera's gains, read noise and JPEG to its images and plate, in place
+    (frames in order, then the plates, each with its own noise draw)."""
+    if not (cfg.read_noise or cfg.jpeg_quality or cfg.exposure_jitter or cfg.white_balance_jitter):
+        return
+    C = len(frames[0].images)
+    gains = realism.camera_gains(C, cfg.exposure_jitter, cfg.white_balance_jitter, streams["exposure"],
+                                 streams["white_balance"])
+    rng = streams["read_noise"]
+    for fr in frames:
+        fr.images = [realism.camera_response(img, gains[c], cfg.read_noise, cfg.jpeg_quality, rng)
+                     for c, img in enumerate(fr.images)]
+    if plates is not None:
+        plates[:] = [realism.camera_response(p, gains[c], cfg.read_noise, cfg.jpeg_quality, rng)
+                     for c, p in enumerate(plates)]

@@ -169,3 +169,136 @@ def _paint(mask: np.ndarray, candidates: np.ndarray, pick: float, radius: int, v
         return
     y, x = candidates[min(int(pick * len(candidates)), len(candidates) - 1)]
     mask[_disc(mask.shape, (int(y), int(x)), radius)] = value
+
+
+# ---------------------------------------------------------------------------
+# Camera response: exposure, white balance, read noise, JPEG
+# ---------------------------------------------------------------------------
+def camera_gains(count: int, exposure_jitter: float, white_balance_jitter: float,
+                 rng_exposure: np.random.Generator, rng_white_balance: np.random.Generator) -> np.ndarray:
+    """(count, 3) per-camera RGB gains: an exposure gain in [1 - e, 1 + e] times per-channel
+    white-balance gains in [1 - w, 1 + w] (uniform; no draw for an option that is 0)."""
+    gains = np.ones((count, 3))
+    if exposure_jitter > 0:
+        gains *= rng_exposure.uniform(1 - exposure_jitter, 1 + exposure_jitter, (count, 1))
+    if white_balance_jitter > 0:
+        gains *= rng_white_balance.uniform(1 - white_balance_jitter, 1 + white_balance_jitter, (count, 3))
+    return gains
+
+
+def camera_response(image: np.ndarray, gain: np.ndarray, read_noise: float, jpeg_quality: int,
+                    rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 as the camera delivers it: gains, Gaussian read noise, 8 bits, JPEG.
+
+    image : (H, W, 3) uint8, the ideal image
+    gain : (3,) RGB gains (exposure and white balance)
+    read_noise : std of the additive noise in 1/255 units (0: none, no draw)
+    jpeg_quality : 0 (none) or 1..100, encoded and decoded with OpenCV (4:2:0 chroma)
+    """
+    import cv2
+
+    out = image
+    if np.any(gain != 1.0) or read_noise > 0:
+        x = image.astype(np.float64) * gain
+        if read_noise > 0:
+            x = x + rng.normal(0.0, read_noise, image.shape)
+        out = np.clip(np.floor(x + 0.5), 0, 255).astype(np.uint8)
+    if jpeg_quality:
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(out[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Calibration error
+# ---------------------------------------------------------------------------
+def random_rotations(count: int, sigma: float, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) rotation vectors: uniformly random axes, angles normal with std `sigma` (radians)."""
+    axis = rng.normal(size=(count, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    return axis * rng.normal(0.0, sigma, (count, 1))
+
+
+def miscalibrated(cameras: list, rot_deg: float, transl_mm: float, rng: np.random.Generator) -> list:
+    """The cameras as a calibration with error would give them.
+
+    Each camera turns about its own centre by a random rotation (uniform
+    axis, angle normal with std `rot_deg`) and its centre moves in a random
+    direction by a distance normal with std `transl_mm` (so the RMS of the
+    angle and of the shift are the stated values). Intrinsics are kept.
+    """
+    from scipy.spatial.transform import Rotation
+
+    from dytact_core.cameras import Camera
+
+    turns = Rotation.from_rotvec(random_rotations(len(cameras), math.radians(rot_deg), rng)).as_matrix()
+    shifts = random_rotations(len(cameras), transl_mm * 1e-3, rng)  # a random direction times a normal length
+    out = []
+    for cam, dR, dc in zip(cameras, turns, shifts):
+        R = dR @ cam.R
+        centre = cam.center + dc
+        out.append(Camera(cam.name, cam.K.copy(), R, -R @ centre, cam.width, cam.height))
+    return out
+
+
+# ---------------------------------------------------------------------------
+# Tracker errors
+# ---------------------------------------------------------------------------
+def smooth_noise(frames: int, shape: tuple[int, ...], correlation_frames: float,
+                 rng: np.random.Generator) -> np.ndarray:
+    """(frames, *shape) Gaussian noise, unit std per entry, smooth over time.
+
+    White noise filtered by a Gaussian of std `correlation_frames` frames
+    (normalised to unit energy, so the marginal std stays 1); the filter
+    runs over a longer draw, so the first and last frames are as smooth as
+    the middle.
+    """
+    half = int(math.ceil(3 * correlation_frames))
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / correlation_frames) ** 2)
+    k /= np.sqrt((k * k).sum())
+    white = rng.normal(size=(frames + 2 * half, *shape))
+    return np.stack([np.tensordot(k, white[t:t + 2 * half + 1], axes=(0, 0)) for t in range(frames)])
+
+
+def lost_frames(frames: int, fraction: float, rng: np.random.Generator) -> np.ndarray:
+    """(k,) sorted frames (never the first) where the tracker lost the hand, k = round(fraction (T - 1))."""
+    k = int(round(fraction * (frames - 1)))
+    return np.sort(rng.choice(np.arange(1, frames), size=k, replace=False)) if k else np.zeros(0, np.int64)
+
+
+def swapped_pairs(frames: int, fraction: float, rng: np.random.Generator) -> list[int]:
+    """Sorted first frames t of disjoint adjacent pairs (t, t + 1) that come out swapped.
+
+    round(fraction (T - 1)) pairs are asked for; pairs are taken in a random
+    order and skipped when they share a frame with one already taken.
+    """
+    want = int(round(fraction * (frames - 1)))
+    taken: list[int] = []
+    used: set[int] = set()
+    for t in rng.permutation(frames - 1) if want else []:
+        if len(taken) == want:
+            break
+        if t in used or t + 1 in used:
+            continue
+        taken.append(int(t))
+        used |= {int(t), int(t) + 1}
+    return sorted(taken)
+
+
+# ---------------------------------------------------------------------------
+# Plain objects
+# ---------------------------------------------------------------------------
+PLAIN_RGB = {"sphere": (0.15, 0.35, 0.85), "box": (0.1, 0.6, 0.3), "cylinder": (0.85, 0.15, 0.15),
+             "mug": (0.93, 0.93, 0.95)}
+
+
+def plain_albedo(name: str):
+    """(P, 3) -> (P, 3) albedo of a plain, matte object: one colour (one of its checkerboard's),
+    with a +-2% smooth variation over a few centimetres, as a real plain surface has."""
+    colour = np.array(PLAIN_RGB[name])
+
+    def albedo(p: np.ndarray) -> np.ndarray:
+        wave = np.sin(np.einsum("pi,i->p", p, np.array([41.0, -23.0, 57.0])) + 0.7)
+        return colour * (1.0 + 0.02 * wave)[:, None]
+
+    return albedo
