@@ -32,6 +32,7 @@ from dytact_core.diagnose import TrueDepths, baseline_maps, instant_f1, oracle_m
 from dytact_core.fit import FitConfig, preset
 from dytact_core.fit.window import render_views
 from dytact_core.metrics import render_vertex_values
+from dytact_core.paths import read_json_object
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -440,7 +441,7 @@ def ablation_lines(results: dict) -> list[str]:
 
 def rewrite_report(out: Path) -> None:
     """Write `out/report.md` again from `out/results.json` (no fitting)."""
-    saved = json.loads((out / "results.json").read_text())
+    saved = read_json_object(out / "results.json", ConfigError)
     config = FitConfig.from_dict(saved["config"])
     results = saved["results"]
     (out / "report.md").write_text(_report(results, config, saved["seconds"], table(results), out,

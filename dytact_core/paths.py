@@ -147,15 +147,12 @@ def _swap_in(new: Path, path: Path, staging: Path) -> None:
 
 def read_json_object(path: Path, error: type[DytactError] = DytactError, missing: str = "file is missing") -> dict[str, Any]:
     """A file holding one JSON object; every problem raises `error` naming the file."""
-    import json
+    from dytact_core.jsonio import loads_json
 
     path = Path(path)
     if not path.is_file():
         raise error(f"{path}: {missing}")
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise error(f"{path}: not valid JSON ({exc})") from None
+    data = loads_json(path.read_bytes(), str(path), error)
     if not isinstance(data, dict):
         raise error(f"{path}: expected a JSON object, got {type(data).__name__}")
     return data

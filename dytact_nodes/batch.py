@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from dytact_core.errors import CaptureError, ConfigError, DytactError
+from dytact_core.jsonio import loads_json
 
 BATCH_DIR = ".batch"  # OUT/.batch: logs, run reports and the lock
 FIT_OPTIONS = ("preset", "iterations", "window", "stride", "mano_dir", "device", "seed", "set")
@@ -206,10 +207,8 @@ def finished(target: Path, config: Mapping[str, Any] | None = None, chunking: tu
         return False
     if config is None:
         return True
-    try:
-        recorded = json.loads(summary.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"{summary}: not a readable summary ({exc}); remove the folder or pass --overwrite") from None
+    recorded = loads_json(summary.read_bytes(), str(summary), ConfigError,
+                          hint="; remove the folder or pass --overwrite")
     if not isinstance(recorded, dict):
         raise ConfigError(f"{summary}: expected a JSON object; remove the folder or pass --overwrite")
     was = recorded.get("config") if isinstance(recorded.get("config"), dict) else {}

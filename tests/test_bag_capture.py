@@ -222,7 +222,7 @@ def test_extrinsics_topic_without_a_message(tmp_path, source):
 
 def test_capture_record_that_is_not_json(tmp_path, source):
     bad = rewrite(source[1], tmp_path / "bad.mcap", keep, metadata={"dytact/capture": {"meta": "{oops"}})
-    with pytest.raises(BagError, match=r"metadata 'dytact/capture' is not JSON"):
+    with pytest.raises(BagError, match=r"metadata 'dytact/capture' field '\w+': not valid JSON"):
         bag_to_capture_dir(bad, tmp_path / "out")
 
 

@@ -38,8 +38,9 @@ from typing import Any
 import numpy as np
 
 from dytact_core.cameras import Camera
-from dytact_core.errors import BagError, DytactError
-from dytact_core.paths import atomic_output, check_component, check_relative
+from dytact_core.errors import BagError, CaptureError, DytactError
+from dytact_core.jsonio import loads_json
+from dytact_core.paths import atomic_output, check_component, check_relative, read_json_object
 
 from ..msg.convert import (
     camera_from_msgs,
@@ -198,7 +199,7 @@ def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: b
     capture_dir = Path(capture_dir)
     out = Path(out)
     capture = load_capture(capture_dir, load_gt=False)
-    header = json.loads((capture_dir / "capture.json").read_text())
+    header = read_json_object(capture_dir / "capture.json", CaptureError)
     gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
     first = int(capture.frames[0].stamp_ns)
     with atomic_output(out, overwrite, inputs=[capture_dir]) as staged:
@@ -234,10 +235,8 @@ def _record(reader: BagReader) -> dict[str, Any]:
     raw = reader.metadata().get(CAPTURE_RECORD)
     if raw is None:
         return {}
-    try:
-        record = {k: json.loads(v) if k not in ("version", "num_frames") else v for k, v in raw.items()}
-    except json.JSONDecodeError as exc:
-        raise BagError(f"{reader.path}: metadata {CAPTURE_RECORD!r} is not JSON ({exc})") from None
+    record = {k: loads_json(v, f"{reader.path}: metadata {CAPTURE_RECORD!r} field {k!r}", BagError)
+              if k not in ("version", "num_frames") else v for k, v in raw.items()}
     shapes = {
         "camera_names": lambda v: isinstance(v, list) and all(isinstance(x, str) for x in v),
         "cameras": lambda v: isinstance(v, list) and all(isinstance(x, dict) for x in v),
@@ -470,7 +469,7 @@ def _write_ground_truth(bag: str | Path, result: BagCapture, root: Path) -> None
             raise BagError(f"{bag}: attachment {name!r} is both a file and a folder among the "
                            f"attachments {sorted(result.gt_files)}") from None
     header_path = root / "capture.json"
-    header = json.loads(header_path.read_text())
+    header = read_json_object(header_path, BagError)
     header["has_gt"] = True
     # Same layout as dytact_core.capture.save_capture, so the folder round-trips byte for byte.
     header_path.write_text(json.dumps(header, indent=1, sort_keys=True))

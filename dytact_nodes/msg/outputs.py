@@ -55,6 +55,7 @@ import numpy as np
 
 from dytact_core.contact import AccumulatedContact, InstantContact
 from dytact_core.errors import BagError
+from dytact_core.jsonio import loads_json
 
 from .convert import heat_colors, pointcloud_from_msg, pointcloud_to_msg, rgb_from_float, rgb_to_float, set_stamp
 
@@ -397,10 +398,7 @@ def config_msg(values: Mapping[str, Any]) -> Any:
 
 def config_from_text(text: str, where: str) -> dict[str, Any]:
     """The settings in a config message's or metadata record's JSON text."""
-    try:
-        values = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise BagError(f"{where}: not JSON ({exc})") from None
+    values = loads_json(text, where, BagError)
     if not isinstance(values, dict):
         raise BagError(f"{where}: expected a JSON object, got {type(values).__name__}")
     return values

@@ -45,13 +45,15 @@ subscribed.
 """
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
 from typing import Any, Callable, Sequence
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+
+from dytact_core.errors import ConfigError
+from dytact_core.jsonio import loads_json
 
 from ..msg.outputs import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT,
                            config_msg, progress_msg, progress_text)
@@ -169,9 +171,9 @@ class FitNode(DytactNode):
         if values["stride"] > values["window"]:
             return f"parameter 'stride' must be <= window ({values['window']}), got {values['stride']}"
         try:
-            extra = json.loads(values["overrides"] or "{}")
-        except json.JSONDecodeError as exc:
-            return f"parameter 'overrides' is not JSON ({exc}), got {values['overrides']!r}"
+            extra = loads_json(values["overrides"] or "{}", "parameter 'overrides'", ConfigError)
+        except ConfigError as exc:
+            return f"{exc}, got {str(values['overrides'])[:80]!r}"
         if not isinstance(extra, dict):
             return f"parameter 'overrides' must be a JSON object, got {values['overrides']!r}"
         return None
@@ -181,7 +183,7 @@ class FitNode(DytactNode):
         """The FitConfig the parameters describe."""
         from dytact_core.fit import preset
 
-        extra = json.loads(self.param("overrides") or "{}")
+        extra = loads_json(self.param("overrides") or "{}", "parameter 'overrides'", ConfigError)
         changes = dict(window=self.param("window"), stride=self.param("stride"), device=self.param("device"),
                        seed=self.param("seed"), **extra)
         if self.param("threads"):  # 0 keeps the preset's (cpu, tiny: 1 thread, several times faster here)

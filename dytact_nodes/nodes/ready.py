@@ -32,6 +32,9 @@ import threading
 import time
 from typing import Any, Iterable, Mapping, Sequence
 
+from dytact_core.errors import DytactError
+from dytact_core.jsonio import loads_json
+
 from .qos import READY, latched_qos
 
 
@@ -44,8 +47,8 @@ def ready_message(node: str, topics: Iterable[str]) -> Any:
 def parse_ready(data: str) -> tuple[str, frozenset[str]] | None:
     """(node, topics) of a readiness message, or None when it is not one."""
     try:
-        value = json.loads(data)
-    except (TypeError, ValueError):
+        value = loads_json(data, "readiness message")
+    except (TypeError, DytactError):
         return None
     if not isinstance(value, dict) or not isinstance(value.get("node"), str) or not value["node"]:
         return None
