@@ -471,7 +471,82 @@ def write_png(path: Path, image: np.ndarray) -> None:
     path.write_bytes(buf.tobytes())
 
 
-def read_png(path: Path, rgb: bool) -> np.ndarray:
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_JPEG_MAGIC = b"\xff\xd8\xff"
+_EXTENSION_FORMAT = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}
+# JPEG markers without a length field (TEM, RST0-7), and the SOFn markers (all of C0-CF but
+# DHT C4, JPG C8 and DAC CC), whose segment starts with precision, height, width.
+_JPEG_STANDALONE = {0x01, *range(0xD0, 0xD8)}
+_JPEG_SOF = set(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def image_header(data: bytes) -> tuple[str, int, int] | None:
+    """(format, width, height) that PNG or JPEG bytes declare, read from the header without decoding.
+
+    PNG: the IHDR chunk, which the signature must be followed by. JPEG:
+    the first start-of-frame segment before the scan data. None for
+    other bytes, or a header that declares no size (or a size of 0).
+    """
+    if data.startswith(_PNG_MAGIC):
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            return None
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        return ("PNG", width, height) if width and height else None
+    if not data.startswith(_JPEG_MAGIC):
+        return None
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            return None
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_STANDALONE:
+            i += 2
+            continue
+        if marker in (0xD9, 0xDA):  # end of image, start of scan: no frame header before them
+            return None
+        if marker in _JPEG_SOF:
+            if i + 9 > len(data):
+                return None
+            height, width = int.from_bytes(data[i + 5:i + 7], "big"), int.from_bytes(data[i + 7:i + 9], "big")
+            return ("JPEG", width, height) if width and height else None
+        i += 2 + int.from_bytes(data[i + 2:i + 4], "big")
+    return None
+
+
+def read_image_bytes(path: Path, what: str = "image") -> tuple[bytes, str, int, int]:
+    """(bytes, format, width, height) of a PNG or JPEG file, checked before anything decodes it.
+
+    The size comes from the header (:func:`image_header`), so a caller can
+    refuse a file whose size it knows to be wrong before decoding (a few
+    hundred KB of PNG can declare 20000 x 20000 pixels, 1.2 GB decoded).
+    Bytes of another format than the file name says (JPEG bytes in
+    ``000001.png``) are read with a :class:`CaptureWarning` naming the file:
+    a PNG is lossless and a JPEG is not, so the pixels may not be what the
+    writer meant.
+
+    Raises CaptureError naming the file when it is missing, or is neither
+    PNG nor JPEG with a readable header (`what` names what was expected).
+    """
+    if not path.is_file():
+        raise CaptureError(f"{path}: file is missing")
+    data = path.read_bytes()
+    header = image_header(data)
+    if header is None:
+        raise CaptureError(f"{path}: not a readable {what} (no PNG or JPEG header with a size; "
+                           f"first bytes {data[:8]!r})")
+    kind, width, height = header
+    named = _EXTENSION_FORMAT.get(path.suffix.lower())
+    if named is not None and named != kind:
+        warnings.warn(f"{path}: the file holds {kind} data, not {named} as its name says; read as {kind}"
+                      + (" (lossy compression: the pixels may differ from the original)" if kind == "JPEG" else ""),
+                      CaptureWarning, stacklevel=3)
+    return data, kind, width, height
+
+
+def read_png(path: Path, rgb: bool, camera: Camera | None = None) -> np.ndarray:
     """(H, W, 3) uint8 RGB if `rgb` else (H, W) uint8.
 
     A PNG in another form is converted with a :class:`CaptureWarning` that
@@ -479,15 +554,20 @@ def read_png(path: Path, rgb: bool) -> np.ndarray:
     (rounded value / 257), an alpha channel is dropped, grey is copied to
     R, G and B for an image, colour is converted to grey for a mask.
     Palette and 1-, 2- or 4-bit PNGs are expanded to 8 bits without loss
-    and without a warning.
+    and without a warning. With `camera`, a file whose header declares
+    another size than the camera's is refused before it is decoded.
     """
     import cv2
 
-    if not path.is_file():
-        raise CaptureError(f"{path}: file is missing")
-    data = path.read_bytes()
-    # cv2 raises on an empty buffer and returns None on other undecodable bytes.
-    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    data, kind, width, height = read_image_bytes(path, "PNG image")
+    if camera is not None and (width, height) != (camera.width, camera.height):
+        declared = (height, width, 3) if rgb else (height, width)
+        expected = (camera.height, camera.width, 3) if rgb else (camera.height, camera.width)
+        raise CaptureError(f"{path}: field 'image' has shape {declared} (its {kind} header), but camera "
+                           f"{camera.name!r} in cameras.json is {camera.width}x{camera.height} (expected shape "
+                           f"{expected}); not decoded")
+    # cv2 returns None on undecodable bytes after the header.
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CaptureError(f"{path}: not a readable PNG image")
     converted = []
@@ -587,6 +667,12 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         rec = np.frombuffer(raw, dtype=dtype, count=count, offset=body_start)
         cols = {k: rec[k] for k in names}
     elif fmt == "ascii":
+        # loadtxt allocates `count` rows up front: a count no file of this size can hold is refused first.
+        body = raw[body_start:]
+        lines = body.count(b"\n") + (1 if body and not body.endswith(b"\n") else 0)
+        if count > lines:
+            raise CaptureError(f"{path}: field 'vertex' is truncated: {count} vertices declared, the file has "
+                               f"{lines} lines after the header")
         try:
             table = np.loadtxt(io.BytesIO(raw[body_start:]), ndmin=2, max_rows=count)
         except ValueError as exc:
@@ -744,8 +830,8 @@ def load_capture(directory: str | Path, load_gt: bool = True) -> Capture:
                            f"but cameras.json has {names}")
     frames = []
     for t, stamp in enumerate(header["stamps_ns"]):
-        images = _read_frame_dir(root / "images", names, t, rgb=True)
-        masks = _read_frame_dir(root / "masks", names, t, rgb=False) if header["has_masks"] else None
+        images = _read_frame_dir(root / "images", cameras, t, rgb=True)
+        masks = _read_frame_dir(root / "masks", cameras, t, rgb=False) if header["has_masks"] else None
         frames.append(Frame(stamp_ns=stamp, images=images, masks=masks))
     mano_path = root / "mano.npz"
     arrays = read_npz(mano_path)
@@ -766,13 +852,13 @@ def load_capture(directory: str | Path, load_gt: bool = True) -> Capture:
     return capture
 
 
-def _read_frame_dir(base: Path, names: list[str], t: int, rgb: bool) -> list[np.ndarray]:
+def _read_frame_dir(base: Path, cameras: list[Camera], t: int, rgb: bool) -> list[np.ndarray]:
     out = []
-    for name in names:
-        folder = base / name
+    for cam in cameras:
+        folder = base / cam.name
         if not folder.is_dir():
-            raise CaptureError(f"{folder}: folder is missing (camera {name!r})")
-        out.append(read_png(folder / f"{t:06d}.png", rgb))
+            raise CaptureError(f"{folder}: folder is missing (camera {cam.name!r})")
+        out.append(read_png(folder / f"{t:06d}.png", rgb, cam))
     return out
 
 
@@ -790,9 +876,9 @@ def _load_gt(root: Path, T: int) -> GroundTruth:
             if f"{side}_{key}" not in arrays:
                 raise CaptureError(f"{path}: field {side + '_' + key!r} is missing")
     cams = _load_cameras(root / "gt" / "heldout_cameras.json")
-    heldout = [_read_frame_dir(root / "gt" / "heldout", [c.name for c in cams], t, rgb=True) for t in range(T)]
+    heldout = [_read_frame_dir(root / "gt" / "heldout", cams, t, rgb=True) for t in range(T)]
     has_masks = (root / "gt" / "heldout_masks").is_dir()
-    heldout_masks = ([_read_frame_dir(root / "gt" / "heldout_masks", [c.name for c in cams], t, rgb=False)
+    heldout_masks = ([_read_frame_dir(root / "gt" / "heldout_masks", cams, t, rgb=False)
                       for t in range(T)] if has_masks and cams else None)
     return GroundTruth(
         hand_vertices={s: arrays[f"{s}_hand_vertices"] for s in sides},

@@ -143,28 +143,43 @@ def camera_name(source: str) -> str:
 # ---------------------------------------------------------------------------
 # Images
 # ---------------------------------------------------------------------------
-def read_color(path: Path) -> np.ndarray:
-    """(H, W, 3) uint8 RGB of a JPEG or PNG."""
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) a JPEG or PNG declares in its header, without decoding it."""
+    from dytact_core.capture import read_image_bytes
+
+    _, _, width, height = read_image_bytes(path)
+    return width, height
+
+
+def _decode(path: Path, size: tuple[int, int] | None, flags: int) -> np.ndarray:
+    """Decode a JPEG or PNG, refused before decoding when its header declares another (width, height) than `size`."""
     import cv2
 
-    if not path.is_file():
-        raise CaptureError(f"{path}: image file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise CaptureError(f"{path}: not a readable image")
-    return np.ascontiguousarray(img[..., ::-1])
+    from dytact_core.capture import read_image_bytes
 
-
-def read_grey(path: Path) -> np.ndarray:
-    """(H, W) uint8 of a grey (or label) PNG."""
-    import cv2
-
-    if not path.is_file():
-        raise CaptureError(f"{path}: mask file is missing")
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    data, kind, width, height = read_image_bytes(path)
+    if size is not None and (width, height) != tuple(size):
+        raise CaptureError(f"{path}: image is {width}x{height} (its {kind} header), expected {size[0]}x{size[1]}; "
+                           "not decoded")
+    img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
     if img is None:
         raise CaptureError(f"{path}: not a readable image")
     return img
+
+
+def read_color(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a JPEG or PNG; with `size` (width, height), a file of another size is refused
+    before decoding."""
+    import cv2
+
+    return np.ascontiguousarray(_decode(path, size, cv2.IMREAD_COLOR)[..., ::-1])
+
+
+def read_grey(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W) uint8 of a grey (or label) PNG; `size` as for :func:`read_color`."""
+    import cv2
+
+    return _decode(path, size, cv2.IMREAD_GRAYSCALE)
 
 
 def undistort(image: np.ndarray, K: np.ndarray, dist: Sequence[float], mask: bool = False) -> np.ndarray:
@@ -317,6 +332,8 @@ def read_yaml(path: Path) -> dict:
         data = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise CaptureError(f"{path}: not valid YAML ({exc})") from None
+    except RecursionError:  # PyYAML composes nested collections recursively
+        raise CaptureError(f"{path}: not valid YAML (nested too deeply to parse)") from None
     if not isinstance(data, dict):
         raise CaptureError(f"{path}: expected a mapping, got {type(data).__name__}")
     return data
@@ -349,6 +366,9 @@ def read_npy_arrays(path: Path, keys: Sequence[str] | None = None) -> dict[str, 
 
 def require(data: dict, keys: Sequence[str], path: Path, what: str = "layout") -> None:
     """Raise CaptureError naming the first missing key (an unknown layout version)."""
+    if not isinstance(data, dict):
+        raise CaptureError(f"{path}: expected a mapping with fields {list(keys)}, got {str(data)[:80]!r}; "
+                           f"unknown {what} version")
     missing = [k for k in keys if k not in data]
     if missing:
         raise CaptureError(f"{path}: field {missing[0]!r} is missing (have {sorted(data)}); "
@@ -367,6 +387,29 @@ def numbers(value: Any, shape: tuple[int, ...], path: Path, field: str) -> np.nd
         raise CaptureError(f"{path}: field {field!r} is {str(value)[:80]!r}, expected {int(np.prod(shape))} "
                            f"finite numbers {shape}")
     return arr
+
+
+def listed(value: Any, path: Path, field: str) -> list:
+    """`value` if it is a list, else CaptureError naming the field (a string would iterate by character)."""
+    if not isinstance(value, list):
+        raise CaptureError(f"{path}: field {field!r} is {str(value)[:80]!r}, expected a list")
+    return value
+
+
+def integer(value: Any, path: Path, field: str, minimum: int = 0) -> int:
+    """`value` as an int >= `minimum` (an integral number or its text), else CaptureError naming the field."""
+    number: int | None = None
+    if isinstance(value, bool):
+        pass  # YAML reads `yes` as True: not a count
+    elif isinstance(value, (int, np.integer)):
+        number = int(value)
+    elif isinstance(value, (float, np.floating)) and np.isfinite(value) and float(value).is_integer():
+        number = int(value)
+    elif isinstance(value, str) and re.fullmatch(r"\s*[+-]?\d{1,18}\s*", value):
+        number = int(value)
+    if number is None or number < minimum:
+        raise CaptureError(f"{path}: field {field!r} is {str(value)[:80]!r}, expected an integer >= {minimum}")
+    return number
 
 
 def parse_frames(text: str | None, num_frames: int, where: str) -> list[int] | None:

@@ -29,8 +29,11 @@ from dytact_core.importers.base import Imported, ImportOptions, assemble
 from dytact_core.importers.common import (
     ObjectTrack,
     camera_name,
+    image_size,
+    integer,
     intrinsics_matrix,
     invert_rigid,
+    listed,
     load_mesh,
     longest_run,
     mano_components,
@@ -84,14 +87,19 @@ def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
     meta = read_yaml(meta_path)
     # dex_ycb_toolkit/sequence_loader.py (SequenceLoader.__init__) and dex_ycb.py read these keys.
     require(meta, META_KEYS, meta_path, "DexYCB meta.yml layout")
-    serials = [str(s) for s in meta["serials"]]
-    sides = [str(s) for s in meta["mano_sides"]]
+    serials = [str(s) for s in listed(meta["serials"], meta_path, "serials")]
+    sides = [str(s) for s in listed(meta["mano_sides"], meta_path, "mano_sides")]
     if any(s not in ("left", "right") for s in sides) or len(set(sides)) != len(sides):
         raise CaptureError(f"{meta_path}: field 'mano_sides' is {sides!r}, expected distinct 'left' / 'right'")
-    if len(meta["mano_calib"]) != len(sides):
+    if len(listed(meta["mano_calib"], meta_path, "mano_calib")) != len(sides):
         raise CaptureError(f"{meta_path}: field 'mano_calib' has {len(meta['mano_calib'])} entries, "
                            f"'mano_sides' {len(sides)}")
-    num_frames = int(meta["num_frames"])
+    num_frames = integer(meta["num_frames"], meta_path, "num_frames", minimum=1)
+    ycb_ids = listed(meta["ycb_ids"], meta_path, "ycb_ids")
+    gi = integer(meta["ycb_grasp_ind"], meta_path, "ycb_grasp_ind")
+    if gi >= len(ycb_ids):
+        raise CaptureError(f"{meta_path}: field 'ycb_grasp_ind' is {gi}, but field 'ycb_ids' has {len(ycb_ids)} "
+                           "entries")
 
     # pose.npz: sequence_loader.py loads pose_y [F, objects, 7] and pose_m [F, hands, 51].
     pose_path = seq / "pose.npz"
@@ -100,9 +108,9 @@ def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
     if pose_m.ndim != 3 or pose_m.shape[2] != 51 or pose_m.shape[:2] != (num_frames, len(sides)):
         raise CaptureError(f"{pose_path}: field 'pose_m' has shape {pose_m.shape}, expected "
                            f"({num_frames}, {len(sides)}, 51); unknown layout version")
-    if pose_y.ndim != 3 or pose_y.shape[2] != 7 or pose_y.shape[:2] != (num_frames, len(meta["ycb_ids"])):
+    if pose_y.ndim != 3 or pose_y.shape[2] != 7 or pose_y.shape[:2] != (num_frames, len(ycb_ids)):
         raise CaptureError(f"{pose_path}: field 'pose_y' has shape {pose_y.shape}, expected "
-                           f"({num_frames}, {len(meta['ycb_ids'])}, 7); unknown layout version")
+                           f"({num_frames}, {len(ycb_ids)}, 7); unknown layout version")
 
     # sequence_loader.py: `np.any(mano_pose != 0.0, axis=2)` marks the annotated frames.
     annotated = np.all(np.any(pose_m != 0.0, axis=2), axis=1)
@@ -122,7 +130,7 @@ def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
     for s in chosen:
         if not (seq / s).is_dir():
             raise CaptureError(f"{seq / s}: camera folder is missing (serial {s} of {meta_path})")
-    height, width = read_color(first).shape[:2]
+    width, height = image_size(first)  # from the header: nothing is decoded before the size is known
 
     # Extrinsics: sequence_loader.py reads extrinsics_<meta.extrinsics>/extrinsics.yml, key
     # 'extrinsics' holding a 12-vector per serial, viewed as 3x4 [R | t] camera-to-world.
@@ -169,8 +177,7 @@ def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
     # Object: the grasped one, ycb_ids[ycb_grasp_ind]; its mesh models/<class>/textured_simple.obj
     # (dex_ycb.py); pose_y rows are quaternion (x, y, z, w) + translation, object-to-world
     # (sequence_loader.py transform_ycb: Rot.from_quat(q), v = R v + t).
-    gi = int(meta["ycb_grasp_ind"])
-    ycb_id = int(meta["ycb_ids"][gi])
+    ycb_id = integer(ycb_ids[gi], meta_path, f"ycb_ids[{gi}]")
     if ycb_id not in YCB_CLASSES:
         raise CaptureError(f"{meta_path}: field 'ycb_ids' has {ycb_id}, not a DexYCB object id (1..21)")
     mesh_path = root / "models" / YCB_CLASSES[ycb_id] / "textured_simple.obj"
@@ -191,7 +198,7 @@ def read_dexycb(src: str | Path, options: ImportOptions) -> Imported:
 
     def load_view(t: int, c: int) -> tuple[np.ndarray, np.ndarray | None]:
         folder = seq / chosen[c]
-        img = read_color(folder / f"color_{frames[t]:06d}.jpg")
+        img = read_color(folder / f"color_{frames[t]:06d}.jpg", (width, height))
         if img.shape[:2] != (height, width):
             raise CaptureError(f"{folder}/color_{frames[t]:06d}.jpg: image is {img.shape[1]}x{img.shape[0]}, "
                                f"expected {width}x{height}")

@@ -29,8 +29,10 @@ from dytact_core.importers.base import Imported, ImportOptions, assemble
 from dytact_core.importers.common import (
     ObjectTrack,
     camera_name,
+    integer,
     intrinsics_matrix,
     invert_rigid,
+    listed,
     load_mesh,
     longest_run,
     mano_components,
@@ -81,13 +83,14 @@ def read_hocap(src: str | Path, options: ImportOptions) -> Imported:
     require(meta, META_KEYS, meta_path, "HO-Cap meta.json layout")
     require(meta["realsense"], ("serials", "width", "height"), meta_path, "HO-Cap meta.json layout")
     require(meta["calibration"], ("mano", "extrinsics"), meta_path, "HO-Cap meta.json layout")
-    serials = [str(s) for s in meta["realsense"]["serials"]]
-    width, height = int(meta["realsense"]["width"]), int(meta["realsense"]["height"])
-    sides = [str(s) for s in meta["mano_sides"]]
+    serials = [str(s) for s in listed(meta["realsense"]["serials"], meta_path, "realsense.serials")]
+    width = integer(meta["realsense"]["width"], meta_path, "realsense.width", minimum=1)
+    height = integer(meta["realsense"]["height"], meta_path, "realsense.height", minimum=1)
+    sides = [str(s) for s in listed(meta["mano_sides"], meta_path, "mano_sides")]
     if not sides or any(s not in HAND_INDEX for s in sides) or len(set(sides)) != len(sides):
         raise CaptureError(f"{meta_path}: field 'mano_sides' is {sides!r}, expected distinct 'left' / 'right'")
-    object_ids = [str(o) for o in meta["object_ids"]]
-    num_frames = int(meta["num_frames"])
+    object_ids = [str(o) for o in listed(meta["object_ids"], meta_path, "object_ids")]
+    num_frames = integer(meta["num_frames"], meta_path, "num_frames", minimum=1)
 
     # sequence_loader.py load_mano_poses / load_object_poses: plain .npy arrays.
     pm_path, po_path = seq / "poses_m.npy", seq / "poses_o.npy"
@@ -189,13 +192,13 @@ def read_hocap(src: str | Path, options: ImportOptions) -> Imported:
     def load_view(t: int, c: int) -> tuple[np.ndarray, np.ndarray | None]:
         folder = seq / chosen[c]
         path = folder / f"color_{frames[t]:06d}.jpg"
-        img = read_color(path)
+        img = read_color(path, (width, height))
         if img.shape[:2] != (height, width):
             raise CaptureError(f"{path}: image is {img.shape[1]}x{img.shape[0]}, meta.json says {width}x{height}")
         mask = None
         mpath = folder / f"mask_{frames[t]:06d}.png"  # sequence_loader.py get_mask_image
         if options.masks and mpath.is_file():
-            labels = read_grey(mpath)
+            labels = read_grey(mpath, (width, height))
             mask = np.where(labels > 0, 255, 0).astype(np.uint8)
         return img, mask
 

@@ -27,6 +27,7 @@ from dytact_core.importers.base import Imported, ImportOptions, assemble
 from dytact_core.importers.common import (
     ObjectTrack,
     camera_name,
+    integer,
     intrinsics_matrix,
     load_mesh,
     mano_components,
@@ -82,8 +83,8 @@ def _camera(row: dict, path: Path) -> tuple[Camera, np.ndarray]:
     t = np.array([row["tvecx"], row["tvecy"], row["tvecz"]])
     # get_intr: fx, fy, cx, cy and dist (k1, k2, p1, p2), used with cv2.undistort (pixel centres at integers).
     K = intrinsics_matrix(row["fx"], row["fy"], row["cx"], row["cy"])
-    cam = Camera(name=camera_name(row["cam_name"]), K=K, R=R, t=t, width=int(row["width"]),
-                 height=int(row["height"]), where=str(path))
+    cam = Camera(name=camera_name(row["cam_name"]), K=K, R=R, t=t, width=integer(row["width"], path, "width", 1),
+                 height=integer(row["height"], path, "height", 1), where=str(path))
     return cam, np.array([row["k1"], row["k2"], row["p1"], row["p2"]])
 
 
@@ -109,7 +110,7 @@ def read_manus(src: str | Path, options: ImportOptions) -> Imported:
     # load_videos.py: the frame number is the file name; files are every second frame.
     files = {}
     for f in params_dir.glob("*.npz"):
-        if not f.stem.isdigit():
+        if not (f.stem.isascii() and f.stem.isdigit()):
             raise CaptureError(f"{f}: MANO file name is not a frame number")
         files[int(f.stem)] = f
     if not files:
