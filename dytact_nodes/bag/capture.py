@@ -33,7 +33,7 @@ import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable, Mapping
 
 import numpy as np
 
@@ -70,8 +70,8 @@ CAPTURE_RECORD = "dytact/capture"
 BAG_FORMAT_VERSION = "1"
 INIT_CLOUD = "/object/init_cloud"
 _NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
-_IMAGE = re.compile(r"^/capture/([^/]+)/image_raw$")
-_MANO = re.compile(r"^/hand/(left|right)/mano$")
+IMAGE_TOPIC = re.compile(r"^/capture/([^/]+)/image_raw$")
+MANO_TOPIC = re.compile(r"^/hand/(left|right)/mano$")
 MANO_KEYS = ("global_orient", "hand_pose", "betas", "transl")
 # Message type of each contract topic, by its last name component.
 _CONTRACT_TYPES = {
@@ -82,6 +82,11 @@ _CONTRACT_TYPES = {
     "mano": "sensor_msgs/msg/JointState",
     "init_cloud": "sensor_msgs/msg/PointCloud2",
 }
+# What a topic under a contract prefix that ends in a contract kind must look like: one camera
+# (or side) between them. Anything else (`/capture/../../evil/image_raw`) would be passed over.
+_CAMERA_KIND = re.compile(r"^/capture/.*/(image_raw|mask|camera_info|extrinsics)$")
+_CAMERA_TOPIC = re.compile(r"^/capture/([^/]+)/(image_raw|mask|camera_info|extrinsics)$")
+_MANO_KIND = re.compile(r"^/hand/.*/mano$")
 COLOR_ENCODINGS = ("rgb8", "bgr8")
 MASK_ENCODINGS = ("mono8",)
 
@@ -94,6 +99,50 @@ def camera_topics(name: str) -> dict[str, str]:
 
 def mano_topic(side: str) -> str:
     return f"/hand/{side}/mano"
+
+
+def contract_type(topic: str) -> str:
+    """The message type the topic contract gives an input topic (by its last name component)."""
+    return _CONTRACT_TYPES[topic.rsplit("/", 1)[1]]
+
+
+def check_contract_topics(topics: Mapping[str, Any], where: str, wanted: Iterable[str] | None = None) -> None:
+    """Refuse topics that break the contract before any message is read: the one check of
+    ``bag to-capture``, ``process``, ``replay`` and the bag summaries.
+
+    Parameters
+    ----------
+    topics : topic name -> its info (with ``type_name``), as :attr:`BagReader.topics`
+    where : the bag, for the message
+    wanted : the contract topics whose type is checked (default: every contract topic present)
+
+    Raises
+    ------
+    BagError naming the topic when a topic under ``/capture/`` ending in a
+    camera kind (``image_raw``, ``mask``, ``camera_info``, ``extrinsics``)
+    does not name exactly one camera by a plain name, when one under
+    ``/hand/`` ending in ``mano`` is not ``/hand/left/mano`` or
+    ``/hand/right/mano`` (either would be passed over: a camera or a hand
+    would silently disappear), or when a contract topic has another
+    message type than the contract's (``std_msgs/msg/String`` images).
+    """
+    # Image topics first: a camera is named by its image_raw topic.
+    for topic in sorted(topics, key=lambda t: (not t.endswith("/image_raw"), t)):
+        if _CAMERA_KIND.match(topic):
+            m = _CAMERA_TOPIC.match(topic)
+            if not m:
+                raise BagError(f"{where}: topic {topic!r} does not name one camera: expected "
+                               f"/capture/<cam>/{topic.rsplit('/', 1)[1]}")
+            # A camera name becomes the folder of its images in a capture.
+            check_component(m.group(1), f"{where}: topic {topic!r}", "camera name", BagError)
+        elif _MANO_KIND.match(topic) and not MANO_TOPIC.match(topic):
+            raise BagError(f"{where}: topic {topic!r} does not name a hand: expected /hand/left/mano or "
+                           "/hand/right/mano")
+    present = [t for t in topics if _CAMERA_TOPIC.match(t) or MANO_TOPIC.match(t) or t == INIT_CLOUD]
+    for topic in sorted(present if wanted is None else set(wanted) & set(topics)):
+        expected = contract_type(topic)
+        if topics[topic].type_name != expected:
+            raise BagError(f"{where}: topic {topic!r} has type {topics[topic].type_name!r}, expected {expected!r}")
 
 
 # ---------------------------------------------------------------------------
@@ -273,20 +322,21 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     where = str(reader.path)
     topics = reader.topics
     record = _record(reader)
-    names = sorted((m.group(1) for t in topics if (m := _IMAGE.match(t))), key=natural_key)
+    check_contract_topics(topics, where)
+    names = sorted((m.group(1) for t in topics if (m := IMAGE_TOPIC.match(t))), key=natural_key)
     if not names:
         raise BagError(f"{where}: no /capture/<cam>/image_raw topics (have {sorted(topics)})")
-    for name in names:
-        # A camera name becomes the folder of its images in a capture.
-        check_component(name, f"{where}: topic {camera_topics(name)['image_raw']!r}", "camera name", BagError)
     if sorted(record.get("camera_names", [])) == sorted(names):
         names = list(record["camera_names"])
+    elif "camera_names" in record:
+        log.warning("%s: metadata %r names cameras %s, the topics have %s: reading the topics' cameras", where,
+                    CAPTURE_RECORD, record["camera_names"], names)
     for name in names:
         for kind in ("camera_info", "extrinsics"):
             if camera_topics(name)[kind] not in topics:
                 raise BagError(f"{where}: camera {name!r} has {camera_topics(name)['image_raw']!r} but no "
                                f"{camera_topics(name)[kind]!r} topic")
-    sides = sorted(m.group(1) for t in topics if (m := _MANO.match(t)))
+    sides = sorted(m.group(1) for t in topics if (m := MANO_TOPIC.match(t)))
     if not sides:
         raise BagError(f"{where}: no /hand/<side>/mano topics (have {sorted(topics)})")
     has_masks = all(camera_topics(n)["mask"] in topics for n in names)
@@ -303,10 +353,6 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
     camera_of = {camera_topics(n)[k]: n for n in names for k in ("camera_info", "extrinsics", "image_raw", "mask")}
 
     wanted = set(frame_topics) | {camera_topics(n)["extrinsics"] for n in names} | {INIT_CLOUD}
-    for topic in sorted(wanted & set(topics)):
-        expected = _CONTRACT_TYPES[topic.rsplit("/", 1)[1]]
-        if topics[topic].type_name != expected:
-            raise BagError(f"{where}: topic {topic!r} has type {topics[topic].type_name!r}, expected {expected!r}")
     for m in reader.messages(wanted):
         try:
             if m.topic.endswith("/image_raw") or m.topic.endswith("/mask"):

@@ -1,17 +1,14 @@
 """Which contract inputs a stream has: camera and hand topics, masks or not, and their message types."""
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Iterable
 
 from dytact_core.errors import BagError, ConfigError
 
-from ..bag.capture import INIT_CLOUD, camera_topics, mano_topic, natural_key
+from ..bag.capture import (IMAGE_TOPIC, INIT_CLOUD, MANO_TOPIC, camera_topics, check_contract_topics, contract_type,
+                           mano_topic, natural_key)
 from ..bag.mcap import BagReader
-
-_IMAGE = re.compile(r"^/capture/([A-Za-z][A-Za-z0-9_]*)/image_raw$")
-_MANO = re.compile(r"^/hand/(left|right)/mano$")
 
 
 @dataclass(frozen=True)
@@ -26,8 +23,8 @@ class Inputs:
     def from_topics(cls, topics: Iterable[str], masks: str = "auto") -> "Inputs":
         """Discover the inputs from topic names; `masks` is "auto" (use them if every camera has one), "on", "off"."""
         topics = set(topics)
-        cams = tuple(sorted((m.group(1) for t in topics if (m := _IMAGE.match(t))), key=natural_key))
-        sides = tuple(sorted(m.group(1) for t in topics if (m := _MANO.match(t))))
+        cams = tuple(sorted((m.group(1) for t in topics if (m := IMAGE_TOPIC.match(t))), key=natural_key))
+        sides = tuple(sorted(m.group(1) for t in topics if (m := MANO_TOPIC.match(t))))
         if masks not in ("auto", "on", "off"):
             raise ConfigError(f"inputs: masks must be auto|on|off, got {masks!r}")
         use = masks == "on" or (masks == "auto" and bool(cams) and all(camera_topics(c)["mask"] in topics
@@ -49,20 +46,14 @@ class Inputs:
         return self.frame_topics() + self.sequence_topics()
 
 
-_TYPES = {
-    "image_raw": "sensor_msgs/msg/Image", "mask": "sensor_msgs/msg/Image",
-    "camera_info": "sensor_msgs/msg/CameraInfo", "extrinsics": "geometry_msgs/msg/TransformStamped",
-    "mano": "sensor_msgs/msg/JointState", "init_cloud": "sensor_msgs/msg/PointCloud2",
-}
-
-
-def input_type(topic: str) -> str:
-    """The contract's message type of an input topic."""
-    return _TYPES[topic.rsplit("/", 1)[1]]
+# The contract's message type of an input topic: the one table, in ..bag.capture.
+input_type = contract_type
 
 
 def bag_inputs(reader: BagReader, masks: str = "auto") -> Inputs:
-    """The contract inputs present in a bag, or a BagError naming what is missing."""
+    """The contract inputs present in a bag, or a BagError naming what is missing or breaks the contract
+    (:func:`~dytact_nodes.bag.capture.check_contract_topics`, as ``bag to-capture`` checks)."""
+    check_contract_topics(reader.topics, str(reader.path))
     inputs = Inputs.from_topics(reader.topics, masks)
     if not inputs.cameras:
         raise BagError(f"{reader.path}: no /capture/<cam>/image_raw topics (have {sorted(reader.topics)})")
