@@ -230,3 +230,65 @@ def test_manus_calibration_with_a_fractional_image_size(sources, tmp_path):
     with pytest.raises(CaptureError, match=r"optim_params\.txt: field 'width' is '640.5', expected an integer >= 1"):
         read_source("manus", seq, ImportOptions(mano_dir=sources[1], videos=videos, object_mesh=mesh,
                                                 object_points=50))
+
+
+# --- ranges checked before any work -------------------------------------------------------------
+@pytest.mark.parametrize("change, match", [
+    ({"iterations": 99999999999999999999999}, r"field 'iterations' must be at most 1000000, got 99999999999999999999999"),
+    ({"surfels_per_face": 10**6}, r"field 'surfels_per_face' must be at most 64"),
+    ({"threads": 10**20}, r"field 'threads' must be at most 1024"),
+    ({"seed": -5}, r"field 'seed' must be an integer in \[0, 2\*\*32\), got -5"),
+    ({"seed": 2**32}, r"field 'seed' must be an integer in \[0, 2\*\*32\), got 4294967296"),
+])
+def test_fit_config_ranges(change, match):
+    from dytact_core.fit import preset
+
+    with pytest.raises(ConfigError, match=rf"FitConfig: {match}"):
+        preset("tiny", **change)
+
+
+def test_fit_config_bounds_are_what_the_generators_accept():
+    import torch
+
+    from dytact_core.fit import preset
+    from dytact_core.fit.config import MAX_ITERATIONS, SEED_LIMIT
+
+    top = preset("tiny", seed=SEED_LIMIT - 1, iterations=MAX_ITERATIONS)
+    # The largest seed, and the largest seed the cycled frame order derives from it, seed torch.
+    torch.Generator().manual_seed(top.seed)
+    torch.Generator().manual_seed(top.seed * 1_000_003 + MAX_ITERATIONS)
+    np.random.default_rng(top.seed)
+
+
+@pytest.fixture
+def dytact(monkeypatch):
+    from dytact_nodes import cli
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_core.fit.cli", "dytact_core.synth.cli"])
+    return cli.main
+
+
+@pytest.mark.parametrize("option, match", [
+    (["--iterations", "99999999999999999999999"], "field 'iterations' must be at most 1000000"),
+    (["--seed", "-5"], "field 'seed' must be an integer in [0, 2**32), got -5"),
+])
+def test_fit_cli_refuses_ranges_before_reading_the_capture(tmp_path, dytact, capsys, option, match, monkeypatch):
+    import dytact_core.capture
+
+    monkeypatch.setattr(dytact_core.capture, "load_capture", lambda *a, **k: pytest.fail("the capture was read"))
+    assert dytact(["fit", str(tmp_path / "cap"), "--out", str(tmp_path / "out"), "--preset", "tiny", *option]) == 2
+    err = capsys.readouterr().err
+    assert match in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_synth_refuses_huge_resolutions(tmp_path, dytact, capsys):
+    from dytact_core.synth import SynthConfig
+
+    with pytest.raises(ConfigError, match=r"synth: field 'width' must be at most 8192 pixels, got 100000"):
+        SynthConfig(width=100_000, height=100_000).validate()
+    SynthConfig(width=8192, height=16).validate()
+    assert dytact(["synth", "--out", str(tmp_path / "s"), "--resolution", "100000x100000"]) == 2
+    err = capsys.readouterr().err
+    assert "field 'width' must be at most 8192 pixels" in err and "Traceback" not in err
+    assert not (tmp_path / "s").exists()

@@ -14,6 +14,14 @@ from dytact_core.losses import LossWeights
 from dytact_core.surfels.refine import RefineConfig
 
 
+MAX_ITERATIONS = 1_000_000  # steps per window: over 300x the paper's 3000
+MAX_SURFELS_PER_FACE = 64  # the paper binds 5
+MAX_THREADS = 1024
+# Seeds below 2**32: torch's generators take 64 bits and numpy's any size, but the cycled frame
+# order seeds torch with seed * 1_000_003 + cycle, which must stay under 2**64.
+SEED_LIMIT = 2**32
+
+
 @dataclass(frozen=True)
 class LearningRates:
     """Adam learning rates per parameter kind.
@@ -75,12 +83,13 @@ class FitConfig:
     Attributes
     ----------
     preset : name of the preset this config started from (for the record)
-    iterations : optimisation steps per window
+    iterations : optimisation steps per window (at most MAX_ITERATIONS)
     window : frames per window (0: the whole sequence is one window)
     stride : frames between window starts (0: equal to `window`, no overlap)
     hand_model : "procedural" or "mano"; mano_dir: where MANO_*.pkl lie
         (None: $DYTACT_MANO_DIR)
-    surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5)
+    surfels_per_face, position_var : the binding's initialisation (paper: 5, 0.5; at most
+        MAX_SURFELS_PER_FACE surfels per face)
     hand_opacity_init, object_opacity_init : starting opacity of the hand and
         object surfels. 2DGS starts every splat at 0.1 because a point cloud
         says nothing about occupancy; surfels bound to a solid hand or sampled
@@ -142,8 +151,9 @@ class FitConfig:
         1.3-1.6 dB lower held-out PSNR and lower contact F1 with these
         defaults, which were tuned on "projected"
     device : torch device string
-    seed : seeds the initialisation, the frame/camera sampling and the splits
-    threads : torch intra-op threads (0 = leave torch's default)
+    seed : seeds the initialisation, the frame/camera sampling and the splits; an
+        integer in [0, 2**32), which every generator seeded from it accepts
+    threads : torch intra-op threads (0 = leave torch's default; at most MAX_THREADS)
     background : colour behind the surfels, the same as the masked targets'
     log_every : progress-bar refresh period in steps
     """
@@ -198,6 +208,13 @@ class FitConfig:
         for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads", "coarse_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
+        # Upper bounds, checked before any work: past them a fit runs or allocates until it is killed.
+        for name, top in (("iterations", MAX_ITERATIONS), ("surfels_per_face", MAX_SURFELS_PER_FACE),
+                          ("threads", MAX_THREADS)):
+            if getattr(self, name) > top:
+                raise ConfigError(f"FitConfig: field {name!r} must be at most {top}, got {getattr(self, name)!r}")
+        if not 0 <= self.seed < SEED_LIMIT:
+            raise ConfigError(f"FitConfig: field 'seed' must be an integer in [0, 2**32), got {self.seed!r}")
         for name in ("hand_opacity_init", "object_opacity_init"):
             if not 0.0 < getattr(self, name) < 1.0:
                 raise ConfigError(f"FitConfig: field {name!r} must be in (0, 1), got {getattr(self, name)!r}")
@@ -357,4 +374,5 @@ def preset(name: str = "cpu", **overrides) -> FitConfig:
 PRESETS = ("paper", "cpu", "tiny")
 FRAME_ORDERS = ("cycle", "random")
 
-__all__ = ["DensityConfig", "FitConfig", "LearningRates", "PRESETS", "apply_overrides", "preset"]
+__all__ = ["DensityConfig", "FitConfig", "LearningRates", "MAX_ITERATIONS", "PRESETS", "SEED_LIMIT", "apply_overrides",
+           "preset"]

@@ -94,6 +94,10 @@ class SynthConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
                 raise ConfigError(f"synth: field {name!r} must be an integer >= {lo}, got {val!r}")
+        max_side = 8192  # pixels per image side: past it the frames alone need gigabytes
+        for name in ("width", "height"):
+            if getattr(self, name) is not None and getattr(self, name) > max_side:
+                raise ConfigError(f"synth: field {name!r} must be at most {max_side} pixels, got {getattr(self, name)!r}")
         nonneg = ("noise_rot_deg", "noise_transl_mm", "noise_betas", "object_noise_mm")
         for name in nonneg:
             val = getattr(self, name)
