@@ -756,12 +756,18 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     except ConfigError as exc:
         raise FitError(f"{path}: field 'config': {exc}") from None
     sd = payload["model"]
-    saved_frames = int(sd["objects.0.pose_quats"].shape[0])
+    if not isinstance(sd, dict):
+        raise FitError(f"{path}: field 'model' is {type(sd).__name__}, expected a mapping of tensors")
+    quats = sd.get(_FRAMES_FIELD)
+    if not torch.is_tensor(quats) or quats.ndim != 2 or quats.shape[0] < 1:
+        raise FitError(f"{path}: field 'model.{_FRAMES_FIELD}' is {_described(quats)}, expected a (T >= 1, 4) tensor")
+    saved_frames = int(quats.shape[0])
     if saved_frames > capture.num_frames:
         raise FitError(f"{path}: checkpoint covers {saved_frames} frames, the capture only {capture.num_frames}")
     # A streamed fit may have seen fewer frames than the capture now holds.
     state = init_state(capture.subset(frames=range(saved_frames)) if saved_frames < capture.num_frames
                        else capture, config)
+    counts = _check_model_state(sd, state.model, path)
     # Density control changed the surfel counts: resize before loading.
     for name, params in state.model.group_params().items():
         prefix = _param_prefix(state.model, name)
@@ -773,15 +779,19 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
     except RuntimeError as exc:
         raise FitError(f"{path}: checkpoint does not match the capture ({exc})") from None
     state.optimizers = build_optimizers(state.model, config)
-    for g, opts in payload["optimizers"].items():
-        for k, sd_opt in opts.items():
-            state.optimizers[g][k].load_state_dict(sd_opt)
-    state.strategy_states = payload["strategy_states"]
-    state.generator.set_state(payload["generator"])
-    torch.set_rng_state(payload["torch_rng"])
-    np.random.set_state(_numpy_rng_from_plain(payload["numpy_rng"]))
-    random.setstate(payload["python_rng"])
-    c = payload["counters"]
+    _load_optimizers(state.optimizers, payload["optimizers"], path)
+    state.strategy_states = _checked_strategy_states(payload["strategy_states"], state.strategy_states, counts, path)
+    for name, restore in (("generator", state.generator.set_state), ("torch_rng", torch.set_rng_state),
+                          ("numpy_rng", lambda v: np.random.set_state(_numpy_rng_from_plain(v))),
+                          ("python_rng", random.setstate)):
+        try:
+            restore(payload[name])
+        except (TypeError, ValueError, RuntimeError, AttributeError) as exc:
+            raise FitError(f"{path}: field {name!r} is not a random generator state ({type(exc).__name__}: "
+                           f"{str(exc)[:120]})") from None
+    c = _checked_counters(payload["counters"], saved_frames, path)
+    if not isinstance(payload["history"], list):
+        raise FitError(f"{path}: field 'history' is {type(payload['history']).__name__}, expected a list")
     state.step, state.window_step, state.fitted_until = c["step"], c["window_step"], c["fitted_until"]
     state.model.window_start = c["window_start"]
     state.window = tuple(c["window"]) if c["window"] is not None else None
@@ -792,6 +802,134 @@ def load_checkpoint(path: str | Path, capture: Capture) -> FitState:
 
 _CHECKPOINT_FIELDS = ("config", "model", "optimizers", "strategy_states", "generator", "torch_rng",
                       "numpy_rng", "python_rng", "counters", "history")
+_FRAMES_FIELD = "objects.0.pose_quats"  # (T, 4): the frames the checkpoint covers
+
+
+def _described(value: Any) -> str:
+    """A short description of a checkpoint value for a message: a tensor's shape and dtype, else its type."""
+    if torch.is_tensor(value):
+        return f"a {tuple(value.shape)} {str(value.dtype).removeprefix('torch.')} tensor"
+    return "missing" if value is None else f"a {type(value).__name__}"
+
+
+def _check_finite(value: Tensor, field: str, path: Path) -> None:
+    if value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        bad = int((~torch.isfinite(value)).sum())
+        raise FitError(f"{path}: field {field!r} has {bad} non-finite value(s) (NaN or inf)")
+
+
+def _check_model_state(sd: dict, model: DyTactModel, path: Path) -> dict[str, int]:
+    """Check the checkpoint's model tensors against a model built for the capture; returns the surfel
+    count of each group.
+
+    Every tensor of the model must be there (and nothing else), with the model's dtype and shape, and
+    finite. A group's surfel attributes may hold another count than a fresh model's (density control
+    changed it), but one count for the whole group; face ids must name faces of the hand mesh.
+    """
+    reference = model.state_dict()
+    missing, unknown = sorted(set(reference) - set(sd)), sorted(set(sd) - set(reference))
+    if missing or unknown:
+        raise FitError(f"{path}: field 'model' does not match the capture's model: "
+                       + "; ".join(f"{what} {keys[:4]}{' ...' if len(keys) > 4 else ''}"
+                                   for what, keys in (("lacks", missing), ("has unknown", unknown)) if keys))
+    groups = {_param_prefix(model, g): g for g in model.group_params()}
+    counts: dict[str, tuple[int, str]] = {}
+    for key, ref in reference.items():
+        value, field = sd[key], f"model.{key}"
+        if not torch.is_tensor(value) or value.dtype != ref.dtype:
+            raise FitError(f"{path}: field {field!r} is {_described(value)}, expected a "
+                           f"{str(ref.dtype).removeprefix('torch.')} tensor")
+        prefix = key.rpartition(".")[0]
+        if prefix in groups:
+            if value.shape[1:] != ref.shape[1:] or value.ndim != ref.ndim:
+                raise FitError(f"{path}: field {field!r} has shape {tuple(value.shape)}, expected (N, "
+                               f"{', '.join(str(n) for n in ref.shape[1:])}) surfels")
+            n, first = counts.setdefault(groups[prefix], (int(value.shape[0]), key))
+            if value.shape[0] != n:
+                raise FitError(f"{path}: field {field!r} has {value.shape[0]} surfels, field 'model.{first}' "
+                               f"{n}: the surfel counts of group {groups[prefix]!r} disagree")
+        elif value.shape != ref.shape:
+            raise FitError(f"{path}: field {field!r} has shape {tuple(value.shape)}, expected {tuple(ref.shape)}")
+        _check_finite(value, field, path)
+        if key.endswith(".params.face_ids") and value.numel():
+            faces = reference[key.removesuffix("params.face_ids") + "faces"].shape[0]
+            if int(value.min()) < 0 or int(value.max()) >= faces:
+                raise FitError(f"{path}: field {field!r} has face ids in [{int(value.min())}, {int(value.max())}], "
+                               f"the hand mesh has {faces} faces")
+    return {g: n for g, (n, _) in counts.items()}
+
+
+def _load_optimizers(optimizers: dict, saved: Any, path: Path) -> None:
+    """Load the saved Adam states into `optimizers`, after checking each moment against its parameter."""
+    if not isinstance(saved, dict) or set(saved) != set(optimizers) or any(
+            not isinstance(saved[g], dict) or set(saved[g]) != set(optimizers[g]) for g in optimizers):
+        raise FitError(f"{path}: field 'optimizers' does not hold one state per optimiser of the capture's model "
+                       f"({sorted((g, sorted(o)) for g, o in optimizers.items())})")
+    for g, opts in optimizers.items():
+        for k, opt in opts.items():
+            field, sd_opt = f"optimizers.{g}.{k}", saved[g][k]
+            params = [p for group in opt.param_groups for p in group["params"]]
+            state = sd_opt.get("state") if isinstance(sd_opt, dict) else None
+            if not isinstance(state, dict):
+                raise FitError(f"{path}: field {field!r} is not an optimiser state")
+            for i, moments in state.items():
+                if not (isinstance(i, int) and 0 <= i < len(params)) or not isinstance(moments, dict):
+                    raise FitError(f"{path}: field {field!r} has a state for parameter {i!r}, the optimiser has "
+                                   f"{len(params)}")
+                for name, value in moments.items():
+                    if not torch.is_tensor(value):
+                        raise FitError(f"{path}: field '{field}.state.{i}.{name}' is {_described(value)}, expected "
+                                       "a tensor")
+                    if name != "step" and value.shape != params[i].shape:
+                        raise FitError(f"{path}: field '{field}.state.{i}.{name}' has shape {tuple(value.shape)}, "
+                                       f"its parameter {tuple(params[i].shape)}")
+                    _check_finite(value, f"{field}.state.{i}.{name}", path)
+            try:
+                opt.load_state_dict(sd_opt)
+            except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+                raise FitError(f"{path}: field {field!r} does not fit its optimiser ({type(exc).__name__}: "
+                               f"{str(exc)[:120]})") from None
+
+
+def _checked_strategy_states(saved: Any, fresh: dict, counts: dict[str, int], path: Path) -> dict:
+    """The saved density-control states, each per-surfel tensor checked against its group's surfel count."""
+    if not isinstance(saved, dict) or set(saved) != set(fresh) or not all(isinstance(v, dict) for v in saved.values()):
+        raise FitError(f"{path}: field 'strategy_states' does not hold one state per group {sorted(fresh)}")
+    for g, st in saved.items():
+        for name, value in st.items():
+            field = f"strategy_states.{g}.{name}"
+            if torch.is_tensor(value):
+                if value.ndim and g in counts and value.shape[0] != counts[g]:
+                    raise FitError(f"{path}: field {field!r} has {value.shape[0]} entries, group {g!r} "
+                                   f"{counts[g]} surfels")
+                _check_finite(value, field, path)
+            elif isinstance(value, float) and not math.isfinite(value):
+                raise FitError(f"{path}: field {field!r} is {value!r}, expected a finite number")
+    return saved
+
+
+def _checked_counters(c: Any, frames: int, path: Path) -> dict:
+    """The saved step counters, window and fit time, each checked for its type and range."""
+    def count(v: Any) -> bool:
+        return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+    if not isinstance(c, dict):
+        raise FitError(f"{path}: field 'counters' is {type(c).__name__}, expected a mapping")
+    for key in ("step", "window_step", "window_start", "fitted_until"):
+        if not count(c.get(key)):
+            raise FitError(f"{path}: field 'counters.{key}' is {c.get(key)!r}, expected an integer >= 0")
+    if c["fitted_until"] > frames or c["window_start"] > frames:
+        raise FitError(f"{path}: field 'counters' has fitted_until {c['fitted_until']} and window_start "
+                       f"{c['window_start']}, the checkpoint covers {frames} frames")
+    w = c.get("window")
+    if w is not None and not (isinstance(w, (list, tuple)) and len(w) == 2 and all(count(x) for x in w)
+                              and w[0] < w[1] <= frames):
+        raise FitError(f"{path}: field 'counters.window' is {w!r}, expected null or [start, stop) within "
+                       f"{frames} frames")
+    seconds = c.get("fit_seconds")
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not 0 <= seconds < math.inf:
+        raise FitError(f"{path}: field 'counters.fit_seconds' is {seconds!r}, expected a finite number >= 0")
+    return c
 
 
 def _numpy_rng_to_plain(state: tuple) -> tuple:
