@@ -32,15 +32,27 @@ from dytact_core.fit import FitConfig
 from dytact_core.fit.config import VERTEX_VALUES
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
+from dytact_core.synth.generate import REALISM
 
-# Rung name -> the SynthConfig options it sets (on top of the capture's own).
+# Rung name -> the SynthConfig options it sets (on top of the capture's own): each way a
+# real rig differs alone, then all of them together ("rig", masks up to 3 px off), and the
+# rig without masks, with and without a background plate.
+_TEXTURE = {"background": "texture"}
 RUNGS: dict[str, dict] = {
     "clean": {},
-    "textured background": {"background": "texture"},
-    "masks 3 px off": {"background": "texture", "mask_error_px": 3},
-    "masks with holes and blobs": {"background": "texture", "mask_error_px": 2, "mask_holes": 2, "mask_blobs": 2},
-    "no masks, plate": {"background": "texture", "masks": False, "background_plate": True},
-    "no masks": {"background": "texture", "masks": False},
+    "noise and JPEG": {"read_noise": 3.0, "jpeg_quality": 85},
+    "exposure and white balance": {"exposure_jitter": 0.15, "white_balance_jitter": 0.15},
+    "calibration error": {"calib_rot_deg": 0.1, "calib_transl_mm": 0.5},
+    "textured background": _TEXTURE,
+    "masks 3 px off": {**_TEXTURE, "mask_error_px": 3},
+    "masks with holes and blobs": {**_TEXTURE, "mask_error_px": 2, "mask_holes": 2, "mask_blobs": 2},
+    "tracker drift": {"tracker_model": "drift"},
+    "tracker drops and swaps": {"tracker_drop_frames": 0.1, "tracker_swap_frames": 0.1},
+    "plain object": {"object_texture": "plain"},
+    "rig": REALISM["rig"],
+    "rig, no masks, plate": {**REALISM["rig"], "masks": False, "background_plate": True},
+    "no masks, plate": {**_TEXTURE, "masks": False, "background_plate": True},
+    "no masks": {**_TEXTURE, "masks": False},
 }
 
 
