@@ -28,6 +28,7 @@ from dytact_core.capture import MANO_FIELDS, Capture, Frame, ManoSequence
 from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact
 from dytact_core.errors import CaptureError, ConfigError, FitError
 from dytact_core.fit import FitConfig, FitState, fit_window, init_state
+from dytact_core.fit.health import fit_health
 from dytact_core.fit.window import FitData
 from dytact_core.pipeline import model_contacts
 
@@ -60,6 +61,7 @@ class WindowReport:
     seconds: float
     surfels: int
     history: list[dict] = field(default_factory=list)
+    health: dict = field(default_factory=dict)  # dytact_core.fit.health.fit_health of the window's frames
 
 
 class StreamingFitter:
@@ -76,6 +78,11 @@ class StreamingFitter:
     on_progress : called every `log_every` steps of a window with a dict:
         start, stop (the window's frames), step, iterations, loss, psnr,
         surfels, seconds (in this window so far) and eta_s (seconds left in it)
+    backgrounds : one background plate (H, W, 3) uint8 per camera, or None
+        (``Capture.backgrounds``). Without plates, FitConfig.background_model
+        "images" estimates each camera's background from the frames received
+        so far, so such a stream can differ from an offline fit of the whole
+        capture; with plates, or with the "solid" model, the two agree
     """
 
     def __init__(
@@ -87,6 +94,7 @@ class StreamingFitter:
         progress: bool = False,
         source: str = "stream",
         on_progress: Callable[[dict], None] | None = None,
+        backgrounds: list[np.ndarray] | None = None,
     ) -> None:
         if config.window < 1:
             raise ConfigError("StreamingFitter: FitConfig.window must be >= 1 for a stream (0 means 'all frames')")
@@ -95,6 +103,7 @@ class StreamingFitter:
         self.cameras = list(cameras)
         self.object_points = np.asarray(object_points, dtype=np.float64)
         self.object_colors = object_colors
+        self.backgrounds = backgrounds
         self.config = config
         self.progress = progress
         self.on_progress = on_progress
@@ -168,7 +177,8 @@ class StreamingFitter:
             parts = np.split(arr, np.cumsum([3, 45, 10])[:3], axis=1)
             hands[side] = ManoSequence(side, *parts)
         return Capture(cameras=self.cameras, frames=list(self.frames), hands=hands,
-                       object_points=self.object_points, object_colors=self.object_colors, source=self.source)
+                       object_points=self.object_points, object_colors=self.object_colors, source=self.source,
+                       backgrounds=self.backgrounds)
 
     # -- internals -------------------------------------------------------------
     def _fit(self, start: int, stop: int) -> None:
@@ -188,8 +198,9 @@ class StreamingFitter:
                 self.on_progress(progress_values(self.state, start, stop, time.perf_counter() - t0))
             if self.state.window == (start, stop) and self.state.window_step >= self.config.iterations:
                 break
+        health = fit_health(self.state.model, data, range(start, stop), self.config)
         self.reports.append(WindowReport(start, stop, time.perf_counter() - t0, self.state.model.num_surfels(),
-                                         self.state.history[before:]))
+                                         self.state.history[before:], health))
         self.last_stop = stop
 
     def _emit(self, until: int) -> list[FrameResult]:

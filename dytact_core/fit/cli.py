@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             "surfels": result.state.model.num_surfels(),
             "model_mb": result.state.model.size_bytes() / 2**20,
             "contact_points_per_frame": counts,
+            "health": result.health,
         }
         (staged / "summary.json").write_text(json.dumps(summary, indent=1))
     for j, c in enumerate(counts):
@@ -110,6 +111,11 @@ def run(args: argparse.Namespace) -> int:
               "  ".join(f"{s}={n}" for s, n in c.items()))
     for side, acc in result.accumulated.items():
         print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact")
+    health = result.health
     print(f"fit took {seconds:.1f} s ({seconds / capture.num_frames:.2f} s per frame), "
           f"{summary['surfels']} surfels, {summary['model_mb']:.2f} MB -> {args.out}")
+    print(f"  training-view PSNR {health['training_psnr']:.2f} dB, corrected hands from the tracker "
+          + ", ".join(f"{s} {mm:.1f} mm" for s, mm in health["hand_offset_mm"].items())
+          + f", foreground from {health['foreground']}"
+          + (f" ({len(health['warnings'])} WARNING lines above)" if health["warnings"] else ""))
     return 0

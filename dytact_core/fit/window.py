@@ -127,7 +127,7 @@ class FitData:
         masked = images * masks + bg * (1.0 - masks) if has_masks else images
         backgrounds, source = None, "solid"
         if config.background_model == "images":
-            plates = getattr(capture, "backgrounds", None)
+            plates = capture.backgrounds
             est = (plate_backgrounds(plates, width, height) if plates is not None else
                    estimate_backgrounds(images, masks[..., 0] if has_masks else None, config.mask_tolerance + 1))
             known = est.known[..., None]  # [C, H, W, 1]
