@@ -28,7 +28,7 @@ from dytact_core.evaluate import (
     mean_over_sides,
 )
 from dytact_core.errors import ConfigError
-from dytact_core.diagnose import TrueDepths, baseline_maps, instant_f1, oracle_maps, surfel_statistics
+from dytact_core.diagnose import BASELINES, TrueDepths, baseline_maps, instant_f1, oracle_maps, surfel_statistics
 from dytact_core.fit import FitConfig, preset
 from dytact_core.fit.window import render_views
 from dytact_core.metrics import render_vertex_values
@@ -36,7 +36,10 @@ from dytact_core.paths import read_json_object
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
 
-ROWS = ("MANO baseline", "DyTact full")  # every capture's first rows; the ablations follow
+# The tracked mesh read the way DyTact's readout was (a vertex's value the mean of its faces) and at
+# its own vertices, where the truth is defined (dytact_core.diagnose.BASELINES).
+BASELINE_ROWS = ("MANO baseline", "MANO baseline (per vertex)")
+ROWS = (*BASELINE_ROWS, "DyTact full")  # every capture's first rows; the ablations follow
 COLUMNS = ("mIoU", "F1", "F1 spread", "vertex F1", "vertex F1 spread", "instant F1", "PSNR", "SSIM", "opacity",
            "hand mm", "object mm", "surfels", "MB", "fit s/frame")
 
@@ -70,8 +73,13 @@ def ablations(config: FitConfig) -> dict[str, FitConfig]:
 
 
 def row_names(rows: dict) -> list[str]:
-    """A capture's rows in table order: ROWS, then its ablations."""
-    return list(ROWS) + [n for n in rows if n not in ROWS and not n.startswith("_")]
+    """A capture's rows in table order: ROWS (those it has), then its ablations."""
+    return [n for n in ROWS if n in rows] + [n for n in rows if n not in ROWS and not n.startswith("_")]
+
+
+def fit_rows(rows: dict) -> list[str]:
+    """A capture's rows that are fits (every row but the baselines), in table order."""
+    return [n for n in row_names(rows) if n not in BASELINE_ROWS]
 
 
 def _heat(values: np.ndarray, coverage: np.ndarray) -> np.ndarray:
@@ -231,6 +239,7 @@ def _assemble(done: dict[int, dict], jobs: list[tuple[str, FitConfig]]) -> dict[
     """One capture's rows in table order from its finished jobs (by index in `jobs`, -1: the baseline)."""
     rows = {"MANO baseline": dict(done[-1])}
     meta = rows["MANO baseline"].pop("_meta")
+    rows["MANO baseline (per vertex)"] = rows["MANO baseline"].pop("_per_vertex")
     rows["DyTact full"] = _median_row([done[i] for i, (name, _) in enumerate(jobs) if name == "DyTact full"])
     for i, (name, _) in enumerate(jobs):
         if name != "DyTact full":
@@ -261,14 +270,20 @@ def _run_job(case: BenchCase, name: str, cfg: FitConfig, out: Path, panels: bool
     capture, depths, lines = _case_capture(case)
     slug = case.name.replace(" ", "_")
     if name == "MANO baseline":
-        base = mano_baseline(capture, cfg.hand_model, cfg.mano_dir)
-        m = contact_metrics(base, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
-        row = _row(m, instant=instant_f1(capture, baseline_maps(capture, cfg.tau, cfg.hand_model, cfg.mano_dir)))
+        rows = {}
+        for row_name, reduce in BASELINES.items():
+            base = mano_baseline(capture, cfg.hand_model, cfg.mano_dir, reduce)
+            m = contact_metrics(base, capture, hand_model=cfg.hand_model, mano_dir=cfg.mano_dir)
+            maps = baseline_maps(capture, cfg.tau, cfg.hand_model, cfg.mano_dir, reduce)
+            rows[row_name] = _row(m, instant=instant_f1(capture, maps))
+        row = rows["MANO baseline"]
+        row["_per_vertex"] = rows["MANO baseline (per vertex)"]
         row["_meta"] = {"frames": capture.num_frames, "views": capture.num_cameras,
                         "resolution": f"{capture.cameras[0].width}x{capture.cameras[0].height}",
                         "mm_per_pixel": capture.meta.get("mm_per_pixel_at_hand", {}).get("max", float("nan")),
                         "slug": slug}
-        lines.append(f"[{case.name}] MANO baseline: F1 {row['F1']:.3f}, instant F1 {row['instant F1']:.3f}")
+        lines.append(f"[{case.name}] MANO baseline: F1 {row['F1']:.3f}, instant F1 {row['instant F1']:.3f}; "
+                     f"per vertex: F1 {row['_per_vertex']['F1']:.3f}, vertex F1 {row['_per_vertex']['vertex F1']:.3f}")
         return row, lines
     t0 = time.perf_counter()
     result = estimate_contacts(capture, cfg, progress=False)
@@ -382,25 +397,29 @@ def error_closed(f1: float, f1_base: float) -> float:
 def targets(results: dict, seconds: float) -> list[str]:
     """Markdown lines: each target, the measured value per capture, met or not."""
     full = {case: rows["DyTact full"] for case, rows in results.items()}
-    base = {case: rows["MANO baseline"] for case, rows in results.items()}
 
     def line(name: str, values: dict[str, str], ok: bool) -> str:
         measured = "; ".join(f"{case} {v}" for case, v in values.items())
         return f"| {name} | {measured} | {'met' if ok else 'not met'} |"
 
     out = ["## Targets", "", "| target (DyTact full, median of the seeds) | measured | |", "|---|---|---|"]
-    for key in ("F1", "vertex F1"):
-        closed = {c: error_closed(full[c][key], base[c][key]) for c in full}
-        out.append(line(f"{key} closes >= {ERROR_CLOSED:.0%} of the baseline's error",
-                        {c: f"{full[c][key]:.3f} vs {base[c][key]:.3f} ({closed[c]:+.0%})" for c in full},
-                        all(v >= ERROR_CLOSED for v in closed.values())))
-        worst = {c: min(r[key] for r in full[c].get("seeds", [full[c]])) for c in full}
-        out.append(line(f"no seed's {key} below the baseline's", {c: f"worst {worst[c]:.3f}" for c in full},
-                        all(worst[c] >= base[c][key] for c in full)))
+    for base_name in BASELINE_ROWS:
+        base = {case: rows[base_name] for case, rows in results.items() if base_name in rows}
+        if not base:  # results written before the per-vertex baseline existed
+            continue
+        which = "the baseline's" if base_name == "MANO baseline" else "the per-vertex baseline's"
+        for key in ("F1", "vertex F1"):
+            closed = {c: error_closed(full[c][key], base[c][key]) for c in base}
+            out.append(line(f"{key} closes >= {ERROR_CLOSED:.0%} of {which} error",
+                            {c: f"{full[c][key]:.3f} vs {base[c][key]:.3f} ({closed[c]:+.0%})" for c in base},
+                            all(v >= ERROR_CLOSED for v in closed.values())))
+            worst = {c: min(r[key] for r in full[c].get("seeds", [full[c]])) for c in base}
+            out.append(line(f"no seed's {key} below {which}", {c: f"worst {worst[c]:.3f}" for c in base},
+                            all(worst[c] >= base[c][key] for c in base)))
+        out.append(line(f"instant F1 above {which}",
+                        {c: f"{full[c]['instant F1']:.3f} vs {base[c]['instant F1']:.3f}" for c in base},
+                        all(full[c]["instant F1"] > base[c]["instant F1"] for c in base)))
     out += [
-        line("instant F1 above the baseline's", {c: f"{full[c]['instant F1']:.3f} vs {base[c]['instant F1']:.3f}"
-                                                 for c in full},
-             all(full[c]["instant F1"] > base[c]["instant F1"] for c in full)),
         line(f"held-out PSNR >= {TARGET_PSNR_ALL:.0f} dB everywhere, >= {TARGET_PSNR_ONE:.0f} dB once",
              {c: f"{r['PSNR']:.1f} dB" for c, r in full.items()},
              all(r["PSNR"] >= TARGET_PSNR_ALL for r in full.values())
@@ -409,11 +428,11 @@ def targets(results: dict, seconds: float) -> list[str]:
              {c: f"{r['opacity']:.2f}" for c, r in full.items()},
              all(r["opacity"] >= TARGET_OPACITY for r in full.values())),
         line(f"<= {TARGET_SURFELS} surfels (every row)",
-             {c: str(max(rows[n]["surfels"] for n in row_names(rows)[1:])) for c, rows in results.items()},
-             all(rows[n]["surfels"] <= TARGET_SURFELS for rows in results.values() for n in row_names(rows)[1:])),
+             {c: str(max(rows[n]["surfels"] for n in fit_rows(rows))) for c, rows in results.items()},
+             all(rows[n]["surfels"] <= TARGET_SURFELS for rows in results.values() for n in fit_rows(rows))),
         line(f"<= {TARGET_MB:.0f} MB (every row)",
-             {c: f"{max(rows[n]['MB'] for n in row_names(rows)[1:]):.2f} MB" for c, rows in results.items()},
-             all(rows[n]["MB"] <= TARGET_MB for rows in results.values() for n in row_names(rows)[1:])),
+             {c: f"{max(rows[n]['MB'] for n in fit_rows(rows)):.2f} MB" for c, rows in results.items()},
+             all(rows[n]["MB"] <= TARGET_MB for rows in results.values() for n in fit_rows(rows))),
         f"| whole benchmark <= {TARGET_MINUTES:.0f} min | {seconds / 60:.1f} min | "
         f"{'met' if seconds <= TARGET_MINUTES * 60 else 'not met'} |",
     ]
@@ -431,7 +450,7 @@ def ablation_lines(results: dict) -> list[str]:
     for case, rows in results.items():
         full = rows["DyTact full"]
         spread = full.get("F1 spread") or 0.0
-        for name in row_names(rows)[2:]:
+        for name in fit_rows(rows)[1:]:
             d = {k: rows[name][k] - full[k] for k in ("F1", "vertex F1", "instant F1")}
             beyond = "yes" if abs(d["F1"]) > spread else "no"
             out.append(f"| {case} | {name} | {d['F1']:+.3f} | {d['vertex F1']:+.3f} | {d['instant F1']:+.3f} | "

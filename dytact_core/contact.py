@@ -245,11 +245,13 @@ def instant_contacts(
     method: str = "kdtree",
     object_normals: Any = None,  # [M, 3]
     object_radii: Any = None,  # [M]
+    offset: float = 0.0,
 ) -> tuple[InstantContact, np.ndarray]:
     """This frame's contacts of one hand, and every surfel's contact value.
 
     With `object_normals` and `object_radii`, d is the distance to the object
-    surfels' disks (:func:`surface_distance_kdtree`), else to their centres.
+    surfels' disks (:func:`surface_distance_kdtree`), else to their centres;
+    `offset` (metres, >= 0) is taken off it (not below 0).
 
     Returns
     -------
@@ -277,6 +279,10 @@ def instant_contacts(
         distance = surface_distance_kdtree(means, object_means, object_normals, object_radii)
     else:
         distance = surface_distance_bruteforce(means, object_means, object_normals, object_radii)
+    if not 0.0 <= offset < float("inf"):
+        raise ConfigError(f"instant_contacts: offset must be finite and >= 0, got {offset}")
+    if offset:
+        distance = np.maximum(distance - offset, 0.0)
     values = contact_values(distance, tau)
     sel = np.nonzero(distance < tau)[0]
     contact = InstantContact(

@@ -85,8 +85,10 @@ class FrameSurfels:
         """Distance of `points` to the fitted object, by the fit's readout."""
         s = self.surface
         if s.normals is None:
-            return nearest_kdtree(points, s.centres)[0]
-        return surface_distance_kdtree(points, s.centres, s.normals, s.radii)
+            d = nearest_kdtree(points, s.centres)[0]
+        else:
+            d = surface_distance_kdtree(points, s.centres, s.normals, s.radii)
+        return np.maximum(d - s.offset, 0.0) if s.offset else d
 
 
 @torch.no_grad()

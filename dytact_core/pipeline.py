@@ -100,24 +100,27 @@ def fit_windows(
 
 class ObjectSurface(NamedTuple):
     """What a frame's contacts are measured against: object surfel centres (M, 3),
-    and for the disk readout their unit normals (M, 3) and disk radii (M,)."""
+    and for the disk readout their unit normals (M, 3) and disk radii (M,); `offset`
+    (metres) is taken off every distance to them (FitConfig.readout_offset)."""
 
     centres: np.ndarray
     normals: np.ndarray | None
     radii: np.ndarray | None
+    offset: float = 0.0
 
 
 def object_surface(centres: np.ndarray, normals: np.ndarray, scales: np.ndarray, opacities: np.ndarray,
-                   readout: str = "disks", extent: float = 1.0, min_opacity: float = 0.0) -> ObjectSurface:
+                   readout: str = "disks", extent: float = 1.0, min_opacity: float = 0.0,
+                   offset: float = 0.0) -> ObjectSurface:
     """The object surfels a readout uses (the floaters below `min_opacity` dropped)
     from centres (M, 3), normals (M, 3), scales (M, 2) and opacities (M,).
 
     A disk's radius is `extent` times the geometric mean of its two scales."""
     keep = np.asarray(opacities) >= min_opacity
     if readout == "centres":
-        return ObjectSurface(np.asarray(centres)[keep], None, None)
+        return ObjectSurface(np.asarray(centres)[keep], None, None, offset)
     radii = extent * np.sqrt(np.prod(np.asarray(scales, dtype=np.float64), axis=1))
-    return ObjectSurface(np.asarray(centres)[keep], np.asarray(normals)[keep], radii[keep])
+    return ObjectSurface(np.asarray(centres)[keep], np.asarray(normals)[keep], radii[keep], offset)
 
 
 def scene_object_surface(scene, config: FitConfig, normals: torch.Tensor | None = None) -> ObjectSurface:
@@ -128,7 +131,7 @@ def scene_object_surface(scene, config: FitConfig, normals: torch.Tensor | None 
     parts = [np.concatenate([t[sl].detach().double().cpu().numpy() for sl in objs])
              for t in (scene.means, normals, scene.scales, scene.opacities)]
     return object_surface(*parts, readout=config.readout, extent=config.readout_extent,
-                          min_opacity=config.readout_min_opacity)
+                          min_opacity=config.readout_min_opacity, offset=config.readout_offset)
 
 
 def hand_readout_points(model: DyTactModel, scene, side: str, config: FitConfig,
@@ -175,7 +178,7 @@ def model_contacts(
             contact, values = instant_contacts(
                 points, point_normals, face_ids, surface.centres,
                 side=side, stamp_ns=int(stamps_ns[j]), tau=tau,
-                object_normals=surface.normals, object_radii=surface.radii,
+                object_normals=surface.normals, object_radii=surface.radii, offset=surface.offset,
             )
             accumulators[side].add(face_ids, values)
             per_side[side] = contact

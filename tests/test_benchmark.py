@@ -19,7 +19,8 @@ def _rows(base: float, f1: float, psnr: float = 31.0, surfels: int = 1000, mb: f
               "surfels": surfels, "MB": mb}
     low = worst if worst is not None else f1
     seeds = [dict(dytact), dict(dytact, **{"F1": low, "vertex F1": low})]
-    return {"MANO baseline": {"F1": base, "vertex F1": base, "instant F1": 0.5},
+    baseline = {"F1": base, "vertex F1": base, "instant F1": 0.5}
+    return {"MANO baseline": baseline, "MANO baseline (per vertex)": dict(baseline),
             "DyTact full": dict(dytact, seeds=seeds), **{name: dict(dytact) for name in ABLATIONS}}
 
 
@@ -33,13 +34,18 @@ def _status(lines: list[str]) -> list[str]:
 def test_targets_report_each_target_met_or_not():
     # 1 - 0.7 (1 - 0.4) = 0.58 and 1 - 0.7 (1 - 0.6) = 0.72 are the F1s that close 30%.
     good = {"a": _rows(0.4, 0.59), "b": _rows(0.6, 0.73, psnr=28.5)}
-    assert _status(targets(good, seconds=60)) == ["met"] * 10
+    assert _status(targets(good, seconds=60)) == ["met"] * 15
     bad = {"a": _rows(0.4, 0.57, worst=0.39, instant=0.5, opacity=0.4),
            "b": _rows(0.6, 0.71, psnr=27.0, surfels=20_001, mb=14.0, worst=0.5)}
-    assert _status(targets(bad, seconds=46 * 60)) == ["not met"] * 10
+    assert _status(targets(bad, seconds=46 * 60)) == ["not met"] * 15
     text = "\n".join(targets(bad, seconds=46 * 60))
     assert "a 0.570 vs 0.400 (+28%)" in text and "b 27.0 dB" in text and "46.0 min" in text
     assert "worst 0.390" in text
+    # Each baseline is a target of its own: beating the face-mean one is not enough.
+    mixed = {"a": _rows(0.4, 0.59)}
+    mixed["a"]["MANO baseline (per vertex)"] = {"F1": 0.5, "vertex F1": 0.5, "instant F1": 0.8}
+    assert _status(targets(mixed, seconds=60)) == ["met"] * 5 + ["not met", "met"] * 2 + ["not met"] + ["met"] * 5
+    assert "of the per-vertex baseline's error | a 0.590 vs 0.500 (+18%)" in "\n".join(targets(mixed, seconds=60))
 
 
 def test_ablation_lines_compare_with_the_full_row_and_its_spread():
@@ -61,8 +67,9 @@ def test_tiny_benchmark_end_to_end(tmp_path):
     cfg = preset("tiny", iterations=4)
     results = run_benchmark(tmp_path, cfg, [case], log=lambda s: None, seeds=(0, 1))
     rows = results["tiny grasp"]
-    assert row_names(rows) == ["MANO baseline", "DyTact full", *ABLATIONS]
-    for name in row_names(rows)[1:]:
+    assert row_names(rows) == ["MANO baseline", "MANO baseline (per vertex)", "DyTact full", *ABLATIONS]
+    assert 0.0 <= rows["MANO baseline (per vertex)"]["vertex F1"] <= 1.0
+    for name in row_names(rows)[2:]:
         assert 0.0 <= rows[name]["F1"] <= 1.0 and rows[name]["surfels"] > 0 and rows[name]["fit s/frame"] > 0
         assert 0.0 <= rows[name]["instant F1"] <= 1.0 and 0.0 < rows[name]["opacity"] < 1.0
     assert [r["seed"] for r in rows["DyTact full"]["seeds"]] == [0, 1]
@@ -110,7 +117,7 @@ def test_the_refinement_ablation_switches_the_mlp_against_the_config():
     cpu, paper = preset("cpu"), preset("paper")
     assert not cpu.use_refine and ablations(cpu)["with refinement MLP"].use_refine
     assert paper.use_refine and not ablations(paper)["w/o refinement"].use_refine
-    assert ROWS == ("MANO baseline", "DyTact full")
+    assert ROWS == ("MANO baseline", "MANO baseline (per vertex)", "DyTact full")
 
 
 def test_heatmap_panel_has_row_titles_and_a_colour_bar_in_the_map_colours():

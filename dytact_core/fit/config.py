@@ -137,6 +137,10 @@ class FitConfig:
         0.9. Every frame, they bring the object a little closer to the hand
         skin that is near it but not touching, and the accumulated map sums
         those small contact values into false contact
+    readout_offset : metres taken off every readout distance d (default 0). The
+        object surfels settle inside the true surface (a median 1.2-1.5 mm on
+        the benchmark's captures: the soft outline of a 2D Gaussian pulls them
+        in), so d to them overstates the distance to the object by about that
     hand_readout : where the hand side of d is measured from: "mesh" (default),
         six points per face (corners and edge midpoints) of the hand mesh the
         surfels are bound to, posed with the fit's pose and shape corrections;
@@ -203,6 +207,7 @@ class FitConfig:
     readout: str = "disks"
     readout_extent: float = 1.0
     readout_min_opacity: float = 0.1
+    readout_offset: float = 0.0
     hand_readout: str = "mesh"
     vertex_values: str = "faces"
     lr: LearningRates = field(default_factory=LearningRates)
@@ -259,6 +264,9 @@ class FitConfig:
                               f"{self.hand_readout!r}")
         if not (0.0 <= self.readout_extent < float("inf")):
             raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
+        if not 0.0 <= self.readout_offset < self.tau:
+            raise ConfigError(f"FitConfig: field 'readout_offset' must be in [0, tau={self.tau}), got "
+                              f"{self.readout_offset!r}")
         if not 0.0 <= self.readout_min_opacity < 1.0:
             raise ConfigError(f"FitConfig: field 'readout_min_opacity' must be in [0, 1), got "
                               f"{self.readout_min_opacity!r}")
