@@ -115,11 +115,50 @@ def test_export_refuses_an_existing_file_unless_overwrite(tmp_path, contact_bag,
     monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_nodes.cli.pipeline"])
     _, out = contact_bag
     target = tmp_path / "existing.npz"
-    target.write_bytes(b"keep me")
+    export_bag(out, target, fmt="hdf5")  # an earlier export, in the other format
+    before = target.read_bytes()
     assert cli.main(["export", str(out), "--out", str(target)]) == 2
     assert f"dytact export: error: {target}: output exists already, not overwriting" in capsys.readouterr().err
-    assert target.read_bytes() == b"keep me"
+    assert target.read_bytes() == before
     assert cli.main(["export", str(out), "--out", str(target), "--overwrite"]) == 0
     with np.load(target) as f:
         assert "stamps_ns" in f.files
+    assert cli.main(["export", str(out), "--out", str(target), "--overwrite"]) == 0  # an npz export, too
     assert sorted(p.name for p in tmp_path.iterdir()) == ["existing.npz"]
+
+
+def _capture_and_fit(folder):
+    """A folder as a user keeps one: a capture and a fit of it."""
+    from test_bag_support import make_capture_dir
+
+    make_capture_dir(folder)
+    (folder / "fit").mkdir()
+    np.savez(folder / "fit" / "contacts.npz", version=np.array(2))
+    (folder / "fit" / "summary.json").write_text("{}")
+    return folder
+
+
+@pytest.mark.parametrize("victim", ["folder", "other file", "other npz"])
+def test_export_overwrite_replaces_only_an_earlier_export(tmp_path, contact_bag, monkeypatch, capsys, victim):
+    from dytact_nodes import cli
+    from folder_hash import tree_hash
+
+    monkeypatch.setattr(cli, "COMMAND_MODULES", ["dytact_nodes.cli.pipeline"])
+    _, out = contact_bag
+    target = tmp_path / "ow"
+    if victim == "folder":
+        _capture_and_fit(target)
+        said = "is a folder, and this output is a file"
+    else:
+        if victim == "other file":
+            target.write_bytes(b"notes, not an export")
+        else:
+            with open(target, "wb") as f:
+                np.savez(f, weights=np.ones(3))
+        said = "is not an npz or HDF5 export (contacts schema)"
+    before = tree_hash(tmp_path)
+    assert cli.main(["export", str(out), "--out", str(target), "--overwrite"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"dytact export: error: {target}: {said}; --overwrite replaces only an earlier output of the same "
+        "command: remove it or choose another output"]
+    assert tree_hash(tmp_path) == before and [p.name for p in tmp_path.iterdir()] == ["ow"]

@@ -38,8 +38,10 @@ def test_existing_output_is_refused_unless_overwrite(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "f.mcap", "out"]
 
 
-@pytest.mark.parametrize("old_kind", ["none", "file", "folder", "empty folder"])
-@pytest.mark.parametrize("new_kind", ["file", "folder"])
+@pytest.mark.parametrize("old_kind, new_kind", [
+    ("none", "file"), ("file", "file"), ("empty folder", "file"),
+    ("none", "folder"), ("folder", "folder"), ("empty folder", "folder"),
+])
 def test_overwrite_replaces_the_output_whole(tmp_path, old_kind, new_kind):
     out = tmp_path / "out"
     if old_kind == "file":
@@ -60,6 +62,29 @@ def test_overwrite_replaces_the_output_whole(tmp_path, old_kind, new_kind):
     else:
         assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left
+
+
+@pytest.mark.parametrize("old_kind, new_kind", [("file", "folder"), ("folder", "file")])
+def test_overwrite_never_puts_a_file_in_place_of_a_folder_or_back(tmp_path, old_kind, new_kind):
+    out = tmp_path / "out"
+    if old_kind == "file":
+        out.write_text("old")
+    else:
+        _old_folder(out)
+    before = tree_hash(tmp_path)
+    # Known at the start (`kind`): refused before anything is written.
+    with pytest.raises(ConfigError, match=rf"out: is a {old_kind}, and this output is a {new_kind}; "
+                                          r"--overwrite replaces only an earlier output of the same command"):
+        with atomic_output(out, overwrite=True, kind=new_kind):
+            raise AssertionError("the block must not run")
+    # Found only at the end: refused all the same, and the old output stays.
+    with pytest.raises(ConfigError, match=rf"out: is a {old_kind}, and this output is a {new_kind}"):
+        with atomic_output(out, overwrite=True) as staged:
+            if new_kind == "file":
+                staged.write_text("new")
+            else:
+                staged.mkdir()
+    assert tree_hash(tmp_path) == before
 
 
 @pytest.mark.parametrize("old_kind", ["none", "file", "folder"])

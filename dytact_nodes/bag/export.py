@@ -217,18 +217,39 @@ def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: st
     """Export `bag` to `out` in `fmt` ("npz" or "hdf5"); returns the arrays.
 
     `input_bag` supplies the MANO poses when the output bag did not record
-    them. An existing `out` is refused unless `overwrite`; the file is
-    written beside it and renamed into place (:func:`dytact_core.paths.atomic_output`).
+    them. An existing `out` is refused unless `overwrite`, and then too
+    unless it is an earlier export (:func:`is_export`; never a folder); the
+    file is written beside it and renamed into place
+    (:func:`dytact_core.paths.atomic_output`).
     """
     if fmt not in ("npz", "hdf5"):
         raise BagError(f"export: format must be npz or hdf5, got {fmt!r}")
-    refuse_existing(out, overwrite)  # before reading the bag, which takes a while
+    replaceable = dict(kind="file", replaces=is_export, what="an npz or HDF5 export (contacts schema)")
+    refuse_existing(out, overwrite, **replaceable)  # before reading the bag, which takes a while
     arrays = bag_arrays(bag, tau)
     if input_bag is not None:
         _add_input_mano(arrays, input_bag)
-    with atomic_output(out, overwrite, inputs=[bag] + ([input_bag] if input_bag is not None else [])) as staged:
+    with atomic_output(out, overwrite, inputs=[bag] + ([input_bag] if input_bag is not None else []),
+                       **replaceable) as staged:
         (write_npz if fmt == "npz" else write_hdf5)(staged, arrays)
     return arrays
+
+
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+def is_export(path: Path) -> bool:
+    """Whether `path` is a file ``export`` may replace: an npz holding the schema's ``version``, or HDF5."""
+    import zipfile
+
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(_HDF5_SIGNATURE)) == _HDF5_SIGNATURE:
+                return True
+        with zipfile.ZipFile(path) as z:
+            return "version.npy" in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def _add_input_mano(arrays: dict[str, np.ndarray], input_bag: str | Path) -> None:
