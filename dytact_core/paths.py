@@ -136,7 +136,7 @@ def atomic_output(path: str | Path, overwrite: bool = False, inputs: Sequence[st
     if path == Path(path.anchor):
         raise ConfigError(f"{shown}: not a file or folder that an output can replace")
     for held in (*inputs, Path.cwd()):
-        if _inside(Path(held), path):
+        if inside(held, path):
             raise ConfigError(f"{shown}: the output holds {held}, which replacing it would delete; "
                               "choose another output")
     refuse_existing(shown, overwrite, kind, replaces, what)
@@ -180,9 +180,9 @@ def _empty_folder(path: Path) -> bool:
         return False
 
 
-def _inside(inner: Path, outer: Path) -> bool:
+def inside(inner: str | Path, outer: str | Path) -> bool:
     """Whether `inner` is `outer` or lies under it (links followed)."""
-    inner, outer = inner.resolve(), outer.resolve()
+    inner, outer = Path(inner).resolve(), Path(outer).resolve()
     return inner == outer or outer in inner.parents
 
 

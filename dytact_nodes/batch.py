@@ -55,6 +55,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from dytact_core.errors import CaptureError, ConfigError, DytactError
+from dytact_core.paths import inside
 
 BATCH_DIR = ".batch"  # OUT/.batch: logs, run reports and the lock
 FIT_OPTIONS = ("preset", "iterations", "window", "stride", "mano_dir", "device", "seed", "set")
@@ -466,6 +467,11 @@ def fit_many(
     if out.exists() and not out.is_dir():
         raise ConfigError(f"batch: field '--out' is {str(out)!r}, which exists and is not a folder")
     statuses = _plan(sources, out)
+    for c in statuses:
+        if inside(out, c.source):
+            raise ConfigError(f"batch: field '--out' is {str(out)!r}, which is the source {c.source!r} or lies "
+                              "inside it: OUT/<name>/ and OUT/.batch/ would be written into the input; choose "
+                              "another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / BATCH_DIR).mkdir(exist_ok=True)
     report = BatchReport(out, statuses)

@@ -427,6 +427,11 @@ def test_writer_errors(tmp_path):
     (tmp_path / "d").mkdir()
     with pytest.raises(BagError, match="exists already"):
         BagWriter(tmp_path / "d")
+    # A bare file too: a recorder started twice on one `out` never writes into the other's bag.
+    (tmp_path / "taken.mcap").write_bytes(b"another writer's bag")
+    with pytest.raises(BagError, match=r"taken\.mcap: bag exists already, not overwriting"):
+        BagWriter(tmp_path / "taken.mcap")
+    assert (tmp_path / "taken.mcap").read_bytes() == b"another writer's bag"
 
 
 def test_qos_yaml_is_rosbag2_v9():

@@ -219,3 +219,29 @@ def test_a_symbolic_link_as_the_output_is_replaced_not_its_target(tmp_path):
         staged.write_text("new")
     assert (tmp_path / "link").read_text() == "new" and not (tmp_path / "link").is_symlink()
     assert sorted(p.name for p in target.iterdir()) == ["keep.txt", "old.txt"]
+
+
+
+@pytest.mark.parametrize("source, where", [(0, "."), (0, "fits"), (1, "sub/fits")])
+def test_batch_refuses_an_output_inside_its_input(tmp_path, source, where, capsys):
+    from dytact_nodes.batch import fit_many
+
+    caps = [make_capture_dir(tmp_path / "a").rename(tmp_path / "a" / "ca"),
+            make_capture_dir(tmp_path / "b").rename(tmp_path / "b" / "cb")]
+    out = caps[source] / where if where != "." else caps[source]
+    before = tree_hash(tmp_path)
+    with pytest.raises(ConfigError, match=rf"batch: field '--out' is '{out}', which is the source "
+                                          rf"'{caps[source]}' or lies inside it: OUT/<name>/ and OUT/.batch/ "
+                                          r"would be written into the input; choose another --out"):
+        fit_many(caps, out, preset="tiny", progress=False)
+    assert tree_hash(tmp_path) == before and (out == caps[source] or not out.exists())
+
+
+def test_batch_cap_out_cap_is_one_line_and_writes_nothing(tmp_path, capsys):
+    cap = make_capture_dir(tmp_path)
+    names = sorted(p.name for p in cap.iterdir())
+    assert cli.main(["batch", str(cap), "--out", str(cap), "--preset", "tiny", "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"dytact batch: error: batch: field '--out' is '{cap}', which is the source '{cap}' or lies inside it: "
+        "OUT/<name>/ and OUT/.batch/ would be written into the input; choose another --out"]
+    assert sorted(p.name for p in cap.iterdir()) == names  # no CAP/capture/, no CAP/.batch/

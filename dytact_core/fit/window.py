@@ -7,6 +7,7 @@ be checkpointed at any step and resumed to continue exactly where it stopped.
 """
 from __future__ import annotations
 
+import io
 import math
 import pickle
 import random
@@ -719,7 +720,11 @@ def save_checkpoint(state: FitState, path: str | Path) -> Path:
         "history": state.history,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
+    # Serialised in memory, written by Python: a full disk is an OSError naming the file, not torch's
+    # RuntimeError from inside its zip writer.
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    tmp.write_bytes(buffer.getbuffer())
     tmp.replace(path)
     return path
 

@@ -51,10 +51,9 @@ def _folder_size(root: Path) -> int:
 def run(args: argparse.Namespace) -> int:
     import time
 
-    import cv2
     import numpy as np
 
-    from dytact_core.capture import save_capture
+    from dytact_core.capture import save_capture, write_png
     from dytact_core.paths import atomic_output, refuse_existing
     from dytact_core.synth.generate import SynthConfig, generate_capture, mm_per_pixel
     from dytact_core.synth.sheet import contact_sheet, grasp_frame
@@ -75,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
         save_capture(capture, staged)
         t_total = time.perf_counter() - start
         sheet = contact_sheet(capture, frame)
-        cv2.imwrite(str(staged / "contact_sheet.png"), np.ascontiguousarray(sheet[..., ::-1]))
+        # write_png, not cv2.imwrite (which returns False on a full disk): a failed write raises.
+        write_png(staged / "contact_sheet.png", sheet)
 
     cam = capture.cameras[0]
     gt = capture.gt

@@ -152,18 +152,23 @@ class BagWriter:
             raise BagError(f"{path}: chunk_size {chunk_size} must be positive")
         path = Path(path)
         self.directory = path.suffix != ".mcap" if directory is None else directory
-        if self.directory:
-            if path.exists():
-                raise BagError(f"{path}: bag directory exists already, not overwriting")
-            path.mkdir(parents=True)
-            self.dir_path: Path | None = path
-            self.path = path / f"{path.name}_0.mcap"
-        else:
-            self.dir_path = None
-            self.path = path
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.compression = "" if compression == "none" else compression
-        self._file = open(self.path, "wb")
+        # Created exclusively (mkdir, open "x"): a writer never writes into another's bag.
+        try:
+            if self.directory:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.mkdir()
+                self.dir_path: Path | None = path
+                self.path = path / f"{path.name}_0.mcap"
+            else:
+                self.dir_path = None
+                self.path = path
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.compression = "" if compression == "none" else compression
+            self._file = open(self.path, "xb")
+        except FileExistsError:
+            raise BagError(f"{path}: bag exists already, not overwriting") from None
+        except OSError as exc:
+            raise BagError(f"{path}: cannot create the bag ({exc.strerror or exc})") from None
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=kinds[compression])
         self._writer.start(profile=PROFILE, library="dytact")
         self._schemas: dict[str, int] = {}

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 import subprocess
 import sys
 import time
@@ -10,6 +9,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from dytact_core.errors import BagError, ConfigError
+from dytact_core.paths import atomic_output
 
 from ..bag.mcap import BagReader
 from ..stages.inputs import bag_inputs
@@ -83,9 +83,12 @@ def replay(
     stream (the end-of-stream signals have passed through every node) or
     raises :class:`BagError` after `timeout` seconds, or as soon as a node
     fails (a node that lost frames still passes the stream on; the summary
-    counts them and names the nodes that reported it). The recorder writes `out` as
-    it goes; a run that fails or times out removes it, so nothing blocks a
-    rerun, and one stopped with Ctrl-C keeps it, readable, with its summary.
+    counts them and names the nodes that reported it). The recorder writes a
+    staging sibling of `out` as it goes, renamed to `out` when the run ends
+    (:func:`dytact_core.paths.atomic_output`): a run that fails or times out
+    leaves nothing, so nothing blocks a rerun; one stopped with Ctrl-C keeps
+    what was recorded, readable, with its summary; and a bag that appeared
+    at `out` meanwhile (another run) is never replaced.
 
     Raises
     ------
@@ -93,6 +96,8 @@ def replay(
         `rate` or `timeout` is not a finite number > 0; before anything starts.
     BagError
         `out` exists, the bag lacks an input, or the run fails or times out.
+    ConfigError
+        Another bag appeared at `out` while this run recorded.
     """
     t0 = time.perf_counter()
     for name, value in (("rate", rate), ("timeout", timeout)):
@@ -103,24 +108,18 @@ def replay(
 
     with BagReader(bag) as reader:
         inputs = bag_inputs(reader)
-    params = node_parameters(replay_arguments(config, bag, out, tau, rate))
     log(f"replay {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, preset {config.preset}, "
         f"{config.iterations} steps, window {config.window} stride {config.stride or config.window}, "
         f"{'one process per node' if processes else 'one process'}")
-    try:
+    # The recorder writes a staging sibling that takes the place of `out` only when the run ends: a
+    # failed run leaves nothing, and of two runs into one `out` exactly one wins. Stopped on purpose
+    # (Ctrl-C), what the recorder closed stays readable at `out`.
+    with atomic_output(out, inputs=[bag], keep_on=(KeyboardInterrupt,)) as staged:
+        params = node_parameters(replay_arguments(config, bag, staged, tau, rate))
         if processes:
             reported = _replay_processes(params, timeout, log)
         else:
             reported = _replay_one_process(params, timeout, log)
-    except KeyboardInterrupt:
-        raise  # stopped on purpose: the recorder closed the bag, what it has stays readable
-    except Exception:
-        # `out` did not exist before the run: whatever is there now is this run's partial bag.
-        if out.is_dir() and not out.is_symlink():
-            shutil.rmtree(out, ignore_errors=True)
-        else:
-            out.unlink(missing_ok=True)
-        raise
     summary = summarize(out, time.perf_counter() - t0, input_frames(bag))
     summary.node_reports = reported
     return summary
