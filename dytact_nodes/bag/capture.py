@@ -261,13 +261,15 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
         0 matches frames by exact stamp; > 0 matches within epsilon (ns).
     skip_bad : bool
         Skip (and count) messages that break the contract instead of
-        raising :class:`BagError`.
+        raising :class:`BagError`; and a damaged ground-truth attachment:
+        the capture then has no ground truth.
 
     Raises
     ------
     BagError
         No camera topics, a camera without camera_info or extrinsics, a bad
-        image encoding or size, bad MANO names or values, no complete frame.
+        image encoding or size, bad MANO names or values, no complete frame,
+        a ground-truth attachment whose CRC does not match.
     """
     from dytact_core.capture import Capture, Frame, ManoSequence
 
@@ -387,12 +389,23 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
         capture.validate()
     except DytactError as exc:
         raise BagError(f"{where}: topics do not form a valid capture: {exc}") from None
-    gt_files = {k: v for k, v in reader.attachments().items() if k == "gt.npz" or k.startswith("gt/")}
+    gt_files = {k: v for k, v in reader.attachments().items() if _is_ground_truth(k)}
+    damaged = [k for k in reader.corrupt_attachments if _is_ground_truth(k) or k == "?"]
+    if damaged and not skip_bad:
+        raise BagError(f"{where}: ground-truth attachment {damaged[0]!r} is corrupt (CRC mismatch or malformed); "
+                       "--skip-bad writes the capture without its ground truth")
+    if damaged:
+        gt_files = {}  # part of the ground truth is no ground truth: none at all (counted as corrupt_attachment)
     for name in gt_files:
         # Each name becomes a path under the output folder: checked here, before anything is written.
         check_relative(name, f"{where}: attachment", "name", BagError)
     skipped.update(reader.skipped)
     return BagCapture(capture, gt_files, skipped)
+
+
+def _is_ground_truth(name: str) -> bool:
+    """Whether an attachment is a ground-truth file of the capture (gt.npz, gt/...)."""
+    return name == "gt.npz" or name.startswith("gt/")
 
 
 def _mano_dtype(record: dict[str, Any], side: str, key: str, where: str) -> str:

@@ -50,11 +50,12 @@ LATCHED_SUFFIXES = ("/extrinsics", "/init_cloud", "/contact/accumulated", "/tf_s
 _INFINITE = {"sec": 9223372036, "nsec": 854775807}
 
 _OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x01, 0x02, 0x03, 0x04, 0x05, 0x06
-_OP_DATA_END = 0x0F
+_OP_ATTACHMENT, _OP_DATA_END = 0x09, 0x0F
 _U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
 _RECORD_HEAD = struct.Struct("<BQ")
 _MESSAGE_HEAD = struct.Struct("<HIQQ")
 _CHUNK_HEAD = struct.Struct("<QQQI")
+_ATTACHMENT_TIMES = struct.Struct("<QQ")
 
 
 def is_latched(topic: str) -> bool:
@@ -375,6 +376,37 @@ def _read_str(buf: memoryview, pos: int) -> tuple[str, int]:
     return bytes(buf[pos:pos + n]).decode("utf-8"), pos + n
 
 
+class Attachment(NamedTuple):
+    """One attachment record whose CRC matched (or that carries none)."""
+
+    name: str
+    media_type: str
+    log_time: int
+    create_time: int
+    data: bytes
+
+
+def _parse_attachment(body: memoryview) -> Attachment:
+    """The fields of an attachment record's body; ValueError if it is malformed or its CRC does not match.
+
+    The record's CRC-32 covers every field before it (times, name, media
+    type, data length and data); 0 means none was computed (MCAP spec).
+    """
+    log_time, create_time = _ATTACHMENT_TIMES.unpack_from(body, 0)
+    name, pos = _read_str(body, _ATTACHMENT_TIMES.size)
+    media_type, pos = _read_str(body, pos)
+    (n,) = _U64.unpack_from(body, pos)
+    pos += _U64.size
+    if pos + n + _U32.size > len(body):
+        raise ValueError(f"attachment {name!r}: data of {n} bytes runs past its record")
+    (crc,) = _U32.unpack_from(body, pos + n)
+    actual = zlib.crc32(body[:pos + n])
+    if crc and actual != crc:
+        raise ValueError(f"attachment {name!r}: CRC mismatch (the record says {crc:#010x}, its bytes give "
+                         f"{actual:#010x})")
+    return Attachment(name, media_type, log_time, create_time, bytes(body[pos:pos + n]))
+
+
 def _parse_schema(body: memoryview) -> tuple[int, _Schema]:
     (sid,) = _U16.unpack_from(body, 0)
     name, pos = _read_str(body, 2)
@@ -412,8 +444,11 @@ class BagReader:
     ----------
     skipped : collections.Counter
         Counted skips by reason: ``no_summary`` (read linearly),
-        ``truncated``, ``corrupt_chunk``, ``unknown_channel``,
-        ``unknown_type``, ``undecodable``.
+        ``truncated``, ``corrupt_chunk``, ``corrupt_attachment``,
+        ``unknown_channel``, ``unknown_type``, ``undecodable``.
+    corrupt_attachments : list of str
+        Names of the attachments the last :meth:`attachment_records` left
+        out as damaged ("?" where the name itself is unreadable).
 
     Examples
     --------
@@ -434,6 +469,7 @@ class BagReader:
         self._counted = True
         self._attachment_offsets: list[list[int]] = []
         self._metadata_offsets: list[list[int]] = []
+        self.corrupt_attachments: list[str] = []
         self._handles: list[io.BufferedReader] = []
         self._deserialize = None
         try:
@@ -827,13 +863,74 @@ class BagReader:
             except Exception as exc:
                 self._skip("truncated", f"{self.files[i]}: {kind} unreadable ({exc!s:.200})")
 
+    def attachment_records(self) -> list[Attachment]:
+        """Every attachment whose CRC matches, in file order.
+
+        One that is damaged (a CRC mismatch, a malformed record) is left out
+        and counted as ``corrupt_attachment`` in :attr:`skipped`, its name in
+        :attr:`corrupt_attachments` (with ``strict``: a BagError). In a file
+        without a summary the attachments are found by a linear scan that
+        stops, silently, where the file is cut (the message reader counts
+        that damage).
+        """
+        found: list[Attachment] = []
+        self.corrupt_attachments = []
+        for i in range(len(self._handles)):
+            if self._indexes[i] is None:
+                records = self._linear_attachments(i)
+            else:
+                records = (self._record_at(i, offset) for offset in self._attachment_offsets[i])
+            for offset, body in records:
+                try:
+                    found.append(_parse_attachment(memoryview(body)))
+                except (ValueError, struct.error, UnicodeDecodeError) as exc:
+                    self.corrupt_attachments.append(_attachment_name(body))
+                    self._skip("corrupt_attachment", f"{self.files[i]}: attachment at offset {offset} is corrupt "
+                               f"({exc!s:.200}); left out")
+        return found
+
     def attachments(self) -> dict[str, bytes]:
-        """Attachment name -> data."""
-        return {a.name: bytes(a.data) for a in self._summary_records("attachments")}
+        """Attachment name -> data, of every attachment whose CRC matches (see :meth:`attachment_records`)."""
+        return {a.name: a.data for a in self.attachment_records()}
+
+    def _record_at(self, i: int, offset: int) -> tuple[int, bytes]:
+        """(offset, body) of the attachment record the summary indexes at `offset` (b"" if it is not one)."""
+        f = self._handles[i]
+        f.seek(offset)
+        head = f.read(_RECORD_HEAD.size)
+        if len(head) < _RECORD_HEAD.size:
+            return offset, b""
+        op, n = _RECORD_HEAD.unpack(head)
+        return offset, (f.read(n) if op == _OP_ATTACHMENT and n <= _remaining(f) else b"")
+
+    def _linear_attachments(self, i: int) -> Iterator[tuple[int, bytes]]:
+        """(offset, body) of each attachment record of file ``i``, by a linear scan up to the first cut record."""
+        f = self._handles[i]
+        f.seek(len(MCAP_MAGIC))
+        while True:
+            offset = f.tell()
+            head = f.read(_RECORD_HEAD.size)
+            if len(head) < _RECORD_HEAD.size:
+                return
+            op, n = _RECORD_HEAD.unpack(head)
+            if op in (_OP_DATA_END, _OP_FOOTER) or n > _remaining(f):
+                return
+            if op == _OP_ATTACHMENT:
+                yield offset, f.read(n)
+            else:
+                f.seek(n, io.SEEK_CUR)
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Metadata record name -> string map."""
         return {m.name: dict(m.metadata) for m in self._summary_records("metadata")}
+
+
+def _attachment_name(body: bytes) -> str:
+    """The name a damaged attachment record gives itself, for the report ("?" when unreadable)."""
+    try:
+        return _read_str(memoryview(body), _ATTACHMENT_TIMES.size)[0]
+    except (ValueError, struct.error, UnicodeDecodeError):
+        return "?"
 
 
 class Recovered(NamedTuple):
@@ -844,6 +941,7 @@ class Recovered(NamedTuple):
     attachments: int
     metadata: int
     skipped: Counter[str]
+    left_out: list[str]  # names of the damaged attachments not written
 
 
 def recover_bag(bag: str | Path, out: str | Path, *, overwrite: bool = False) -> Recovered:
@@ -873,7 +971,8 @@ def recover_bag(bag: str | Path, out: str | Path, *, overwrite: bool = False) ->
     -------
     Recovered
         Counts written; ``skipped`` holds the reader's skips by reason, plus
-        ``no_schema`` for messages on a channel without a schema (dropped).
+        ``no_schema`` for messages on a channel without a schema (dropped);
+        ``left_out`` the attachments whose CRC did not match (not written).
 
     Raises
     ------
@@ -902,13 +1001,16 @@ def recover_bag(bag: str | Path, out: str | Path, *, overwrite: bool = False) ->
                     continue
                 writer.write_raw(m.topic, bytes(m.data), m.log_time_ns)
                 messages += 1
+            # Only attachments whose CRC matches: a damaged one is left out (and reported), not written
+            # with a fresh CRC of its bad bytes, which would hide the damage for good.
             attachments = 0
-            for a in reader._summary_records("attachments"):
-                writer.attach(a.name, bytes(a.data), a.media_type, a.log_time)
+            for a in reader.attachment_records():
+                writer.attach(a.name, a.data, a.media_type, a.log_time)
                 attachments += 1
             metadata = 0
             for record in reader._summary_records("metadata"):
                 if record.name != "rosbag2":
                     writer.add_metadata(record.name, dict(record.metadata))
                     metadata += 1
-        return Recovered(messages, len(writer._topics), attachments, metadata, reader.skipped + counts)
+        return Recovered(messages, len(writer._topics), attachments, metadata, reader.skipped + counts,
+                         list(reader.corrupt_attachments))

@@ -93,6 +93,8 @@ def _recover(args: argparse.Namespace) -> int:
           f"{result.attachments} attachments, {result.metadata} metadata records")
     if result.skipped:
         print("damage read past: " + ", ".join(f"{k} {v}" for k, v in sorted(result.skipped.items())))
+    if result.left_out:
+        print("left out (corrupt, CRC mismatch or malformed): attachment " + ", ".join(map(repr, result.left_out)))
     return 0
 
 
@@ -151,6 +153,9 @@ def bag_info_text(path: Path) -> str:
                      + (f" ({', '.join(sorted(attachments)[:3])}{', ...' if len(attachments) > 3 else ''})"
                         if attachments else ""))
         lines.append(f"Metadata:          {', '.join(sorted(metadata)) or '-'}")
+        if bag.corrupt_attachments:
+            lines.append("Corrupt:           attachment " + ", ".join(map(repr, bag.corrupt_attachments))
+                         + " (CRC mismatch or malformed)")
         if bag.skipped:
             lines.append("Damage (skipped):  " + ", ".join(f"{k} {v}" for k, v in sorted(bag.skipped.items())))
     return "\n".join(lines)
