@@ -245,3 +245,29 @@ def test_batch_cap_out_cap_is_one_line_and_writes_nothing(tmp_path, capsys):
         f"dytact batch: error: batch: field '--out' is '{cap}', which is the source '{cap}' or lies inside it: "
         "OUT/<name>/ and OUT/.batch/ would be written into the input; choose another --out"]
     assert sorted(p.name for p in cap.iterdir()) == names  # no CAP/capture/, no CAP/.batch/
+
+
+@pytest.mark.parametrize("command, old_kind", [("from-capture", "folder"), ("from-capture (rosbag2)", "file"),
+                                               ("to-capture", "file"), ("recover", "folder")])
+def test_bag_overwrite_never_swaps_a_file_and_a_folder(tmp_path, dytact, capsys, command, old_kind):
+    src = make_capture_dir(tmp_path / "a")
+    bag = tmp_path / "c.mcap"
+    assert dytact(["bag", "from-capture", str(src), str(bag)]) == 0
+    name = {"from-capture": "b.mcap", "from-capture (rosbag2)": "b_bag", "to-capture": "cap",
+            "recover": "r.mcap"}[command]
+    out = tmp_path / "outs" / name
+    out.parent.mkdir()
+    if old_kind == "folder":
+        _old_folder(out)
+    else:
+        out.write_text("old")
+    argv = {"from-capture": ["from-capture", str(src)], "from-capture (rosbag2)": ["from-capture", str(src)],
+            "to-capture": ["to-capture", str(bag)], "recover": ["recover", str(bag)]}[command]
+    before = tree_hash(out.parent)
+    capsys.readouterr()
+    assert dytact(["bag", *argv, str(out), "--overwrite"]) == 2
+    new_kind = "file" if old_kind == "folder" else "folder"
+    assert capsys.readouterr().err == (f"dytact bag: error: {out}: is a {old_kind}, and this output is a {new_kind}; "
+                                       "--overwrite replaces only an earlier output of the same command: remove it "
+                                       "or choose another output\n")
+    assert tree_hash(out.parent) == before and [p.name for p in out.parent.iterdir()] == [name]

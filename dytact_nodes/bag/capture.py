@@ -61,7 +61,7 @@ from ..msg.convert import (
 from ..msg.definitions import TF_MESSAGE
 from ..msg.frames import TF_STATIC
 from ..msg.sync import Synchronizer
-from .mcap import BagReader, BagWriter
+from .mcap import BagReader, BagWriter, bag_kind
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +201,7 @@ def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: b
     header = json.loads((capture_dir / "capture.json").read_text())
     gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
     first = int(capture.frames[0].stamp_ns)
-    with atomic_output(out, overwrite, inputs=[capture_dir]) as staged:
+    with atomic_output(out, overwrite, inputs=[capture_dir], kind=bag_kind(out)) as staged:
         writer = BagWriter(staged, compression=compression, chunk_size=chunk_size)
         try:
             write_capture(writer, capture, tf_static=tf_static)
@@ -458,7 +458,7 @@ def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int 
     from dytact_core.capture import load_capture, save_capture
 
     out_dir = Path(out_dir)
-    with atomic_output(out_dir, overwrite, inputs=[bag]) as staged:
+    with atomic_output(out_dir, overwrite, inputs=[bag], kind="folder") as staged:
         with BagReader(bag) as reader:
             result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
         save_capture(result.capture, staged)

@@ -117,6 +117,11 @@ def type_name_of(msg: Any) -> str:
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
+def bag_kind(path: str | Path) -> str:
+    """What a bag at `path` is on disk, as :class:`BagWriter` lays it out: "file" for ``.mcap``, else "folder"."""
+    return "file" if Path(path).suffix == ".mcap" else "folder"
+
+
 class BagWriter:
     """Write a rosbag2-compatible MCAP bag.
 
@@ -985,7 +990,7 @@ def recover_bag(bag: str | Path, out: str | Path, *, overwrite: bool = False) ->
 
     bag = Path(bag)
     counts: Counter[str] = Counter()
-    with atomic_output(out, overwrite, inputs=[bag]) as staged, BagReader(bag) as reader:
+    with atomic_output(out, overwrite, inputs=[bag], kind=bag_kind(out)) as staged, BagReader(bag) as reader:
         with BagWriter(staged) as writer:
             # Every topic the reader found, messages or not; the first file's definition wins.
             for (i, _), ch in reader._channels.items():
