@@ -36,15 +36,16 @@ def file_size_limit(nbytes: int) -> Iterator[None]:
 
 
 @pytest.fixture(scope="module")
-def inputs(tmp_path_factory) -> dict[str, Path]:
+def inputs(tmp_path_factory, processed_bag) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("inputs")
+    _, contacts = processed_bag("full_disk", seed=2, window=2)
     capture = make_capture_dir(root)
     bag = root / "capture.mcap"
     assert cli.main(["bag", "from-capture", str(capture), str(bag)]) == 0
     # Fitted once without a limit: the rasterizer's kernels are compiled (and cached on disk) before
     # any limit holds, so the writes that fail below are the command's own.
     assert cli.main(["fit", str(capture), "--out", str(root / "fit"), *FIT]) == 0
-    return {"capture": capture, "bag": bag, "checkpoint": root / "fit" / "checkpoint.pt"}
+    return {"capture": capture, "bag": bag, "contacts": contacts, "checkpoint": root / "fit" / "checkpoint.pt"}
 
 
 FIT = ["--preset", "tiny", "--iterations", "1", "--set", "threads=1"]
@@ -59,6 +60,10 @@ CASES = {
     "process": (lambda i, out: ["process", str(i["bag"]), "--out", str(out), "--preset", "tiny", "--iterations",
                                 "1", "--threads", "1"], "out.mcap", 100_000),
     "bag to-capture": (lambda i, out: ["bag", "to-capture", str(i["bag"]), str(out)], "capture", 5_000),
+    "bag recover": (lambda i, out: ["bag", "recover", str(i["bag"]), str(out)], "out.mcap", 20_000),
+    "export": (lambda i, out: ["export", str(i["contacts"]), "--out", str(out)], "out.npz", 2_000),
+    "export hdf5": (lambda i, out: ["export", str(i["contacts"]), "--out", str(out), "--format", "hdf5"], "out.h5",
+                    2_000),
 }
 
 
@@ -74,6 +79,6 @@ def test_a_full_disk_is_one_line_naming_the_output(command, inputs, tmp_path, ca
     err = capsys.readouterr().err
     assert code == 2
     errors = [line for line in err.splitlines() if ": error: " in line or "Traceback" in line]
-    prog = "bag" if command.startswith("bag") else command
+    prog = command.split()[0]
     assert errors == [f"dytact {prog}: error: {out}: cannot write the output (File too large); nothing was written"]
     assert list(tmp_path.iterdir()) == []  # no output, no staging folder

@@ -17,6 +17,7 @@ For pipelines that stream, :func:`iter_contacts` yields one
 """
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Any, Iterator, NamedTuple
 
@@ -186,7 +187,10 @@ def write_hdf5(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with h5py.File(tmp, "w") as f:
+    # Built in memory, written by Python: a full disk is an OSError naming the file, not HDF5's
+    # RuntimeError at close (which also left the half-written file open).
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w") as f:
         for key, value in arrays.items():
             if value.dtype.kind == "U":
                 f.create_dataset(key, data=value.astype("S"))
@@ -194,6 +198,7 @@ def write_hdf5(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
                 f.create_dataset(key, data=value, compression="gzip" if value.size > 64 else None)
         f.attrs["version"] = CONTACTS_VERSION
         f.attrs["tau"] = float(arrays["tau"])
+    tmp.write_bytes(buffer.getbuffer())
     tmp.replace(path)
     return path
 
