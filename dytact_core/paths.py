@@ -6,7 +6,8 @@ it is joined to a folder: it can only name something inside that folder.
 
 Outputs (bags, capture folders, fit folders, exports) are never replaced
 unless asked, and then atomically: :func:`atomic_output` has the writer fill
-a temporary sibling, which is renamed into place only once it is complete.
+a temporary sibling, which is renamed into place only once it is complete,
+by a rename that itself refuses an output another run put there meanwhile.
 """
 from __future__ import annotations
 
@@ -246,11 +247,12 @@ def _rename_fallback(new: Path, path: Path) -> None:
     except FileExistsError:
         raise
     except OSError:
-        # No hard links on this filesystem: claim the name with an exclusive create, then replace the claim.
+        # No hard links on this filesystem: claim the name with an exclusive create (EEXIST if taken),
+        # then replace the claim.
         os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o600))
         os.replace(new, path)
-        return
-    os.unlink(new)
+    else:
+        os.unlink(new)
 
 
 _AT_FDCWD = -100
@@ -282,8 +284,7 @@ def _rename(src: Path, dst: Path, flags: int) -> bool:
     err = ctypes.get_errno()
     if err in (errno.ENOSYS, errno.EINVAL, errno.EOPNOTSUPP) or (flags == _RENAME_EXCHANGE and err == errno.ENOENT):
         return False
-    raise OSError(err, os.strerror(err), str(dst)) if err != errno.EEXIST else \
-        FileExistsError(err, os.strerror(err), str(dst))
+    raise OSError(err, os.strerror(err), str(dst))  # EEXIST makes it a FileExistsError
 
 
 def read_json_object(path: Path, error: type[DytactError] = DytactError, missing: str = "file is missing") -> dict[str, Any]:

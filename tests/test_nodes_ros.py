@@ -272,10 +272,12 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
     proc = _start(cmd, log)
 
     def instants() -> int:
-        if not out.exists():
+        # The recorder writes a staging sibling of `out`, renamed to `out` when the run ends.
+        live = list(tmp_path.glob(".out.mcap.*.partial/out.mcap"))
+        if not live:
             return 0
         try:
-            with BagReader(out) as r:
+            with BagReader(live[0]) as r:
                 return sum(1 for _ in r.messages([CONTACT_INSTANT]))
         except Exception:
             return 0
@@ -287,6 +289,7 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
     finally:
         code = _stop(proc, timeout=60)
     assert code == 130, log.read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.mcap", "replay.log"]  # kept, no staging left
     with BagReader(out, strict=True) as r:
         stamps = [m.log_time_ns for m in r.messages([CONTACT_INSTANT])]
         assert r.skipped == {} or not r.skipped
