@@ -38,8 +38,10 @@ def test_existing_output_is_refused_unless_overwrite(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "f.mcap", "out"]
 
 
-@pytest.mark.parametrize("old_kind", ["none", "file", "folder", "empty folder"])
-@pytest.mark.parametrize("new_kind", ["file", "folder"])
+@pytest.mark.parametrize("old_kind, new_kind", [
+    ("none", "file"), ("file", "file"), ("empty folder", "file"),
+    ("none", "folder"), ("folder", "folder"), ("empty folder", "folder"),
+])
 def test_overwrite_replaces_the_output_whole(tmp_path, old_kind, new_kind):
     out = tmp_path / "out"
     if old_kind == "file":
@@ -60,6 +62,29 @@ def test_overwrite_replaces_the_output_whole(tmp_path, old_kind, new_kind):
     else:
         assert sorted(p.name for p in out.iterdir()) == ["new.txt"]
     assert [p.name for p in tmp_path.iterdir()] == ["out"]  # no staging folder left
+
+
+@pytest.mark.parametrize("old_kind, new_kind", [("file", "folder"), ("folder", "file")])
+def test_overwrite_never_puts_a_file_in_place_of_a_folder_or_back(tmp_path, old_kind, new_kind):
+    out = tmp_path / "out"
+    if old_kind == "file":
+        out.write_text("old")
+    else:
+        _old_folder(out)
+    before = tree_hash(tmp_path)
+    # Known at the start (`kind`): refused before anything is written.
+    with pytest.raises(ConfigError, match=rf"out: is a {old_kind}, and this output is a {new_kind}; "
+                                          r"--overwrite replaces only an earlier output of the same command"):
+        with atomic_output(out, overwrite=True, kind=new_kind):
+            raise AssertionError("the block must not run")
+    # Found only at the end: refused all the same, and the old output stays.
+    with pytest.raises(ConfigError, match=rf"out: is a {old_kind}, and this output is a {new_kind}"):
+        with atomic_output(out, overwrite=True) as staged:
+            if new_kind == "file":
+                staged.write_text("new")
+            else:
+                staged.mkdir()
+    assert tree_hash(tmp_path) == before
 
 
 @pytest.mark.parametrize("old_kind", ["none", "file", "folder"])
@@ -194,3 +219,55 @@ def test_a_symbolic_link_as_the_output_is_replaced_not_its_target(tmp_path):
         staged.write_text("new")
     assert (tmp_path / "link").read_text() == "new" and not (tmp_path / "link").is_symlink()
     assert sorted(p.name for p in target.iterdir()) == ["keep.txt", "old.txt"]
+
+
+
+@pytest.mark.parametrize("source, where", [(0, "."), (0, "fits"), (1, "sub/fits")])
+def test_batch_refuses_an_output_inside_its_input(tmp_path, source, where, capsys):
+    from dytact_nodes.batch import fit_many
+
+    caps = [make_capture_dir(tmp_path / "a").rename(tmp_path / "a" / "ca"),
+            make_capture_dir(tmp_path / "b").rename(tmp_path / "b" / "cb")]
+    out = caps[source] / where if where != "." else caps[source]
+    before = tree_hash(tmp_path)
+    with pytest.raises(ConfigError, match=rf"batch: field '--out' is '{out}', which is the source "
+                                          rf"'{caps[source]}' or lies inside it: OUT/<name>/ and OUT/.batch/ "
+                                          r"would be written into the input; choose another --out"):
+        fit_many(caps, out, preset="tiny", progress=False)
+    assert tree_hash(tmp_path) == before and (out == caps[source] or not out.exists())
+
+
+def test_batch_cap_out_cap_is_one_line_and_writes_nothing(tmp_path, capsys):
+    cap = make_capture_dir(tmp_path)
+    names = sorted(p.name for p in cap.iterdir())
+    assert cli.main(["batch", str(cap), "--out", str(cap), "--preset", "tiny", "--quiet"]) == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"dytact batch: error: batch: field '--out' is '{cap}', which is the source '{cap}' or lies inside it: "
+        "OUT/<name>/ and OUT/.batch/ would be written into the input; choose another --out"]
+    assert sorted(p.name for p in cap.iterdir()) == names  # no CAP/capture/, no CAP/.batch/
+
+
+@pytest.mark.parametrize("command, old_kind", [("from-capture", "folder"), ("from-capture (rosbag2)", "file"),
+                                               ("to-capture", "file"), ("recover", "folder")])
+def test_bag_overwrite_never_swaps_a_file_and_a_folder(tmp_path, dytact, capsys, command, old_kind):
+    src = make_capture_dir(tmp_path / "a")
+    bag = tmp_path / "c.mcap"
+    assert dytact(["bag", "from-capture", str(src), str(bag)]) == 0
+    name = {"from-capture": "b.mcap", "from-capture (rosbag2)": "b_bag", "to-capture": "cap",
+            "recover": "r.mcap"}[command]
+    out = tmp_path / "outs" / name
+    out.parent.mkdir()
+    if old_kind == "folder":
+        _old_folder(out)
+    else:
+        out.write_text("old")
+    argv = {"from-capture": ["from-capture", str(src)], "from-capture (rosbag2)": ["from-capture", str(src)],
+            "to-capture": ["to-capture", str(bag)], "recover": ["recover", str(bag)]}[command]
+    before = tree_hash(out.parent)
+    capsys.readouterr()
+    assert dytact(["bag", *argv, str(out), "--overwrite"]) == 2
+    new_kind = "file" if old_kind == "folder" else "folder"
+    assert capsys.readouterr().err == (f"dytact bag: error: {out}: is a {old_kind}, and this output is a {new_kind}; "
+                                       "--overwrite replaces only an earlier output of the same command: remove it "
+                                       "or choose another output\n")
+    assert tree_hash(out.parent) == before and [p.name for p in out.parent.iterdir()] == [name]

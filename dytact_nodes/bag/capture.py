@@ -64,7 +64,7 @@ from ..msg.convert import (
 from ..msg.definitions import TF_MESSAGE
 from ..msg.frames import TF_STATIC
 from ..msg.sync import Synchronizer
-from .mcap import BagReader, BagWriter
+from .mcap import BagReader, BagWriter, bag_kind
 
 log = logging.getLogger(__name__)
 
@@ -260,7 +260,7 @@ def capture_dir_to_bag(capture_dir: str | Path, out: str | Path, *, tf_static: b
     header = read_json_object(capture_dir / "capture.json", CaptureError)
     gt_files = ground_truth_files(capture_dir) if header.get("has_gt") else {}
     first = int(capture.frames[0].stamp_ns)
-    with atomic_output(out, overwrite, inputs=[capture_dir]) as staged:
+    with atomic_output(out, overwrite, inputs=[capture_dir], kind=bag_kind(out)) as staged:
         writer = BagWriter(staged, compression=compression, chunk_size=chunk_size)
         try:
             write_capture(writer, capture, tf_static=tf_static)
@@ -318,13 +318,15 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
         0 matches frames by exact stamp; > 0 matches within epsilon (ns).
     skip_bad : bool
         Skip (and count) messages that break the contract instead of
-        raising :class:`BagError`.
+        raising :class:`BagError`; and a damaged ground-truth attachment:
+        the capture then has no ground truth.
 
     Raises
     ------
     BagError
         No camera topics, a camera without camera_info or extrinsics, a bad
-        image encoding or size, bad MANO names or values, no complete frame.
+        image encoding or size, bad MANO names or values, no complete frame,
+        a ground-truth attachment whose CRC does not match.
     """
     from dytact_core.capture import Capture, Frame, ManoSequence
 
@@ -457,12 +459,23 @@ def read_capture(reader: BagReader, *, epsilon_ns: int = 0, skip_bad: bool = Fal
         capture.validate()
     except DytactError as exc:
         raise BagError(f"{where}: topics do not form a valid capture: {exc}") from None
-    gt_files = {k: v for k, v in reader.attachments().items() if k == "gt.npz" or k.startswith("gt/")}
+    gt_files = {k: v for k, v in reader.attachments().items() if _is_ground_truth(k)}
+    damaged = [k for k in reader.corrupt_attachments if _is_ground_truth(k) or k == "?"]
+    if damaged and not skip_bad:
+        raise BagError(f"{where}: ground-truth attachment {damaged[0]!r} is corrupt (CRC mismatch or malformed); "
+                       "--skip-bad writes the capture without its ground truth")
+    if damaged:
+        gt_files = {}  # part of the ground truth is no ground truth: none at all (counted as corrupt_attachment)
     for name in gt_files:
         # Each name becomes a path under the output folder: checked here, before anything is written.
         check_relative(name, f"{where}: attachment", "name", BagError)
     skipped.update(reader.skipped)
     return BagCapture(capture, gt_files, skipped)
+
+
+def _is_ground_truth(name: str) -> bool:
+    """Whether an attachment is a ground-truth file of the capture (gt.npz, gt/...)."""
+    return name == "gt.npz" or name.startswith("gt/")
 
 
 def _mano_dtype(record: dict[str, Any], side: str, key: str, where: str) -> str:
@@ -515,7 +528,7 @@ def bag_to_capture_dir(bag: str | Path, out_dir: str | Path, *, epsilon_ns: int 
     from dytact_core.capture import load_capture, save_capture
 
     out_dir = Path(out_dir)
-    with atomic_output(out_dir, overwrite, inputs=[bag]) as staged:
+    with atomic_output(out_dir, overwrite, inputs=[bag], kind="folder") as staged:
         with BagReader(bag) as reader:
             result = read_capture(reader, epsilon_ns=epsilon_ns, skip_bad=skip_bad)
         save_capture(result.capture, staged)
