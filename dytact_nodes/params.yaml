@@ -75,6 +75,8 @@ dytact_fit:
     # hands: [a, b]  (string[], empty by default)
     # use /capture/<cam>/mask: auto | on | off
     masks: auto
+    # use the latched background plates /capture/<cam>/background: auto | on | off
+    backgrounds: auto
     # match stamps within this many ms (0: exact)
     epsilon_ms: 0.0
     # seconds to wait for the last frame after the end-of-stream signal and the last input

@@ -105,6 +105,8 @@ def _print_summary(summary) -> None:
         print(f"  frame stamp {stamp}: {n} contact points")
     for line in summary.lines():
         print(line)
+    for warning in summary.warnings:
+        print(f"WARNING: {warning}", file=sys.stderr)
 
 
 def _finish(summary, args: argparse.Namespace) -> int:

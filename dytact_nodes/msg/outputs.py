@@ -32,7 +32,10 @@ Point fields (all little-endian, frame ``world`` unless said otherwise):
     (:data:`CONFIG_METADATA`), which ``dytact export`` reads tau from.
 ``/diagnostics``
     one ``DiagnosticStatus`` per fitted window, name ``dytact/fit``, values
-    below (:data:`WINDOW_KEYS`); while a window fits, every
+    below (:data:`WINDOW_KEYS`), among them the window's fit health
+    (:data:`HEALTH_KEYS`, :func:`window_health`); level 1 (WARN) when the
+    window dropped frames or its health has warnings, whose sentences then
+    follow the status message's first line; while a window fits, every
     ``progress_period`` seconds, one named ``dytact/fit/progress``
     (:data:`PROGRESS_KEYS`: step, loss, PSNR, ETA...).
 ``/dytact/end_of_stream``, ``/dytact/fit/end_of_stream``, ``/dytact/contact/end_of_stream``
@@ -77,8 +80,14 @@ CONTACT_CONFIG = "/dytact/contact/config"
 CONFIG_METADATA = {FIT_CONFIG: "dytact_fit_config", CONTACT_CONFIG: "dytact_contact_config"}
 OUTPUT_TOPICS = (SURFELS_HAND, SURFELS_OBJECT, HAND_MESH, OBJECT_POSES, CONTACT_INSTANT, CONTACT_ACCUMULATED, CONTACT_MARKERS,
                  DIAGNOSTICS, FIT_CONFIG, CONTACT_CONFIG)
+# The fit health of a window (dytact_core.fit.health.fit_health) as diagnostic values:
+# training_psnr (dB, all training views of the window's frames), hand_offset_mm (JSON object
+# side -> mm: the corrected hand's mean distance from the tracked one), foreground and background
+# (what told the fit the foreground from the background, and where its background came from) and
+# warnings (JSON list of sentences; empty when the fit looks sound).
+HEALTH_KEYS = ("training_psnr", "hand_offset_mm", "foreground", "background", "warnings")
 WINDOW_KEYS = ("window", "start", "stop", "seconds", "iterations", "surfels", "loss", "psnr",
-               "frames", "dropped_frames", "dropped_messages")
+               "frames", "dropped_frames", "dropped_messages") + HEALTH_KEYS
 
 _F = "<f4"
 # Field order and alignment follow PCL: x y z, then normal_x normal_y normal_z,
@@ -339,7 +348,35 @@ def window_values(report: Any, index: int, frames: int, dropped_frames: int, dro
         "psnr": f"{last['psnr']:.3f}" if "psnr" in last else "nan",
         "frames": frames, "dropped_frames": dropped_frames, "dropped_messages": dropped_messages,
     }
+    health = report.health or {}
+    psnr = health.get("training_psnr")
+    values.update({
+        "training_psnr": "nan" if psnr is None else f"{psnr:.3f}",
+        "hand_offset_mm": json.dumps({s: round(float(mm), 3) for s, mm in health.get("hand_offset_mm", {}).items()},
+                                     sort_keys=True),
+        "foreground": health.get("foreground", ""), "background": health.get("background", ""),
+        "warnings": json.dumps(list(health.get("warnings", []))),
+    })
     return {k: str(values[k]) for k in WINDOW_KEYS}
+
+
+def window_health(values: Mapping[str, str], where: str = DIAGNOSTICS) -> dict[str, Any]:
+    """The fit health in one window's diagnostic values (:func:`window_values`): training_psnr
+    (float), hand_offset_mm (side -> float), foreground, background (str) and warnings (list of
+    str); a status written before health was reported gives NaN, empty values and no warnings."""
+    offsets = config_from_text(values["hand_offset_mm"], f"{where}: key 'hand_offset_mm'") \
+        if values.get("hand_offset_mm") else {}
+    warnings = loads_json(values["warnings"], f"{where}: key 'warnings'", BagError) if values.get("warnings") else []
+    if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+        raise BagError(f"{where}: key 'warnings' must be a JSON list of strings, got {values['warnings'][:80]!r}")
+    try:
+        psnr = float(values.get("training_psnr", "nan"))
+        offsets = {str(side): float(mm) for side, mm in offsets.items()}
+    except (TypeError, ValueError):
+        raise BagError(f"{where}: keys 'training_psnr' and 'hand_offset_mm' must hold numbers, got "
+                       f"{values.get('training_psnr')!r} and {values.get('hand_offset_mm')!r}") from None
+    return {"training_psnr": psnr, "hand_offset_mm": offsets, "foreground": values.get("foreground", ""),
+            "background": values.get("background", ""), "warnings": warnings}
 
 
 def diagnostics_msg(values: Mapping[str, str], stamp_ns: int, message: str, level: int = 0) -> Any:

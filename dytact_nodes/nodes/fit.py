@@ -3,7 +3,8 @@
 Subscribes (CDR bytes, decoded by :class:`dytact_nodes.stages.frames.FrameAssembler`,
 the same code the offline ``dytact process`` runs) to every camera's
 ``image_raw`` and optional ``mask``, to ``/hand/<side>/mano``, and to the
-per-sequence inputs: each camera's ``camera_info`` and ``extrinsics`` and
+per-sequence inputs: each camera's ``camera_info`` and ``extrinsics`` (and
+``background``, its background plate, where the capture has plates) and
 the ``/object/init_cloud``, transient_local when their publishers offer it
 (the player does; :func:`dytact_nodes.nodes.qos.subscription_qos`). Frames
 synchronized by stamp wait, in a buffer of ``buffer_frames``, until the
@@ -12,13 +13,15 @@ window (:class:`dytact_core.stream.StreamingFitter`, warm-started from the
 last) and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object``,
 ``/dytact/hand/mesh`` and ``/dytact/object/poses`` for every frame that became final, and one
 ``/diagnostics`` status per window (loss, PSNR, surfels, seconds, dropped
-frames and messages). Where this ROS install has tf2_msgs (an apt install;
-the pip wheels have none) it also publishes ``/tf_static`` once the
-extrinsics and the object cloud are in: the camera frames and the
-display transform world -> hand_canonical (:mod:`dytact_nodes.msg.frames`).
+frames and messages, and the window's fit health: training-view PSNR, the
+corrected hands' distance from the tracker, what gave the foreground; WARN,
+with a WARN log line, when the health has warnings). Where this ROS install
+has tf2_msgs (an apt install; the pip wheels have none) it also publishes
+``/tf_static`` once the extrinsics and the object cloud are in: the camera
+frames and the display transform world -> hand_canonical (:mod:`dytact_nodes.msg.frames`).
 
 Start-up: the node subscribes once every input topic has a publisher in the
-graph (with cameras or hands discovered, or masks ``auto``, once the
+graph (with cameras or hands discovered, or masks or backgrounds ``auto``, once the
 graph's answer has not changed for ``discovery_settle`` seconds), and says
 on ``/dytact/ready`` that it is ready once each subscription has matched
 (:mod:`dytact_nodes.nodes.ready`). Until then it logs what it waits for. Before
@@ -38,7 +41,8 @@ Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 : the built-in hand), ``seed``, ``threads`` (0: torch's default),
 ``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
 ``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off;
-auto: on when every camera has a mask topic), ``epsilon_ms`` (0: exact
+auto: on when every camera has a mask topic), ``backgrounds`` (auto|on|off;
+the same for ``/capture/<cam>/background``), ``epsilon_ms`` (0: exact
 stamps), ``end_grace``, ``idle_timeout``, ``discovery_settle``,
 ``buffer_frames``, ``output_wait``. They are read when the inputs are
 subscribed.
@@ -73,6 +77,8 @@ PARAMS = (
     Param("cameras", [], "camera names in order (empty: discover /capture/<cam>/image_raw)"),
     Param("hands", [], "hand sides (empty: discover /hand/<side>/mano)"),
     Param("masks", "auto", "use /capture/<cam>/mask: auto | on | off", one_of("auto", "on", "off")),
+    Param("backgrounds", "auto", "use the latched background plates /capture/<cam>/background: auto | on | off",
+          one_of("auto", "on", "off")),
     Param("epsilon_ms", 0.0, "match stamps within this many ms (0: exact)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal and the last input",
           at_least(0.0)),
@@ -201,25 +207,25 @@ class FitNode(DytactNode):
         graph's answer has stayed the same for ``discovery_settle`` seconds:
         topics show up one by one.
         """
-        from ..stages.inputs import Inputs
+        from ..stages.inputs import Inputs, uses
 
         names = {n for n, _ in self.get_topic_names_and_types()}
-        found = Inputs.from_topics(names, self.param("masks"))
+        found = Inputs.from_topics(names, self.param("masks"), self.param("backgrounds"))
         cameras = tuple(self.param("cameras")) or found.cameras
         sides = tuple(self.param("hands")) or found.sides
         if not cameras or not sides:
             self._log_wait(["/capture/<cam>/image_raw" if not cameras else "", "/hand/<side>/mano" if not sides
                             else ""])
             return None
-        masks = self.param("masks") == "on" or (
-            self.param("masks") == "auto" and all(f"/capture/{c}/mask" in names for c in cameras))
-        inputs = Inputs(cameras, sides, masks)
+        inputs = Inputs(cameras, sides, uses(self.param("masks"), "mask", cameras, names, "masks"),
+                        uses(self.param("backgrounds"), "background", cameras, names, "backgrounds"))
         unpublished = [t for t in inputs.all_topics() if not self.count_publishers(t)]
         if unpublished:
             self._discovered = None
             self._log_wait(unpublished)
             return None
-        discovered = not (self.param("cameras") and self.param("hands") and self.param("masks") != "auto")
+        discovered = not (self.param("cameras") and self.param("hands") and self.param("masks") != "auto"
+                          and self.param("backgrounds") != "auto")
         now = time.monotonic()
         if discovered and inputs != self._discovered:
             self._discovered, self._discovered_at = inputs, now
@@ -239,7 +245,8 @@ class FitNode(DytactNode):
         self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
                                         buffer_frames=self.param("buffer_frames"), warn=self.get_logger().error)
         self.stage = FitStage(cfg, on_window=self._window_done,
-                              on_progress=self._progress if self.param("progress_period") > 0 else None)
+                              on_progress=self._progress if self.param("progress_period") > 0 else None,
+                              on_warning=self.get_logger().warning)
         subs = {}
         frame_topics = set(inputs.frame_topics())
         for topic in inputs.all_topics():
@@ -250,8 +257,8 @@ class FitNode(DytactNode):
         self.announce_ready(subs, listed=[END_OF_STREAM])
         self.get_logger().info(
             f"fitting {len(inputs.cameras)} cameras {list(inputs.cameras)}, hands {list(inputs.sides)}, masks "
-            f"{'on' if inputs.masks else 'off'}; preset {cfg.preset}, {cfg.iterations} steps, window {cfg.window}, "
-            f"stride {cfg.stride or cfg.window}")
+            f"{'on' if inputs.masks else 'off'}, background plates {'on' if inputs.backgrounds else 'off'}; preset "
+            f"{cfg.preset}, {cfg.iterations} steps, window {cfg.window}, stride {cfg.stride or cfg.window}")
 
     def _log_wait(self, topics: Sequence[str]) -> None:
         topics = [t for t in topics if t]

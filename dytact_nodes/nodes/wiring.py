@@ -11,8 +11,8 @@ defaults and types; :func:`node_parameters` turns their values (strings
 from the command line, or typed values) into each node's parameters.
 
 With a bag, the inputs are read from it: the fitting node gets the camera
-names, hand sides and masks on/off (nothing left to discover), the player
-plays exactly those topics, the recorder also records the tracked hand
+names, hand sides, masks on/off and background plates on/off (nothing left
+to discover), the player plays exactly those topics (the plates among them), the recorder also records the tracked hand
 poses. Without a bag there is no player, and the fitting node discovers its
 inputs from the graph (a live rig).
 
@@ -151,7 +151,8 @@ def node_parameters(arguments: Mapping[str, Any] | None = None) -> dict[str, dic
     fit = {k: a[k] for k in ("preset", "iterations", "window", "stride", "device", "mano_dir", "seed", "threads",
                              "overrides")}
     if inputs is not None:
-        fit.update(cameras=list(inputs.cameras), hands=list(inputs.sides), masks="on" if inputs.masks else "off")
+        fit.update(cameras=list(inputs.cameras), hands=list(inputs.sides), masks="on" if inputs.masks else "off",
+                   backgrounds="on" if inputs.backgrounds else "off")
     params["fit"] = fit
     if inputs is not None:
         params["play"] = {"bag": a["bag"], "rate": a["rate"], "topics": inputs.all_topics(),

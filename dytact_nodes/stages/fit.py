@@ -1,4 +1,5 @@
-"""Frames -> the streaming fitter -> surfel clouds, hand meshes, object poses and window diagnostics."""
+"""Frames -> the streaming fitter -> surfel clouds, hand meshes, object poses and window diagnostics
+(with each window's fit health)."""
 from __future__ import annotations
 
 from typing import Any, Callable
@@ -26,21 +27,29 @@ from .published import Published
 class FitStage:
     """Frames -> StreamingFitter -> surfel clouds per final frame and diagnostics per window.
 
+    The fitter gets the assembler's background plates when the inputs have
+    them (:attr:`FrameAssembler.backgrounds`). A window whose fit health
+    (:func:`dytact_core.fit.health.fit_health`) has warnings gets a WARN
+    status with the sentences after its first line.
+
     Parameters
     ----------
     config : FitConfig (window >= 1)
     on_window : called with a one-line progress text after each fitted window
     on_progress : called while a window fits, every `log_every` steps, with
         :func:`dytact_core.stream.progress_values` plus ``window`` (its number)
+    on_warning : called with one line per health warning of a fitted window
     """
 
     def __init__(self, config: Any, on_window: Callable[[str], None] | None = None,
-                 on_progress: Callable[[dict], None] | None = None) -> None:
+                 on_progress: Callable[[dict], None] | None = None,
+                 on_warning: Callable[[str], None] | None = None) -> None:
         if config.window < 1:
             raise ConfigError(f"fit stage: window must be >= 1 for a stream, got {config.window}")
         self.config = config
         self.on_window = on_window
         self.on_progress = on_progress
+        self.on_warning = on_warning
         self.fitter = None
         self.stamps: list[int] = []
         self.reported = 0
@@ -53,7 +62,8 @@ class FitStage:
         if self.fitter is None:
             points, colors = assembler.object_points
             self.fitter = StreamingFitter(assembler.cameras, points, colors, self.config, source="stream",
-                                          on_progress=self._progress if self.on_progress else None)
+                                          on_progress=self._progress if self.on_progress else None,
+                                          backgrounds=assembler.backgrounds)
         self.stamps.append(int(frame.stamp_ns))
         return self._publish(self.fitter.add_frame(frame, mano), assembler)
 
@@ -80,11 +90,17 @@ class FitStage:
                                    assembler.dropped_messages)
             text = (f"window {self.reported}: frames {report.start}-{report.stop - 1}, "
                     f"{report.seconds:.1f} s, loss {values['loss']}, psnr {values['psnr']}, "
-                    f"{report.surfels} surfels, {assembler.dropped_frames} frames dropped")
+                    f"training psnr {values['training_psnr']}, {report.surfels} surfels, "
+                    f"{assembler.dropped_frames} frames dropped")
             if self.on_window:
                 self.on_window(text)
-            out.add(DIAGNOSTICS, diagnostics_msg(values, self.stamps[report.stop - 1], text,
-                                                 level=1 if assembler.dropped_frames else 0),
+            warnings = report.health.get("warnings", [])
+            for warning in warnings:
+                if self.on_warning:
+                    self.on_warning(f"window {self.reported} (frames {report.start}-{report.stop - 1}): {warning}")
+            message = "\n".join([text] + [f"WARNING: {w}" for w in warnings])
+            out.add(DIAGNOSTICS, diagnostics_msg(values, self.stamps[report.stop - 1], message,
+                                                 level=1 if assembler.dropped_frames or warnings else 0),
                     self.stamps[report.stop - 1])
         for r in results:
             model = self.fitter.state.model

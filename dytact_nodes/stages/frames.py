@@ -1,4 +1,5 @@
-"""Contract messages (CDR bytes) -> synchronized frames, MANO parameters, the cameras and the object cloud."""
+"""Contract messages (CDR bytes) -> synchronized frames, MANO parameters, the cameras, the object cloud and the
+background plates."""
 from __future__ import annotations
 
 from collections import Counter
@@ -8,7 +9,7 @@ import numpy as np
 
 from dytact_core.errors import BagError, ConfigError
 
-from ..bag.capture import INIT_CLOUD, camera_topics, mano_topic
+from ..bag.capture import COLOR_ENCODINGS, INIT_CLOUD, camera_topics, mano_topic
 from ..msg.convert import (camera_from_msgs, cloud_points, image_from_cdr, joint_state_to_mano, pointcloud_from_msg,
                            rgb_from_float, stamp_to_ns)
 from ..msg.definitions import message_class
@@ -23,15 +24,16 @@ class FrameAssembler:
     ready, as ``(Frame, mano)`` with ``mano`` side -> {global_orient,
     hand_pose, betas, transl}. Images, masks and MANO parameters are
     synchronized by stamp; the per-sequence inputs (each camera's
-    ``camera_info`` and extrinsics, the object cloud: the first message of
-    each counts) may come at any time, and complete frames wait for them
+    ``camera_info`` and extrinsics, its background plate when `inputs` has
+    them, the object cloud: the first message of each counts) may come at
+    any time, and complete frames wait for them
     in a buffer of `buffer_frames`. A frame pushed out of a full buffer is
     dropped (counted) and `warn` is called with a line that says what the
     frames wait for.
 
     Parameters
     ----------
-    inputs : the cameras, sides and masks to synchronize
+    inputs : the cameras, sides, masks and plates to synchronize
     epsilon_ns : 0 matches frames by exact stamp, > 0 within epsilon (ns)
     queue_size : incomplete frames held per topic
     buffer_frames : complete frames held while a per-sequence input is missing (>= 1)
@@ -54,6 +56,7 @@ class FrameAssembler:
                                  epsilon_ns=epsilon_ns, queue_size=queue_size)
         self.extrinsics: dict[str, Any] = {}
         self.infos: dict[str, Any] = {}  # camera -> its first CameraInfo
+        self.plates: dict[str, np.ndarray] = {}  # camera -> its first background plate, (H, W, 3) uint8 RGB
         self.cloud: np.ndarray | None = None
         self.cameras: list | None = None
         self.heard: Counter[str] = Counter()  # messages received per topic
@@ -62,7 +65,8 @@ class FrameAssembler:
         self._pending: set[int] = set()  # stamps seen but not in a frame yet
         self._last = -1  # stamp of the last frame out
         self._held: list = []  # synchronized sets waiting for calibration or the cloud
-        self._camera_of = {camera_topics(c)[k]: c for c in inputs.cameras for k in ("extrinsics", "camera_info")}
+        self._camera_of = {camera_topics(c)[k]: c for c in inputs.cameras
+                           for k in ("extrinsics", "camera_info", "background")}
         self._classes = {t: message_class(input_type(t)) for t in inputs.all_topics()}
         self._frame_topics = set(inputs.frame_topics())
 
@@ -108,6 +112,14 @@ class FrameAssembler:
         elif topic == INIT_CLOUD:
             if self.cloud is None:
                 self.cloud = pointcloud_from_msg(self._decode(topic, data), where=where)
+        elif topic.endswith("/background"):
+            # Latched and static, like the extrinsics: the first plate of each camera is the one.
+            if self._camera_of[topic] not in self.plates:
+                view = image_from_cdr(data, where=where)
+                if view.encoding not in COLOR_ENCODINGS:
+                    raise BagError(f"{where}: field 'encoding' is {view.encoding!r}, expected one of "
+                                   f"{list(COLOR_ENCODINGS)} (a background plate is a colour image)")
+                self.plates[self._camera_of[topic]] = np.array(view.image)
         elif topic.endswith("/camera_info"):
             # Calibration is per sequence: the first message of each camera counts (the fitter's cameras are fixed).
             if self._camera_of[topic] not in self.infos:
@@ -140,7 +152,9 @@ class FrameAssembler:
         return out
 
     def _ready(self) -> bool:
-        return self.cloud is not None and all(c in self.extrinsics and c in self.infos for c in self.inputs.cameras)
+        return self.cloud is not None and all(c in self.extrinsics and c in self.infos
+                                              and (c in self.plates or not self.inputs.backgrounds)
+                                              for c in self.inputs.cameras)
 
     def _release(self) -> list[tuple[Any, dict]]:
         from dytact_core.capture import Frame
@@ -148,9 +162,15 @@ class FrameAssembler:
         if not self._held or not self._ready():
             return []
         if self.cameras is None:
-            self.cameras = [camera_from_msgs(self.infos[c], self.extrinsics[c], name=c,
-                                             where=f"topic {camera_topics(c)['camera_info']!r}")
-                            for c in self.inputs.cameras]
+            cameras = [camera_from_msgs(self.infos[c], self.extrinsics[c], name=c,
+                                        where=f"topic {camera_topics(c)['camera_info']!r}")
+                       for c in self.inputs.cameras]
+            for cam in cameras:
+                plate = self.plates.get(cam.name)
+                if plate is not None and plate.shape[:2] != (cam.height, cam.width):
+                    raise BagError(f"topic {camera_topics(cam.name)['background']!r}: background plate "
+                                   f"{plate.shape[1]}x{plate.shape[0]}, camera_info says {cam.width}x{cam.height}")
+            self.cameras = cameras
         out = []
         for s in self._held:
             images = [s.messages[camera_topics(c)["image_raw"]].payload for c in self.inputs.cameras]
@@ -178,3 +198,11 @@ class FrameAssembler:
         points = cloud_points(self.cloud)
         colors = rgb_from_float(self.cloud["rgb"]) if "rgb" in (self.cloud.dtype.names or ()) else None
         return points, colors
+
+    @property
+    def backgrounds(self) -> list[np.ndarray] | None:
+        """One (H, W, 3) uint8 RGB background plate per camera (in camera order), or None without plates
+        (``Capture.backgrounds``); complete once a frame has been released."""
+        if not self.inputs.backgrounds:
+            return None
+        return [self.plates[c] for c in self.inputs.cameras]

@@ -79,7 +79,11 @@ def process(
     The same stages as the nodes, on the same bytes, in the bag's order:
     deterministic for a fixed configuration (seed, threads). `out` must
     not exist; it is written beside itself and renamed into place when
-    complete, so a failure leaves nothing that blocks a rerun.
+    complete, so a failure leaves nothing that blocks a rerun. A bag
+    with background plates (``/capture/<cam>/background``) has them go to
+    the fitter, as ``estimate_contacts`` takes ``Capture.backgrounds``.
+    Each window's fit health is in its ``/diagnostics`` status, and the
+    summary's :attr:`~RunSummary.warnings` lists what it warns about.
     """
     t0 = time.perf_counter()
     out = Path(out)
@@ -92,7 +96,8 @@ def process(
         inputs = bag_inputs(reader)
         assembler = FrameAssembler(inputs, epsilon_ns=epsilon_ns)
         log(f"process {bag}: {len(inputs.cameras)} cameras, hands {list(inputs.sides)}, "
-            f"masks {'on' if inputs.masks else 'off'}, preset {config.preset}, {config.iterations} steps, "
+            f"masks {'on' if inputs.masks else 'off'}, background plates {'on' if inputs.backgrounds else 'off'}, "
+            f"preset {config.preset}, {config.iterations} steps, "
             f"window {config.window} stride {config.stride or config.window}")
 
         def emit(published: Published) -> None:
