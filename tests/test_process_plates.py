@@ -19,6 +19,7 @@ from dytact_nodes.msg.outputs import (CONTACT_ACCUMULATED, CONTACT_INSTANT, DIAG
 from dytact_nodes.stages.frames import FrameAssembler
 from dytact_nodes.stages.inputs import Inputs, bag_inputs
 from dytact_nodes.stages.process import process
+from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -181,6 +182,29 @@ def test_a_fit_with_plates_does_not_warn_about_foreground(plate_run):
         assert (status.level == bytes([0])) == (json.loads(values["warnings"]) == [])
 
 
+@pytest.mark.ros
+def test_replay_carries_the_plates_to_the_fitting_node(tmp_path, plate_bag, plate_run, ros_domain):
+    """The player plays the latched plates, the fitting node waits for them and fits with them: the
+    same contacts and health as `process`."""
+    from dytact_nodes.nodes.replay import replay
+    from dytact_nodes.nodes.wiring import node_parameters
+
+    params = node_parameters({"bag": str(plate_bag), "out": str(tmp_path / "x.mcap")})
+    assert params["fit"]["backgrounds"] == "on" and params["fit"]["masks"] == "off"
+    assert {"/capture/cam0/background", "/capture/cam1/background"} <= set(params["play"]["topics"])
+    summary, out = plate_run
+    lines = []
+    live = replay(plate_bag, tmp_path / "replay.mcap", _config(background_model="images"), rate=2.0, timeout=240.0,
+                  log=lines.append)
+    assert [h["foreground"] for h in live.health] == ["plate", "plate"]
+    assert live.stamps_ns == summary.stamps_ns and live.dropped_frames == 0
+    (a, acc_a), (b, acc_b) = _output_contacts(out), _output_contacts(tmp_path / "replay.mcap")
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x["face_id"], y["face_id"])
+    np.testing.assert_allclose(acc_a["right"]["value"], acc_b["right"]["value"], rtol=0, atol=1e-3)
+
+
 def test_process_without_foreground_information_says_so(tmp_path, plate_bag, capsys):
     """Without masks, plates or a background model the output says that the fit ran without foreground
     information: a WARN status with the sentence on /diagnostics, WARNING lines on stderr."""
@@ -213,6 +237,24 @@ def test_process_without_foreground_information_says_so(tmp_path, plate_bag, cap
         assert any(w.startswith(NO_FOREGROUND) for w in health["warnings"])
         assert status.level == bytes([1])
         assert f"\nWARNING: {NO_FOREGROUND}" in status.message
+
+
+def test_fit_stage_hands_each_warning_to_its_caller(plate_capture, tmp_path):
+    """What the fitting node logs as WARN: one line per health warning, naming the window."""
+    from dytact_nodes.stages.fit import FitStage
+
+    bag = _bag(tmp_path / "plates.mcap", plate_capture)
+    a, frames, _ = _assemble(bag)
+    warned = []
+    stage = FitStage(preset("tiny", iterations=1, window=5, threads=1, background_model="solid"),
+                     on_warning=warned.append)
+    for frame, mano in frames:
+        stage.add(frame, mano, a)
+    stage.finish(a)
+    # The plates went to the fitter (a solid background leaves them unused).
+    for got, want in zip(stage.fitter.backgrounds, plate_capture.backgrounds, strict=True):
+        np.testing.assert_array_equal(got, want)
+    assert any(w.startswith(f"window 1 (frames 0-4): {NO_FOREGROUND}") for w in warned)
 
 
 def test_window_health_refuses_malformed_values():
