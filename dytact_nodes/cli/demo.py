@@ -97,7 +97,8 @@ def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool
 
     record = {"bag": str(bag), "out": str(out), "mode": "process" if offline else "replay",
               "config": DEMO_CONFIG, "frames": summary.frames, "contact_points": summary.contact_points,
-              "window_fit_seconds": [float(w["seconds"]) for w in summary.windows]}
+              "window_fit_seconds": [float(w["seconds"]) for w in summary.windows],
+              "health": summary.health, "warnings": summary.warnings}
     with tempfile.TemporaryDirectory() as tmp:
         capture = ground_truth_capture(bag, Path(tmp))
         if capture is None:
