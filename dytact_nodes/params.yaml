@@ -44,6 +44,8 @@ dytact_contact:
     hand_readout: mesh
     # a vertex's contact: the mean over its faces, or the value at the vertex (corners, with hand_readout mesh)
     vertex_values: faces
+    # metres taken off every readout distance (>= 0, below tau)
+    readout_offset: 0.0
     # seconds to wait for the last frame after the fitting node's end of stream and the last surfels
     end_grace: 2.0
     # seconds to wait, before the first output, for the readers that said they are ready

@@ -23,8 +23,8 @@ could not read, the last frame missing), says so in an ERROR and exits 1.
 
 Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
 ``mano_dir``, ``readout`` (disks|centres), ``readout_extent``,
-``readout_min_opacity``, ``hand_readout`` (mesh|surfels), ``vertex_values`` (faces|corners) (as in
-``FitConfig``),
+``readout_min_opacity``, ``hand_readout`` (mesh|surfels), ``vertex_values`` (faces|corners),
+``readout_offset`` (as in ``FitConfig``),
 ``end_grace``, ``output_wait``.
 """
 from __future__ import annotations
@@ -51,6 +51,7 @@ PARAMS = (
           one_of("mesh", "surfels")),
     Param("vertex_values", "faces", "a vertex's contact: the mean over its faces, or the value at the vertex "
           "(corners, with hand_readout mesh)", one_of("faces", "corners")),
+    Param("readout_offset", 0.0, "metres taken off every readout distance (>= 0, below tau)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream and the "
           "last surfels",
           at_least(0.0)),
@@ -74,7 +75,7 @@ class ContactNode(DytactNode):
         self.stage = ContactStage(self.param("tau"), self.param("hand_model"), self.param("mano_dir") or None,
                                   self.param("readout"), self.param("readout_extent"),
                                   self.param("readout_min_opacity"), self.param("hand_readout"),
-                                  self.param("vertex_values"))
+                                  self.param("vertex_values"), self.param("readout_offset"))
         self.sync = Synchronizer(list(self.stage.inputs), queue_size=64)
         self.pubs = {
             CONTACT_INSTANT: self.create_publisher(PointCloud2, CONTACT_INSTANT, topic_qos(CONTACT_INSTANT)),

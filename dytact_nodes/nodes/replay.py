@@ -27,7 +27,7 @@ def replay_arguments(config: Any, bag: str | Path, out: str | Path, tau: float |
         "overrides": _overrides_json(config), "tau": float(config.tau if tau is None else tau),
         "readout": config.readout, "readout_extent": float(config.readout_extent),
         "readout_min_opacity": float(config.readout_min_opacity), "hand_readout": config.hand_readout,
-        "vertex_values": config.vertex_values,
+        "vertex_values": config.vertex_values, "readout_offset": float(config.readout_offset),
     }
 
 

@@ -75,6 +75,7 @@ ARGUMENTS = (
     Argument("readout_min_opacity", 0.1, "object surfels fainter than this are left out"),
     Argument("hand_readout", "mesh", "hand side of the readout: mesh (the fitted hand mesh) | surfels"),
     Argument("vertex_values", "faces", "a vertex's contact: faces (mean over its faces) | corners (at the vertex)"),
+    Argument("readout_offset", 0.0, "metres taken off every readout distance (>= 0, below tau)"),
 )
 _BY_NAME = {a.name: a for a in ARGUMENTS}
 _TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}
@@ -147,7 +148,7 @@ def node_parameters(arguments: Mapping[str, Any] | None = None) -> dict[str, dic
     params["contact"] = {"tau": a["tau"], "hand_model": "mano" if a["mano_dir"] else "procedural",
                          "mano_dir": a["mano_dir"], "readout": a["readout"], "readout_extent": a["readout_extent"],
                          "readout_min_opacity": a["readout_min_opacity"], "hand_readout": a["hand_readout"],
-                         "vertex_values": a["vertex_values"]}
+                         "vertex_values": a["vertex_values"], "readout_offset": a["readout_offset"]}
     fit = {k: a[k] for k in ("preset", "iterations", "window", "stride", "device", "mano_dir", "seed", "threads",
                              "overrides")}
     if inputs is not None:

@@ -34,14 +34,14 @@ class ContactStage:
     ----------
     tau : contact threshold, metres
     hand_model, mano_dir : which template the fitting node bound the surfels to
-    readout, readout_extent, readout_min_opacity, hand_readout, vertex_values : as in
-        FitConfig; hand_readout "mesh" reads the hand side from ``/dytact/hand/mesh``
+    readout, readout_extent, readout_min_opacity, hand_readout, vertex_values, readout_offset :
+        as in FitConfig; hand_readout "mesh" reads the hand side from ``/dytact/hand/mesh``
         (six samples per template face), "surfels" from the hand surfel cloud
     """
 
     def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
                  readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.1,
-                 hand_readout: str = "mesh", vertex_values: str = "faces") -> None:
+                 hand_readout: str = "mesh", vertex_values: str = "faces", readout_offset: float = 0.0) -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
         if readout not in ("centres", "disks"):
@@ -51,8 +51,11 @@ class ContactStage:
         if vertex_values not in ("faces", "corners") or (vertex_values == "corners" and hand_readout != "mesh"):
             raise ConfigError(f"contact stage: vertex_values must be 'faces' or (with hand_readout 'mesh') "
                               f"'corners', got {vertex_values!r}")
+        if not 0.0 <= readout_offset < tau:
+            raise ConfigError(f"contact stage: readout_offset must be in [0, tau={tau}), got {readout_offset!r}")
         self.hand_readout = hand_readout
         self.vertex_values = vertex_values
+        self.readout_offset = float(readout_offset)
         self.tau = float(tau)
         self.readout = (readout, float(readout_extent), float(readout_min_opacity))
         self.hand_model = hand_model
@@ -67,7 +70,7 @@ class ContactStage:
         readout, extent, min_opacity = self.readout
         return {"tau": self.tau, "hand_model": self.hand_model, "readout": readout, "readout_extent": extent,
                 "readout_min_opacity": min_opacity, "hand_readout": self.hand_readout,
-                "vertex_values": self.vertex_values}
+                "vertex_values": self.vertex_values, "readout_offset": self.readout_offset}
 
     def _accumulator(self, side: str):
         from dytact_core.contact import ContactAccumulator
@@ -112,12 +115,13 @@ class ContactStage:
             hands = hand_surfels_from_msg(hand_msg)
         o = object_surfels_from_msg(object_msg)
         readout, extent, min_opacity = self.readout
-        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout, extent, min_opacity)
+        surface = object_surface(o["positions"], o["normals"], o["scales"], o["opacity"], readout, extent, min_opacity,
+                                 self.readout_offset)
         contacts = {}
         for side, h in hands.items():
             contact, values = instant_contacts(h["positions"], h["normals"], h["face_id"], surface.centres, side=side,
                                                stamp_ns=stamp_ns, tau=self.tau, object_normals=surface.normals,
-                                               object_radii=surface.radii)
+                                               object_radii=surface.radii, offset=surface.offset)
             self._accumulator(side).add(h["face_id"], values)
             contacts[side] = contact
         self.frames += 1

@@ -90,7 +90,7 @@ def process(
     refuse_output(out)
     contact = ContactStage(config.tau if tau is None else tau, config.hand_model, config.mano_dir,
                            config.readout, config.readout_extent, config.readout_min_opacity, config.hand_readout,
-                           config.vertex_values)
+                           config.vertex_values, config.readout_offset)
     fit = FitStage(config, on_window=log, on_progress=progress_lines(log, PROGRESS_PERIOD_S))
     with atomic_output(out, inputs=[bag]) as staged, BagReader(bag) as reader, BagWriter(staged) as writer:
         inputs = bag_inputs(reader)
