@@ -85,6 +85,8 @@ dytact_fit:
     discovery_settle: 1.0
     # complete frames held while a per-sequence input (calibration, extrinsics, object cloud) is missing
     buffer_frames: 64
+    # frames a frame may complete late (published out of stamp order) and still be fitted in its place; frames reach the fitter this many frames late
+    reorder_frames: 4
     # seconds to wait, before the first output, for the readers that said they are ready
     output_wait: 10.0
     # seconds between progress lines (step, loss, PSNR, ETA) in the log and on /diagnostics while a window fits (0: none)

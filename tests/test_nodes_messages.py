@@ -310,7 +310,8 @@ def test_assembler_buffer_is_bounded_and_says_what_frames_wait_for(tmp_path, tin
     with BagReader(bag) as r:
         inputs = Inputs.from_topics(r.topics)
     warnings = []
-    a = FrameAssembler(inputs, buffer_frames=2, warn=warnings.append)
+    # No reorder buffer: it would hold the 5 frames back itself until the calibration had arrived.
+    a = FrameAssembler(inputs, buffer_frames=2, reorder_frames=0, warn=warnings.append)
     frames = []
     for topic, data in _messages_sequence_inputs_last(bag, inputs):
         frames += a.add(topic, data)
@@ -323,6 +324,62 @@ def test_assembler_buffer_is_bounded_and_says_what_frames_wait_for(tmp_path, tin
     assert "/object/init_cloud): dropped the frame at" in warnings[0] and "buffer_frames" in warnings[0]
     with pytest.raises(ConfigError, match=r"buffer_frames must be >= 1, got 0"):
         FrameAssembler(inputs, buffer_frames=0)
+
+
+def _messages_in_frame_order(bag, order):
+    """The bag's per-sequence inputs, then each frame's messages, whole frames in `order` (frame indices)."""
+    with BagReader(bag) as r:
+        inputs = Inputs.from_topics(r.topics)
+        frame_topics = set(inputs.frame_topics())
+        messages = [(m.topic, bytes(m.data), m.log_time_ns) for m in r.messages(inputs.all_topics())]
+    stamps = sorted({t for topic, _, t in messages if topic in frame_topics})
+    frames = {j: [(topic, data) for topic, data, t in messages if topic in frame_topics and t == stamps[j]]
+              for j in range(len(stamps))}
+    first = [(topic, data) for topic, data, _ in messages if topic not in frame_topics]
+    return inputs, first + [m for j in order for m in frames[j]]
+
+
+def _assemble_messages(inputs, messages, **kwargs):
+    a = FrameAssembler(inputs, **kwargs)
+    frames = []
+    for topic, data in messages:
+        frames += a.add(topic, data)
+    frames += a.finish()
+    return a, [f.stamp_ns for f, _ in frames]
+
+
+def test_assembler_puts_out_of_order_frames_back_in_order(tmp_path, tiny_capture):
+    """Frames published 0, 3, 1, 4, 2 all reach the fitter, in stamp order (the reorder buffer)."""
+    inputs, messages = _messages_in_frame_order(_bag(tmp_path, tiny_capture), [0, 3, 1, 4, 2])
+    a, stamps = _assemble_messages(inputs, messages)
+    assert a.reorder_frames == 4
+    assert stamps == [int(s) for s in tiny_capture.stamps_ns]
+    assert a.dropped_frames == a.late_frames == a.dropped_messages == 0
+
+
+def test_assembler_counts_and_names_frames_later_than_the_reorder_buffer(tmp_path, tiny_capture):
+    """With room for 1 frame, frame 2 (after 3 and 4) is too late: dropped, counted, and said."""
+    inputs, messages = _messages_in_frame_order(_bag(tmp_path, tiny_capture), [0, 3, 1, 4, 2])
+    warnings = []
+    a, stamps = _assemble_messages(inputs, messages, reorder_frames=1, warn=warnings.append)
+    want = [int(s) for s in tiny_capture.stamps_ns]
+    assert stamps == want[:2] + want[3:]
+    assert a.dropped_frames == a.late_frames == 1 and a.sync.drops["late"] == len(inputs.frame_topics())
+    assert len(warnings) == 1
+    assert warnings[0].startswith(f"dropped the frame at {want[2]} ns: it completed after the frame at {want[3]} ns")
+    assert "more than 1 frames late" in warnings[0] and "reorder_frames" in warnings[0]
+    with pytest.raises(ConfigError, match=r"reorder_frames must be >= 0, got -1"):
+        FrameAssembler(inputs, reorder_frames=-1)
+    with pytest.raises(ConfigError, match=r"reorder_frames must be < queue_size \(64\) with epsilon_ns, got 64"):
+        FrameAssembler(inputs, epsilon_ns=1000, reorder_frames=64)
+
+
+def test_assembler_does_not_count_a_repeated_frame_as_lost(tmp_path, tiny_capture):
+    """Frame 1 published again after frame 2: its messages are duplicates, no frame is lost."""
+    inputs, messages = _messages_in_frame_order(_bag(tmp_path, tiny_capture), [0, 1, 2, 1, 3, 4])
+    a, stamps = _assemble_messages(inputs, messages, reorder_frames=0)
+    assert stamps == [int(s) for s in tiny_capture.stamps_ns]
+    assert a.dropped_frames == a.late_frames == 0 and a.sync.drops["late"] == len(inputs.frame_topics())
 
 
 def test_inputs_from_topics():

@@ -16,11 +16,13 @@ from dytact_nodes.msg.outputs import (
     CONTACT_INSTANT,
     CONTACT_MARKERS,
     OUTPUT_TOPICS,
+    SURFELS_HAND,
     accumulated_from_msg,
     diagnostics_values,
     instant_from_msg,
 )
-from dytact_nodes.nodes.replay import replay
+from dytact_nodes.nodes.replay import node_command, replay
+from dytact_nodes.stages.inputs import bag_inputs
 from dytact_nodes.stages.process import process
 from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
 
@@ -52,6 +54,23 @@ def cut_bag(src, dst, drop=(), frames=None):
                 if (m.topic, j) in drop or (frames is not None and j >= frames):
                     continue
                 w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+    return dst
+
+
+def reorder_bag(src, dst, order):
+    """Copy a bag with whole frames played in the order of frame indices `order` (0, 3, 1, 4, 2): the
+    per-frame messages of position k take the k-th frame's log time, their header stamps stay theirs."""
+    with BagReader(src) as r:
+        inputs = bag_inputs(r)
+        frame_topics = set(inputs.frame_topics())
+        stamps = sorted({m.log_time_ns for m in r.messages(frame_topics)})
+        log_time = {stamps[j]: stamps[k] for k, j in enumerate(order)}
+        with BagWriter(dst) as w:
+            for t, info in r.topics.items():
+                w.add_topic(t, info.type_name, qos=info.qos)
+            for m in r.messages():
+                at = log_time[m.log_time_ns] if m.topic in frame_topics else m.log_time_ns
+                w.write_raw(m.topic, bytes(m.data), at)
     return dst
 
 
@@ -126,6 +145,45 @@ def test_dropped_camera_frames_are_counted(tmp_path, tiny_bag, ros_domain):
     assert int(windows[-1]["dropped_frames"]) == 1 and int(windows[-1]["dropped_messages"]) >= 1
     frames, last, _ = _contacts(out)
     assert len(frames) == 4 and last["right"]["frames_in_contact"].max() <= 4
+
+
+def test_frames_published_out_of_order_all_reach_the_output(tmp_path, tiny_bag, ros_domain):
+    """Frames published 0, 3, 1, 4, 2: the fitting node's reorder buffer fits all 5, in stamp order."""
+    bag = reorder_bag(tiny_bag, tmp_path / "shuffled.mcap", [0, 3, 1, 4, 2])
+    out = tmp_path / "out.mcap"
+    summary = replay(bag, out, _config(), rate=2.0, timeout=TIMEOUT, log=lambda s: None)
+    stamps = _input_stamps(tiny_bag)
+    assert summary.stamps_ns == stamps and summary.dropped_frames == 0 and not summary.node_reports
+    with BagReader(out) as r:
+        assert [m.log_time_ns for m in r.messages([SURFELS_HAND])] == stamps
+
+
+def test_fit_node_counts_a_frame_later_than_its_reorder_buffer_and_exits_1(tmp_path, tiny_bag, ros_domain):
+    """With room for 1 frame, frame 2 (published after 3 and 4) is dropped: an ERROR naming it, exit 1."""
+    import subprocess
+
+    bag = reorder_bag(tiny_bag, tmp_path / "shuffled.mcap", [0, 3, 1, 4, 2])
+    with BagReader(bag) as r:
+        inputs = bag_inputs(r)
+    fit_params = {"preset": "tiny", "iterations": 2, "window": 2, "threads": 1, "reorder_frames": 1,
+                  "cameras": list(inputs.cameras), "hands": list(inputs.sides),
+                  "masks": "on" if inputs.masks else "off"}
+    fit = subprocess.Popen(node_command("fit", fit_params), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                           text=True)
+    play = subprocess.Popen(node_command("play", {"bag": str(bag), "rate": 2.0, "wait_for_nodes": ["dytact_fit"]}),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        text, _ = fit.communicate(timeout=TIMEOUT)
+        assert play.wait(timeout=60) == 0
+    finally:
+        for proc in (fit, play):
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    stamps = _input_stamps(tiny_bag)
+    assert fit.returncode == 1, text
+    assert f"dropped the frame at {stamps[2]} ns: it completed after the frame at {stamps[3]} ns" in text
+    assert "done: 4 frames, 1 dropped" in text and "1 frame(s) completed more than reorder_frames (1)" in text
 
 
 def test_process_refuses_to_overwrite(tmp_path, tiny_bag):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dytact_core.errors import SyncError
-from dytact_nodes.msg.sync import Synchronizer
+from dytact_nodes.msg.sync import POLICIES, Synchronizer
 
 TOPICS = ["/a", "/b", "/c"]
 
@@ -174,6 +174,74 @@ def test_numpy_stamps_accepted():
     assert sync.add("/a", np.int64(7))[0].stamp_ns == 7
 
 
+def frames_in_order(order, topics=TOPICS):
+    """Whole frames (every topic's message at stamp 10 * j) in the order of frame indices `order`."""
+    return [(t, 10 * j, (t, 10 * j)) for j in order for t in topics]
+
+
+@pytest.mark.parametrize("policy", POLICIES)
+def test_reorder_puts_out_of_order_frames_back_in_order(policy):
+    sync = Synchronizer(TOPICS, policy=policy, epsilon_ns=2 if policy == "approximate" else 0, reorder=2)
+    sets = feed(sync, frames_in_order([0, 3, 1, 4, 2]))
+    assert [s.stamp_ns for s in sets] == [0, 10, 20]  # each 2 frames after it completed
+    assert sync.reached_ns == 40 and sync.last_emitted == 20
+    assert [s.stamp_ns for s in sync.drain()] == [30, 40]
+    assert all(m.payload == (t, s.stamp_ns) for s in sets for t, m in s.messages.items())
+    assert sum(sync.drops.values()) == 0 and sync.held == 0 and accounted(sync)
+
+
+@pytest.mark.parametrize("policy", POLICIES)
+def test_a_frame_later_than_the_reorder_buffer_is_dropped_as_late(policy):
+    sync = Synchronizer(TOPICS, policy=policy, epsilon_ns=2 if policy == "approximate" else 0, reorder=1)
+    sets = feed(sync, frames_in_order([0, 3, 1, 4, 2])) + sync.drain()
+    assert [s.stamp_ns for s in sets] == [0, 10, 30, 40]
+    assert sync.drops == {"late": len(TOPICS)} and accounted(sync)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_reorder_keeps_every_frame_displaced_by_at_most_its_size(seed):
+    """Each frame moved at most 3 places from its own: reorder=3 emits all of them, in order."""
+    rng = random.Random(seed)
+    order = sorted(range(30), key=lambda j: j + rng.uniform(0, 3.5))
+    assert max(i - j for i, j in enumerate(order)) <= 3
+    sync = Synchronizer(TOPICS, reorder=3)
+    sets = feed(sync, frames_in_order(order)) + sync.drain()
+    assert [s.stamp_ns for s in sets] == [10 * j for j in range(30)]
+    assert sum(sync.drops.values()) == 0 and accounted(sync)
+
+
+def test_reorder_exact_drops_an_incomplete_set_once_a_newer_one_is_emitted():
+    sync = Synchronizer(["/a", "/b"], reorder=2)
+    feed(sync, [("/a", 10, None), ("/a", 20, None), ("/b", 20, None), ("/a", 30, None), ("/b", 30, None)])
+    assert sync.emitted == 0 and sync.held == 5 and not sync.drops  # 10 may still complete
+    assert [s.stamp_ns for s in feed(sync, [("/b", 10, None)])] == [10]  # it did: 3 complete, 2 held
+    assert [s.stamp_ns for s in feed(sync, [("/a", 15, None), ("/a", 40, None), ("/b", 40, None)])] == [20]
+    assert sync.drops == {"unmatched": 1}  # 15 is older than 20, which went out: it can never complete
+    feed(sync, [("/a", 50, None)])
+    assert [s.stamp_ns for s in sync.drain()] == [30, 40]
+    assert sync.flush() == 1 and sync.drops == {"unmatched": 1, "flushed": 1} and accounted(sync)
+    sync = Synchronizer(["/a", "/b"], reorder=2)
+    feed(sync, [("/a", 10, None), ("/a", 20, None), ("/b", 20, None), ("/b", 20, None)])
+    assert sync.drops == {"duplicate": 1}  # the stamp of a complete set held back
+    assert [s.stamp_ns for s in sync.drain()] == [20]
+    assert sync.drops == {"duplicate": 1, "unmatched": 1} and accounted(sync)
+
+
+def test_reorder_releases_complete_sets_past_the_age_bound():
+    sync = Synchronizer(["/a", "/b"], reorder=5, max_age_ns=25)
+    out = feed(sync, [(t, s, None) for s in (0, 10, 20, 30, 40) for t in ("/a", "/b")])
+    assert [s.stamp_ns for s in out] == [0, 10]  # older than 40 - 25: out, though reorder would hold them
+    assert [s.stamp_ns for s in sync.drain()] == [20, 30, 40] and accounted(sync)
+
+
+def test_reached_is_the_oldest_newest_stamp_of_the_topics():
+    sync = Synchronizer(["/a", "/b"])
+    feed(sync, [("/a", 10, None), ("/a", 30, None)])
+    assert sync.reached_ns is None
+    feed(sync, [("/b", 20, None)])
+    assert sync.reached_ns == 20
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"topics": []}, "non-empty"),
     ({"topics": ["/a", "/a"]}, "without repeats"),
@@ -182,6 +250,8 @@ def test_numpy_stamps_accepted():
     ({"topics": ["/a"], "epsilon_ns": 3}, "needs policy 'approximate'"),
     ({"topics": ["/a"], "queue_size": 0}, "queue_size 0"),
     ({"topics": ["/a"], "max_age_ns": -5}, "max_age_ns -5"),
+    ({"topics": ["/a"], "reorder": -1}, "reorder -1 must be >= 0"),
+    ({"topics": ["/a"], "policy": "approximate", "reorder": 10}, r"reorder 10 must be < queue_size 10"),
 ])
 def test_bad_configuration(kwargs, match):
     with pytest.raises(SyncError, match=match):

@@ -6,7 +6,10 @@ the same code the offline ``dytact process`` runs) to every camera's
 per-sequence inputs: each camera's ``camera_info`` and ``extrinsics`` and
 the ``/object/init_cloud``, transient_local when their publishers offer it
 (the player does; :func:`dytact_nodes.nodes.qos.subscription_qos`). Frames
-synchronized by stamp wait, in a buffer of ``buffer_frames``, until the
+synchronized by stamp are put in stamp order by a reorder buffer of
+``reorder_frames`` (a frame that completes after a newer one, up to that
+many frames late, still goes to the fitter in its place; a later one is
+dropped and counted), wait, in a buffer of ``buffer_frames``, until the
 per-sequence inputs have arrived, then go to a worker thread that fits each
 window (:class:`dytact_core.stream.StreamingFitter`, warm-started from the
 last) and publishes ``/dytact/surfels/hand``, ``/dytact/surfels/object``,
@@ -26,12 +29,14 @@ its first output it waits (at most ``output_wait`` seconds) until its
 publishers have matched the nodes that said they are ready to read them.
 
 End of stream: when ``/dytact/end_of_stream`` (std_msgs/Header from the
-player) has arrived and a frame with its stamp has been synchronized, or
+player) has arrived and every frame topic has delivered its stamp, or
 ``end_grace`` seconds after the signal and the last input without one (its
 last frame was dropped), or ``idle_timeout`` seconds without any input (0: never), the node
-flushes the last, partial window and publishes ``/dytact/fit/end_of_stream``
-(stamp = the last frame it published). A node that got no frame, or
-dropped any, says so in an ERROR and exits 1.
+releases the reorder buffer, flushes the last, partial window and publishes
+``/dytact/fit/end_of_stream`` (stamp = the last frame it published). A node
+that got no frame, or dropped any (incomplete, too late for the reorder
+buffer, pushed out of a full ``buffer_frames``), says so in an ERROR and
+exits 1.
 
 Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``window`` (>= 1), ``stride`` (0: = window), ``device``, ``mano_dir`` (''
@@ -40,7 +45,7 @@ Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off;
 auto: on when every camera has a mask topic), ``epsilon_ms`` (0: exact
 stamps), ``end_grace``, ``idle_timeout``, ``discovery_settle``,
-``buffer_frames``, ``output_wait``. They are read when the inputs are
+``buffer_frames``, ``reorder_frames``, ``output_wait``. They are read when the inputs are
 subscribed.
 """
 from __future__ import annotations
@@ -55,6 +60,7 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
 from ..msg.outputs import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SURFELS_HAND, SURFELS_OBJECT,
                            config_msg, progress_msg, progress_text)
+from ..stages.frames import QUEUE_FRAMES, REORDER_FRAMES
 from .base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
 
@@ -80,6 +86,8 @@ PARAMS = (
           at_least(0.0)),
     Param("buffer_frames", 64, "complete frames held while a per-sequence input (calibration, extrinsics, "
           "object cloud) is missing", at_least(1)),
+    Param("reorder_frames", REORDER_FRAMES, "frames a frame may complete late (published out of stamp order) "
+          "and still be fitted in its place; frames reach the fitter this many frames late", at_least(0)),
     Param("output_wait", 10.0, "seconds to wait, before the first output, for the readers that said they are ready",
           at_least(0.0)),
     Param("progress_period", 5.0, "seconds between progress lines (step, loss, PSNR, ETA) in the log and on "
@@ -124,7 +132,6 @@ class FitNode(DytactNode):
         self.end_stamp: int | None = None
         self.end_since = 0.0
         self.last_input = time.monotonic()
-        self.last_frame_stamp = -1
         self._discovered: tuple | None = None
         self._discovered_at = 0.0
         self._last_wait_log = 0.0
@@ -168,6 +175,10 @@ class FitNode(DytactNode):
     def check_together(self, values: dict[str, Any]) -> str | None:
         if values["stride"] > values["window"]:
             return f"parameter 'stride' must be <= window ({values['window']}), got {values['stride']}"
+        if values["epsilon_ms"] and values["reorder_frames"] >= QUEUE_FRAMES:
+            # Approximate matching holds the frames it reorders in its per-topic queues.
+            return (f"parameter 'reorder_frames' must be < {QUEUE_FRAMES} with epsilon_ms > 0, "
+                    f"got {values['reorder_frames']}")
         try:
             extra = json.loads(values["overrides"] or "{}")
         except json.JSONDecodeError as exc:
@@ -235,7 +246,8 @@ class FitNode(DytactNode):
 
         cfg = self.config()
         self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
-                                        buffer_frames=self.param("buffer_frames"), warn=self.get_logger().error)
+                                        buffer_frames=self.param("buffer_frames"),
+                                        reorder_frames=self.param("reorder_frames"), warn=self.get_logger().error)
         self.stage = FitStage(cfg, on_window=self._window_done,
                               on_progress=self._progress if self.param("progress_period") > 0 else None)
         subs = {}
@@ -273,7 +285,6 @@ class FitNode(DytactNode):
         if self.tf_pub is not None and not self._tf_sent:
             self._publish_tf_static()
         for frame, mano in frames:
-            self.last_frame_stamp = frame.stamp_ns
             self._work.put(("frame", frame, mano))
 
     def _on_end(self, msg: Any) -> None:
@@ -295,10 +306,12 @@ class FitNode(DytactNode):
         if waiting:
             self._log_wait(waiting)
         now = time.monotonic()
-        ended = self.end_stamp is not None and (self.last_frame_stamp >= self.end_stamp
+        # The last frame may still be in the reorder buffer: that every topic delivered its stamp is enough.
+        reached = self.assembler.sync.reached_ns
+        ended = self.end_stamp is not None and ((reached is not None and reached >= self.end_stamp)
                                                 or now - max(self.end_since, self.last_input)
                                                 > self.param("end_grace"))
-        idle = self.param("idle_timeout") and self.assembler.frames_out and \
+        idle = self.param("idle_timeout") and self.assembler.sync.received and \
             now - self.last_input > self.param("idle_timeout")
         if ended or idle:
             self._flushing = True
@@ -352,6 +365,9 @@ class FitNode(DytactNode):
                 why = []
                 if held:
                     why.append(f"{held} complete frame(s) never got {', '.join(missing)}")
+                if self.assembler.late_frames:
+                    why.append(f"{self.assembler.late_frames} frame(s) completed more than reorder_frames "
+                               f"({self.assembler.reorder_frames}) frames late")
                 waiting = self.assembler.waiting_for()
                 if waiting:
                     why.append(f"nothing arrived on {', '.join(waiting)}")

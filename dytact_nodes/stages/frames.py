@@ -1,6 +1,7 @@
 """Contract messages (CDR bytes) -> synchronized frames, MANO parameters, the cameras and the object cloud."""
 from __future__ import annotations
 
+import bisect
 from collections import Counter
 from typing import Any, Callable
 
@@ -14,6 +15,9 @@ from ..msg.convert import (camera_from_msgs, cloud_points, image_from_cdr, joint
 from ..msg.definitions import message_class
 from ..msg.sync import Synchronizer
 from .inputs import Inputs, input_type
+
+REORDER_FRAMES = 4  # frames a frame may complete late and still be fitted, in stamp order
+QUEUE_FRAMES = 64  # incomplete frames the synchronizer holds per topic
 
 
 class FrameAssembler:
@@ -29,37 +33,59 @@ class FrameAssembler:
     dropped (counted) and `warn` is called with a line that says what the
     frames wait for.
 
+    Frames come out in stamp order. A frame that completes out of order
+    (published 0, 3, 1, 4, 2) is put back in place by a reorder buffer of
+    `reorder_frames` (:class:`dytact_nodes.msg.sync.Synchronizer`'s
+    ``reorder``), so frames come out that many frames after they completed;
+    :meth:`finish` releases the rest. A frame later than that is dropped:
+    counted in :attr:`dropped_frames` and :attr:`late_frames`, with a `warn`
+    line.
+
     Parameters
     ----------
     inputs : the cameras, sides and masks to synchronize
     epsilon_ns : 0 matches frames by exact stamp, > 0 within epsilon (ns)
     queue_size : incomplete frames held per topic
     buffer_frames : complete frames held while a per-sequence input is missing (>= 1)
-    warn : called with a message when the buffer drops a frame
+    reorder_frames : frames a frame may complete late and still be fitted in order (>= 0;
+        with `epsilon_ns`, < `queue_size`)
+    warn : called with a message when a frame is dropped (buffer full, too late)
     """
 
-    def __init__(self, inputs: Inputs, epsilon_ns: int = 0, queue_size: int = 64, buffer_frames: int = 64,
-                 warn: Callable[[str], None] | None = None) -> None:
+    def __init__(self, inputs: Inputs, epsilon_ns: int = 0, queue_size: int = QUEUE_FRAMES, buffer_frames: int = 64,
+                 reorder_frames: int = REORDER_FRAMES, warn: Callable[[str], None] | None = None) -> None:
         if not inputs.cameras:
             raise ConfigError("FrameAssembler: no cameras to synchronize")
         if not inputs.sides:
             raise ConfigError("FrameAssembler: no tracked hand (/hand/<side>/mano) to synchronize")
         if int(buffer_frames) < 1:
             raise ConfigError(f"FrameAssembler: buffer_frames must be >= 1, got {buffer_frames}")
+        if int(reorder_frames) < 0:
+            raise ConfigError(f"FrameAssembler: reorder_frames must be >= 0, got {reorder_frames}")
+        if epsilon_ns and int(reorder_frames) >= queue_size:
+            raise ConfigError(f"FrameAssembler: reorder_frames must be < queue_size ({queue_size}) with epsilon_ns, "
+                              f"got {reorder_frames}")
         self.inputs = inputs
         self.buffer_frames = int(buffer_frames)
         self.warn = warn
         self.buffer_dropped = 0  # frames pushed out of a full buffer
+        self.reorder_frames = int(reorder_frames)
         self.sync = Synchronizer(inputs.frame_topics(), policy="approximate" if epsilon_ns else "exact",
-                                 epsilon_ns=epsilon_ns, queue_size=queue_size)
+                                 epsilon_ns=epsilon_ns, queue_size=queue_size, reorder=self.reorder_frames)
         self.extrinsics: dict[str, Any] = {}
         self.infos: dict[str, Any] = {}  # camera -> its first CameraInfo
         self.cloud: np.ndarray | None = None
         self.cameras: list | None = None
         self.heard: Counter[str] = Counter()  # messages received per topic
         self.dropped_frames = 0
+        self.late_frames = 0  # frames dropped for completing after a newer frame had left the reorder buffer
         self.frames_out = 0
         self._pending: set[int] = set()  # stamps seen but not in a frame yet
+        # Ascending: the stamps of the frames the synchronizer emitted, and of the frames counted as dropped
+        # (a late message of either is a duplicate or an already counted loss, not a new one).
+        self._emitted: list[int] = []
+        self._lost: list[int] = []
+        self._epsilon = int(epsilon_ns)
         self._last = -1  # stamp of the last frame out
         self._held: list = []  # synchronized sets waiting for calibration or the cloud
         self._camera_of = {camera_topics(c)[k]: c for c in inputs.cameras for k in ("extrinsics", "camera_info")}
@@ -102,9 +128,14 @@ class FrameAssembler:
                 msg = self._decode(topic, data)
                 stamp = stamp_to_ns(msg.header.stamp)
                 payload = joint_state_to_mano(msg, where=where) if topic.endswith("/mano") else msg
-            if stamp > self._last:
+            gate = self.sync.last_emitted
+            if gate is not None and stamp < gate:
+                self._count_late(stamp, gate)
+            elif stamp > self._last:
                 self._pending.add(stamp)
-            self._held += self.sync.add(topic, stamp, payload)
+            sets = self.sync.add(topic, stamp, payload)
+            self._emitted += [s.stamp_ns for s in sets]
+            self._held += sets
         elif topic == INIT_CLOUD:
             if self.cloud is None:
                 self.cloud = pointcloud_from_msg(self._decode(topic, data), where=where)
@@ -116,6 +147,22 @@ class FrameAssembler:
             self.extrinsics[self._camera_of[topic]] = self._decode(topic, data)
         self._bound()
         return self._release()
+
+    def _count_late(self, stamp: int, gate: int) -> None:
+        """A message older than the last frame out of the reorder buffer: a lost frame, unless its frame
+        went out already or was counted (within epsilon, for the approximate policy)."""
+        for known in (self._emitted, self._lost):
+            at = bisect.bisect_left(known, stamp - self._epsilon)
+            if at < len(known) and known[at] <= stamp + self._epsilon:
+                return
+        bisect.insort(self._lost, stamp)
+        self._pending.discard(stamp)
+        self.late_frames += 1
+        self.dropped_frames += 1
+        if self.warn:
+            self.warn(f"dropped the frame at {stamp} ns: it completed after the frame at {gate} ns had gone to "
+                      f"the fitter, more than {self.reorder_frames} frames late ({self.late_frames} so far; "
+                      "parameter reorder_frames holds more)")
 
     def _bound(self) -> None:
         """Drop the oldest complete frames beyond `buffer_frames` (they wait for a per-sequence input)."""
@@ -132,7 +179,12 @@ class FrameAssembler:
                           f"({self.buffer_dropped} so far; parameter buffer_frames holds more)")
 
     def finish(self) -> list[tuple[Any, dict]]:
-        """End of stream: frames still incomplete count as dropped; returns what became ready."""
+        """End of stream: the reorder buffer is released, frames still incomplete count as dropped; returns
+        what became ready."""
+        sets = self.sync.drain()
+        self._emitted += [s.stamp_ns for s in sets]
+        self._held += sets
+        self._bound()
         self.sync.flush()
         out = self._release()
         self.dropped_frames += len(self._pending)
@@ -165,7 +217,10 @@ class FrameAssembler:
             older = [p for p in self._pending if p < s.stamp_ns]
             self.dropped_frames += len(older)
             self._pending.difference_update(older)
-            self._pending.discard(s.stamp_ns)
+            for p in older:
+                bisect.insort(self._lost, p)
+            # Every stamp of the frame (they differ within epsilon for the approximate policy).
+            self._pending.difference_update(m.stamp_ns for m in s.messages.values())
             self._last = s.stamp_ns
             self.frames_out += 1
             out.append((Frame(stamp_ns=int(s.stamp_ns), images=images, masks=masks), mano))
