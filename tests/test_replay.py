@@ -13,8 +13,10 @@ from dytact_nodes.cli.demo import synthetic_bag
 from dytact_nodes.msg.frames import TF_STATIC
 from dytact_nodes.msg.outputs import (
     CONTACT_ACCUMULATED,
+    CONTACT_CONFIG,
     CONTACT_INSTANT,
     CONTACT_MARKERS,
+    FIT_CONFIG,
     OUTPUT_TOPICS,
     SURFELS_HAND,
     accumulated_from_msg,
@@ -130,6 +132,14 @@ def test_replay_matches_process(tmp_path, tiny_bag, ros_domain):
     with BagReader(tmp_path / "process.mcap") as a, BagReader(tmp_path / "replay.mcap") as b:
         (ta,), (tb,) = (list(r.messages([TF_STATIC])) for r in (a, b))
     assert bytes(ta.data) == bytes(tb.data) and ta.log_time_ns == tb.log_time_ns
+    # Both span the capture: the latched settings are logged at its first stamp, not at the wall clock
+    # (the recorder logged them 374 days after a capture made that long ago).
+    with BagReader(tiny_bag) as src, BagReader(tmp_path / "process.mcap") as a, \
+            BagReader(tmp_path / "replay.mcap") as b:
+        span = src.time_range()
+        assert a.time_range() == b.time_range() == span == (stamps[0], stamps[-1])
+        for r in (a, b):
+            assert [m.log_time_ns for m in r.messages([FIT_CONFIG, CONTACT_CONFIG])] == [stamps[0]] * 2
 
 
 def test_dropped_camera_frames_are_counted(tmp_path, tiny_bag, ros_domain):

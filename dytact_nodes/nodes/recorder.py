@@ -3,7 +3,12 @@
 Messages are received as CDR bytes and written in canonical form (exact
 size, zeroed padding, as :meth:`dytact_nodes.bag.mcap.BagWriter.write` does) at log time = the message's header
 stamp (the capture time; ``stamp`` parameter ``receive`` uses the arrival
-time instead). Every ``flush_period`` seconds the chunk in progress is
+time instead). A latched message without a header (the settings on
+``/dytact/fit/config`` and ``/dytact/contact/config``, which arrive before
+any frame) waits for the first stamped message and is logged at its stamp,
+the capture's start: at its arrival time, the bag would span the capture
+plus the months since it was made. Other messages without a header are
+logged at their arrival time. Every ``flush_period`` seconds the chunk in progress is
 closed and pushed to the file, so if the process is killed (even SIGKILL)
 the bag holds everything up to the last flush and
 :class:`~dytact_nodes.bag.mcap.BagReader` reads it by rebuilding the index from
@@ -116,6 +121,8 @@ class RecorderNode(DytactNode):
         self.end_since = 0.0
         self.done = self.finished
         self._lock = threading.Lock()
+        self._first_stamp: int | None = None  # of the first stamped message written
+        self._unstamped: list[tuple[str, bytes, int]] = []  # latched, header-less: (topic, CDR, arrival) each
         self._recorded: dict[str, Any] = {}
         self._pending = [t for t in self.topics]
         self._pending_log = time.monotonic()
@@ -198,18 +205,38 @@ class RecorderNode(DytactNode):
             return  # fit progress is for watching, not part of the result (and its timing varies)
         # DDS bytes may be over-long with uninitialized padding; store the canonical CDR (as BagWriter.write).
         data = canonical_cdr(msg, data)
-        stamp = _header_stamp(msg) if self.param("stamp") == "header" else None
-        if stamp is None:
-            stamp = time.time_ns()
+        by_header = self.param("stamp") == "header"
+        stamp = _header_stamp(msg) if by_header else None
         with self._lock:
             if self.writer.closed:
                 return
-            self.writer.write_raw(topic, data, stamp)
             if topic in CONFIG_METADATA:  # the settings also as a metadata record, where export looks
                 self.writer.add_metadata(CONFIG_METADATA[topic], {"json": str(msg.data)})
-            self.count += 1
-            self.last_stamp[topic] = max(stamp, self.last_stamp.get(topic, 0))
             self.last_message = time.monotonic()
+            if stamp is None and by_header and is_latched(topic):
+                if self._first_stamp is None:  # no capture stamp yet: it waits for the first one
+                    self._unstamped.append((topic, data, time.time_ns()))
+                    return
+                stamp = self._first_stamp
+            elif stamp is None:
+                stamp = time.time_ns()
+            elif self._first_stamp is None:
+                self._first_stamp = stamp
+                self._write_unstamped(stamp)
+            self._write(topic, data, stamp)
+
+    def _write(self, topic: str, data: bytes, stamp: int) -> None:
+        """One message to the bag (the lock is held)."""
+        self.writer.write_raw(topic, data, stamp)
+        self.count += 1
+        self.last_stamp[topic] = max(stamp, self.last_stamp.get(topic, 0))
+
+    def _write_unstamped(self, stamp: int | None) -> None:
+        """The latched header-less messages held so far, at `stamp` (None: their arrival times; the lock is
+        held)."""
+        for topic, data, arrival in self._unstamped:
+            self._write(topic, data, arrival if stamp is None else stamp)
+        self._unstamped = []
 
     def _on_end(self, msg: Any) -> None:
         self.end_stamp = stamp_to_ns(msg.stamp)
@@ -248,6 +275,8 @@ class RecorderNode(DytactNode):
 
     def close(self) -> None:
         with self._lock:
+            if not self.writer.closed:
+                self._write_unstamped(None)  # no stamped message came: their arrival time is all there is
             self._write_tf_static()
             self.writer.close()
 
