@@ -14,6 +14,7 @@ import pytest
 from dytact_nodes.bag.mcap import BagReader
 from dytact_nodes.cli.demo import synthetic_bag
 from dytact_nodes.msg.outputs import CONTACT_INSTANT
+from dytact_nodes.nodes.recorder import INTERRUPTED_METADATA
 from dytact_nodes.nodes.replay import node_command
 from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
 
@@ -290,8 +291,52 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
     with BagReader(out, strict=True) as r:
         stamps = [m.log_time_ns for m in r.messages([CONTACT_INSTANT])]
         assert r.skipped == {} or not r.skipped
+        mark = r.metadata()[INTERRUPTED_METADATA]
     assert 2 <= len(stamps) < 5 and stamps == sorted(stamps)
     assert np.all(np.diff(stamps) > 0)
+    assert mark["reason"] == "stopped before the end of stream (SIGINT)" and int(mark["messages"]) > 0
+
+
+QUIET_SHUTDOWN = ("Traceback", "never retrieved", "Failed to publish log message", "never awaited")
+
+
+@pytest.mark.parametrize("processes", [False, pytest.param(True, marks=pytest.mark.slow)],
+                         ids=["one-process", "processes"])
+def test_terminated_replay_exits_143_and_marks_the_bag_it_keeps(tmp_path, tiny_bag, ros_domain, processes):
+    """SIGTERM (what `timeout` and schedulers send): exit 143, a quiet shutdown, the partial bag readable and
+    marked as cut short in its metadata, and a rerun into it refused with a line that says why."""
+    out = tmp_path / "r_term.mcap"
+    cmd = [sys.executable, "-m", "dytact_nodes.cli", "replay", str(tiny_bag), "--out", str(out), "--preset", "tiny",
+           "--iterations", "30", "--window", "2", "--threads", "1", "--timeout", "300"]
+    log = tmp_path / "replay.log"
+    proc = _start(cmd + (["--processes"] if processes else []), log)
+
+    def recorded() -> int:
+        try:
+            with BagReader(out) as r:
+                return sum(1 for _ in r.messages([CONTACT_INSTANT]))
+        except Exception:
+            return 0
+
+    try:
+        _wait_for(lambda: recorded() >= 1 or proc.poll() is not None, 240, "the first contacts")
+        assert proc.poll() is None, log.read_text()
+    finally:
+        code = _stop(proc, signal.SIGTERM, timeout=60)
+    text = log.read_text()
+    assert code == 143, text
+    assert "dytact replay: interrupted (SIGTERM)" in text
+    assert not [m for m in QUIET_SHUTDOWN if m in text], text
+    with BagReader(out, strict=True) as r:
+        mark = r.metadata()[INTERRUPTED_METADATA]
+        assert 1 <= r.topics[CONTACT_INSTANT].count < 5
+    assert mark["reason"].startswith("stopped before the end of stream")
+    if not processes:  # the nodes run in replay's process: it knows the signal
+        assert mark["reason"] == "stopped before the end of stream (SIGTERM)"
+    rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert rerun.returncode == 2
+    assert f"{out}: output exists already: the partial bag of an interrupted run" in rerun.stderr
+    assert "remove it to rerun" in rerun.stderr
 
 
 @pytest.mark.parametrize("args, message", [

@@ -246,8 +246,8 @@ def test_terminated_process_leaves_no_output(tmp_path, tiny_bag):
     assert any(out.parent.iterdir()), "process never started writing"
     proc.send_signal(signal.SIGTERM)
     text, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 130, text
-    assert "interrupted" in text and "Traceback" not in text
+    assert proc.returncode == 143, text  # 128 + SIGTERM, as a shell reports it
+    assert "interrupted (SIGTERM)" in text and "Traceback" not in text
     assert list(out.parent.iterdir()) == []
 
 
@@ -274,10 +274,16 @@ def test_timed_out_replay_leaves_no_output(tmp_path, tiny_bag, ros_domain):
 
 
 @pytest.mark.slow
-def test_replay_processes_matches_process(tmp_path, tiny_bag, ros_domain):
+def test_replay_processes_matches_process(tmp_path, tiny_bag, ros_domain, capfd):
     process(tiny_bag, tmp_path / "process.mcap", _config(), log=lambda s: None)
+    capfd.readouterr()
     replay(tiny_bag, tmp_path / "replay.mcap", _config(), processes=True, timeout=TIMEOUT, log=lambda s: None)
     assert_same_contacts(tmp_path / "process.mcap", tmp_path / "replay.mcap")
+    # The node processes shut down quietly: the recorder's rclpy executor printed "The following exception
+    # was never retrieved: cannot use Destroyable because destruction was requested" at the end of most runs.
+    err = capfd.readouterr().err
+    assert not [m for m in ("Traceback", "never retrieved", "Failed to publish log message", "never awaited")
+                if m in err], err
 
 
 @pytest.mark.slow

@@ -41,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Stopped(KeyboardInterrupt):
-    """Raised by the command line's own SIGINT and SIGTERM handlers.
+    """Raised by the command line's own SIGINT and SIGTERM handlers; :attr:`signum` says which.
 
     Every ``except KeyboardInterrupt`` cleanup catches it. It is a subclass
     because CPython's exit path compares the exception type exactly: with a
@@ -49,9 +49,18 @@ class Stopped(KeyboardInterrupt):
     "killed by SIGINT" (-2) although :func:`main` had caught it and returned
     130 (tests/test_replay.py, run in a loop)."""
 
+    def __init__(self, signum: int = signal.SIGINT) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+
 
 def stop(signum: int, frame: object) -> None:
-    raise Stopped  # SIGTERM cleans up like Ctrl-C: no half-written output is left
+    raise Stopped(signum)  # SIGTERM cleans up like Ctrl-C: no half-written output is left
+
+
+def stop_signal(exc: BaseException) -> int:
+    """The signal an interrupt came from: a :class:`Stopped`'s, else SIGINT (Python's own Ctrl-C)."""
+    return getattr(exc, "signum", int(signal.SIGINT))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,6 +72,10 @@ def main(argv: list[str] | None = None) -> int:
             previous[signal.SIGINT] = signal.signal(signal.SIGINT, stop)
     try:
         return _run(argv)
+    except KeyboardInterrupt as exc:  # before a command started (its handler says more): while importing
+        signum = stop_signal(exc)
+        print(f"dytact: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
@@ -76,9 +89,11 @@ def _run(argv: list[str]) -> int:
     except DytactError as exc:
         print(f"dytact {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"dytact {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        # The shell's convention, 128 + the signal: 130 for Ctrl-C (SIGINT), 143 for SIGTERM.
+        signum = stop_signal(exc)
+        print(f"dytact {args.command}: interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum
     except ModuleNotFoundError as exc:
         top = (exc.name or "").split(".")[0]
         if top != "rclpy" and not top.endswith(("_msgs", "_interfaces")):

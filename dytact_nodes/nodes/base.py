@@ -8,8 +8,10 @@ start-up (an override) or on ``set_parameters`` alike.
 
 :func:`run_node` is the body of every node's ``main``: it removes ROS
 arguments before argparse, builds the node, spins a multi-threaded executor
-until Ctrl-C, SIGTERM or the node says it is finished, and always closes
-the node (flushing its output), destroys it and shuts rclpy down. Exit
+until Ctrl-C, SIGTERM or the node says it is finished, and always shuts
+down quietly (:func:`shut_down`: no callback runs once the node is closing,
+nothing is logged to a context that is gone), closes the node (flushing its
+output), destroys it and shuts rclpy down. Exit
 codes: 0 done (or stopped with Ctrl-C / SIGTERM), 1 the node finished but
 lost data or could not start the stream (:meth:`DytactNode.fail`: no frame,
 dropped frames, nodes that never became ready; logged as an ERROR), 2 bad
@@ -75,6 +77,7 @@ class DytactNode(Node):
         self.failure: str | None = None  # why the node's result is incomplete, if it is (exit 1)
         self.announcer = None
         self._outputs_matched = False  # see publish_outputs
+        self._callbacks_stopped = threading.Event()  # see stop_callbacks
         self.add_on_set_parameters_callback(self._validate)
         for p in params:
             default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
@@ -85,6 +88,35 @@ class DytactNode(Node):
                 description=p.description, dynamic_typing=floating,
                 additional_constraints=f"{type_name(p.default)}, default {p.default!r}"))
         self._cross_check({p.name: self.param(p.name) for p in params})
+
+    # -- callbacks that stop when the node does ----------------------------------------
+    def create_timer(self, timer_period_sec: float, callback: Callable[[], Any], *args: Any, **kwargs: Any) -> Any:
+        return super().create_timer(timer_period_sec, self._while_running(callback), *args, **kwargs)
+
+    def create_subscription(self, msg_type: Any, topic: str, callback: Callable[[Any], Any], *args: Any,
+                            **kwargs: Any) -> Any:
+        return super().create_subscription(msg_type, topic, self._while_running(callback), *args, **kwargs)
+
+    def _while_running(self, callback: Callable[..., Any]) -> Callable[..., Any]:
+        """`callback`, skipped once :meth:`stop_callbacks` was called or the context is shut down (SIGTERM).
+
+        The executor's thread pool may start a callback it took before the
+        node stopped; run on a destroyed node or a shut-down context it fails
+        ("cannot use Destroyable because destruction was requested", "Failed
+        to publish log message to rosout") on stderr at exit."""
+        import functools
+
+        @functools.wraps(callback)
+        def guarded(*args: Any) -> Any:
+            if self._callbacks_stopped.is_set() or not self.context.ok():
+                return None
+            return callback(*args)
+
+        return guarded
+
+    def stop_callbacks(self) -> None:
+        """Run no timer or subscription callback from now on (before :meth:`close`; see :func:`shut_down`)."""
+        self._callbacks_stopped.set()
 
     def param(self, name: str) -> Any:
         """A parameter's value (an unset string array reads as []; a float parameter given an int, a float)."""
@@ -277,15 +309,36 @@ def run_node(
         print(f"{prog}: error: {parameter_error(exc)}", file=sys.stderr)
         code = 2
     finally:
-        if node is not None:
-            node.close()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
+        shut_down([node] if node is not None else [], executor)
         if rclpy.ok():
             rclpy.shutdown()
     return code
+
+
+def shut_down(nodes: Sequence[DytactNode], executor: Any | None, wait: float = 5.0) -> None:
+    """Stop `nodes` quietly: no callback starts any more, the executor finishes those running (at most
+    `wait` seconds), then each node is closed (its output flushed, in the order given) and destroyed.
+
+    rclpy's MultiThreadedExecutor hands each ready callback to a thread
+    pool, and ``shutdown()`` leaves the pool alone: a callback queued there
+    started after it, on the guard condition ``shutdown()`` had destroyed,
+    and the recorder printed "The following exception was never retrieved:
+    cannot use Destroyable because destruction was requested" at exit. So
+    the pool is emptied first, while the guard condition is still there:
+    :meth:`DytactNode.stop_callbacks` makes what it still starts return at
+    once, and what runs is short. (Cancelling what it has not started
+    leaves rclpy's coroutines "never awaited" instead.)"""
+    for node in nodes:
+        node.stop_callbacks()
+    if executor is not None:
+        pool = getattr(executor, "_executor", None)  # rclpy offers no public way to this ThreadPoolExecutor
+        if pool is not None:
+            pool.shutdown(wait=True)
+        executor.shutdown(timeout_sec=wait)
+    for node in nodes:
+        node.close()
+    for node in nodes:
+        node.destroy_node()
 
 
 def parameter_error(exc: Exception) -> str:

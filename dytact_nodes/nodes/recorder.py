@@ -31,7 +31,11 @@ Once every topic is subscribed and each subscription has matched a
 publisher, the node says on ``/dytact/ready`` that it is ready
 (:mod:`dytact_nodes.nodes.ready`). Finishing at the end of stream with no
 message, or without the last frame (``end_grace`` ran out), is an ERROR
-and exit 1; the bag is closed and readable either way.
+and exit 1; the bag is closed and readable either way. With ``stop_on_end``,
+a recorder stopped before the end of stream (Ctrl-C, SIGTERM, ``dytact
+replay`` interrupted) marks its bag as incomplete with the metadata record
+``dytact_interrupted`` (:data:`INTERRUPTED_METADATA`: ``reason``,
+``messages``, ``last_stamp_ns``).
 """
 from __future__ import annotations
 
@@ -83,6 +87,8 @@ PARAMS = (
 )
 
 
+INTERRUPTED_METADATA = "dytact_interrupted"  # the metadata record of a bag whose stream was cut short
+
 _EXTRINSICS = re.compile(r"^/capture/([A-Za-z][A-Za-z0-9_]*)/extrinsics$")
 
 
@@ -120,6 +126,8 @@ class RecorderNode(DytactNode):
         self.end_stamp: int | None = None
         self.end_since = 0.0
         self.done = self.finished
+        self.stopped_by = ""  # what stopped the recording before the end of stream, for INTERRUPTED_METADATA
+        self._ended = False  # the end of stream came (or end_grace ran out): the bag is not cut short
         self._lock = threading.Lock()
         self._first_stamp: int | None = None  # of the first stamped message written
         self._unstamped: list[tuple[str, bytes, int]] = []  # latched, header-less: (topic, CDR, arrival) each
@@ -261,6 +269,7 @@ class RecorderNode(DytactNode):
         have_last = all(self.last_stamp.get(t, -1) >= self.end_stamp for t in frame_topics)
         quiet = now - max(self.last_message, self.end_since) >= self.param("settle")
         if (have_last and quiet) or now - max(self.last_message, self.end_since) > self.param("end_grace"):
+            self._ended = True
             self.close()
             done = f"recorded {self.count} messages to {self.writer.path}"
             if not self.count:
@@ -277,6 +286,11 @@ class RecorderNode(DytactNode):
         with self._lock:
             if not self.writer.closed:
                 self._write_unstamped(None)  # no stamped message came: their arrival time is all there is
+                if self.param("stop_on_end") and not self._ended:
+                    self.writer.add_metadata(INTERRUPTED_METADATA, {
+                        "reason": f"stopped before the end of stream ({self.stopped_by or 'the node was stopped'})",
+                        "messages": str(self.count),
+                        "last_stamp_ns": str(max(self.last_stamp.values(), default=0))})
             self._write_tf_static()
             self.writer.close()
 

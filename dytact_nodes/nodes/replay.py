@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -85,7 +86,10 @@ def replay(
     fails (a node that lost frames still passes the stream on; the summary
     counts them and names the nodes that reported it). The recorder writes `out` as
     it goes; a run that fails or times out removes it, so nothing blocks a
-    rerun, and one stopped with Ctrl-C keeps it, readable, with its summary.
+    rerun, and one stopped with Ctrl-C or SIGTERM keeps it, readable, with
+    its summary and the metadata record ``dytact_interrupted``
+    (:data:`dytact_nodes.nodes.recorder.INTERRUPTED_METADATA`) that says it
+    is cut short; a rerun into it is refused with a line that says so.
 
     Raises
     ------
@@ -99,6 +103,7 @@ def replay(
         if not math.isfinite(value) or value <= 0:
             raise ConfigError(f"replay: --{name} {value!r} must be a finite number > 0")
     out = Path(out)
+    refuse_interrupted(out)
     refuse_output(out)
 
     with BagReader(bag) as reader:
@@ -113,7 +118,7 @@ def replay(
         else:
             reported = _replay_one_process(params, timeout, log)
     except KeyboardInterrupt:
-        raise  # stopped on purpose: the recorder closed the bag, what it has stays readable
+        raise  # stopped on purpose: the recorder closed the bag, marked as cut short; what it has stays readable
     except Exception:
         # `out` did not exist before the run: whatever is there now is this run's partial bag.
         if out.is_dir() and not out.is_symlink():
@@ -126,13 +131,29 @@ def replay(
     return summary
 
 
+def refuse_interrupted(out: Path) -> None:
+    """An earlier replay into `out` that was interrupted left its partial bag: say so (its rerun cannot start)."""
+    from .recorder import INTERRUPTED_METADATA
+
+    if not out.is_file():
+        return
+    try:
+        with BagReader(out) as reader:
+            mark = reader.metadata().get(INTERRUPTED_METADATA)
+    except BagError:
+        return  # not a bag that says so: refuse_output names it
+    if mark is not None:
+        raise BagError(f"{out}: output exists already: the partial bag of an interrupted run "
+                       f"({mark.get('reason', '?')}, {mark.get('messages', '?')} messages); remove it to rerun")
+
+
 def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[str], None]) -> dict[str, str]:
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
     from dytact_core.errors import FitError
 
-    from .base import to_parameter
+    from .base import shut_down, to_parameter
     from .contact import ContactNode
     from .fit import FitNode
     from .player import PlayerNode
@@ -141,6 +162,7 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
     context = rclpy.Context()
     rclpy.init(context=context)
     nodes = []
+    recorder = None
     executor = None
     try:
         def overrides(p: dict) -> list:
@@ -173,14 +195,13 @@ def _replay_one_process(params: dict[str, dict], timeout: float, log: Callable[[
             if player.failure:
                 raise BagError(f"replay: {player.failure}")
         return {node.get_name(): node.failure for node in nodes if node.failure}
+    except KeyboardInterrupt as exc:
+        if recorder is not None:  # its bag says what cut it short
+            recorder.stopped_by = signal.Signals(getattr(exc, "signum", signal.SIGINT)).name
+        raise
     finally:
         # The recorder first: whatever happens to the others, its bag gets its summary.
-        for node in nodes:
-            node.close()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        for node in nodes:
-            node.destroy_node()
+        shut_down(nodes, executor)
         if context.ok():
             rclpy.shutdown(context=context)
 
@@ -242,8 +263,6 @@ def _stop(procs: Iterable[subprocess.Popen], grace: float = 5.0) -> None:
     SIGTERM, not SIGINT: a node stops on either the same way, but a replay
     started in the background by a shell has SIGINT ignored, and so do the
     nodes it starts."""
-    import signal
-
     procs = [p for p in procs if p.poll() is None]
     for p in procs:
         p.send_signal(signal.SIGTERM)
