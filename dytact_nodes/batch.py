@@ -560,14 +560,18 @@ def _write_report(report: BatchReport, out: Path) -> Path:
     return path
 
 
-def _connect(address: str | None, num_cpus: int | None) -> bool:
-    """Join or start Ray; True when this call started it (and must shut it down)."""
+def _connect(address: str | None, num_cpus: int | None) -> Callable[[], None] | None:
+    """Join or start Ray; returns what stops it when this call started it (None: it was running already).
+
+    A local cluster gets a watchdog (:mod:`dytact_nodes.watchdog`): should
+    the driver die without stopping it (``kill -9``), the watchdog stops the
+    cluster's processes, which Ray's agents would otherwise outlive."""
     try:
         import ray
     except ImportError:
         raise ConfigError("batch: Ray is not installed; install the extra: pip install 'dytact[ray]'") from None
     if ray.is_initialized():
-        return False
+        return None
     kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "warning"}
     if address is None:
         if num_cpus is not None:
@@ -576,12 +580,25 @@ def _connect(address: str | None, num_cpus: int | None) -> bool:
             kwargs["num_cpus"] = num_cpus
     else:
         kwargs["address"] = address
+    from . import watchdog
+
+    guard = watchdog.start() if address is None else None  # it follows what ray.init starts
+
+    def stop() -> None:
+        ray.shutdown()
+        if guard is not None:  # it stops what ray.shutdown left, and exits
+            guard.close()
+
     try:
         ray.init(**kwargs)
     except (ConnectionError, RuntimeError, ValueError) as exc:
+        if guard is not None:
+            guard.close()
         where = f"the Ray cluster at {address!r}" if address else "a local Ray cluster"
         raise ConfigError(f"batch: cannot start or join {where} ({exc})") from None
-    return True
+    if guard is not None:
+        guard.follow()  # the cluster's processes, known to the watchdog even if this one dies now
+    return stop
 
 
 def _error_text(exc: BaseException) -> str:
@@ -593,7 +610,7 @@ def _error_text(exc: BaseException) -> str:
 def _run(report: BatchReport, todo: list[CaptureStatus], out: Path, opts: dict, config: Any, res: Resources,
          chunk: int, overlap: int, address: str | None, num_cpus: int | None, max_retries: int,
          overwrite: bool, progress: bool, runner: Callable[..., dict]) -> None:
-    owned = _connect(address, num_cpus)
+    stop_cluster = _connect(address, num_cpus)
     import ray
 
     try:
@@ -672,8 +689,8 @@ def _run(report: BatchReport, todo: list[CaptureStatus], out: Path, opts: dict, 
         _cancel_all(pending, ray)
         raise
     finally:
-        if owned:
-            ray.shutdown()
+        if stop_cluster is not None:
+            stop_cluster()
 
 
 def _snapshot(tracker: Any, ray: Any) -> tuple[dict[str, int], dict[str, float], list[float]]:

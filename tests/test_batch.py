@@ -251,3 +251,46 @@ def test_a_run_killed_midway_resumes_with_the_unfinished_captures(cluster, captu
     assert not [p for p in out.iterdir() if p.name.endswith(".partial")]
     for name in NAMES[:2]:
         _same_fit(out / name, sequential[name])
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc (Linux)")
+def test_a_killed_driver_leaves_no_ray_process_behind(captures, tmp_path):
+    """kill -9 of the batch driver alone: every process of the local cluster it started goes with it,
+    the agents too (Ray's DashboardAgent and RuntimeEnvAgent outlived it, orphaned, before the watchdog)."""
+    from dytact_nodes import watchdog
+
+    proc = subprocess.Popen([sys.executable, "-m", "dytact_nodes.cli", "batch", str(captures["c0"]), "--out",
+                             str(tmp_path / "fits"), "--num-cpus", "1", "--quiet", *FIT_ARGS],
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    started: set = set()
+    try:
+        me = {(proc.pid, watchdog.process_table()[proc.pid][1])}
+        deadline = time.monotonic() + 120
+        while not any("ray::RuntimeEnvAgent" in _cmdline(p) for p, _ in started):
+            assert proc.poll() is None and time.monotonic() < deadline, "the local cluster never came up"
+            time.sleep(0.2)
+            started = watchdog.refresh(me, watchdog.process_table()) - me
+        assert any("ray::DashboardAgent" in _cmdline(p) for p, _ in started)
+        proc.kill()  # the driver only, by its id
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 20
+        left = watchdog.alive(started, watchdog.process_table())
+        while left and time.monotonic() < deadline:
+            time.sleep(0.2)
+            left = watchdog.alive(left, watchdog.process_table())
+        assert not left, [_cmdline(p) for p, _ in left]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid, _ in watchdog.alive(started, watchdog.process_table()):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)

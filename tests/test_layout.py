@@ -11,9 +11,9 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-# dytact_nodes' subpackages (and the batch module), lowest first: a module imports
+# dytact_nodes' subpackages (and the watchdog and batch modules), lowest first: a module imports
 # from its own layer and the layers before it, never from one after it.
-LAYERS = ("msg", "bag", "stages", "nodes", "batch", "cli")
+LAYERS = ("msg", "bag", "stages", "nodes", "watchdog", "batch", "cli")
 
 
 def _modules(package: str) -> dict[str, Path]:
