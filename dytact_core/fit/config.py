@@ -116,6 +116,9 @@ class FitConfig:
     retrack : fractions of a window's steps at which every frame's object pose is
         chosen again from its current pose and the poses carried from the
         previous frame, by the training images (default (0.3, 0.6); () = never)
+    retrack_search : when re-tracking, refine each frame's chosen pose by a local search
+        of steps this size (metres) and half of it, shifted along and turned
+        about the world axes, kept where the training images agree (0: none)
     cameras_per_step : cameras rendered per step (0 = all); a random subset each step
     image_scale : resize factor applied to the capture's images before fitting
     coarse_steps, coarse_scale : the first `coarse_steps` steps of each window
@@ -198,6 +201,7 @@ class FitConfig:
     object_follow_distance: float = 0.01
     use_object_track: bool = True
     retrack: tuple[float, ...] = (0.3, 0.6)
+    retrack_search: float = 0.0
     cameras_per_step: int = 0
     image_scale: float = 1.0
     coarse_steps: int = 0
@@ -264,6 +268,9 @@ class FitConfig:
                               f"{self.hand_readout!r}")
         if not (0.0 <= self.readout_extent < float("inf")):
             raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
+        if not 0.0 <= self.retrack_search < 0.1:
+            raise ConfigError(f"FitConfig: field 'retrack_search' must be in [0, 0.1) metres, got "
+                              f"{self.retrack_search!r}")
         if not 0.0 <= self.readout_offset < self.tau:
             raise ConfigError(f"FitConfig: field 'readout_offset' must be in [0, tau={self.tau}), got "
                               f"{self.readout_offset!r}")

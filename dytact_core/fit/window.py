@@ -45,6 +45,7 @@ from dytact_core.losses import (
 )
 from dytact_core.render import rasterize
 from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultStrategy, matrix_to_quat, slice_info
+from dytact_core.surfels.rotations import normalize_quat, quat_to_matrix
 
 # 2: numpy's RNG state is stored as a tensor, so checkpoints load with weights_only.
 CHECKPOINT_VERSION = 2
@@ -409,6 +410,9 @@ def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> No
     is too large for the photometric gradients to undo (they move a pose by
     a few millimetres in a fit). With opaque, aligned hands the images tell
     the candidates apart much better.
+
+    With FitConfig.retrack_search > 0, each frame's chosen pose is then
+    refined by :func:`search_object_pose`, before the next frame carries it on.
     """
     cfg = state.config
     for j in range(max(start, 1), stop):
@@ -416,7 +420,57 @@ def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> No
         for k, obj in enumerate(state.model.objects):
             init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True,
                              track=data.track_pose(j) if k == 0 else None)
+            if cfg.retrack_search > 0:
+                search_object_pose(obj, j, score, cfg.retrack_search)
     _clear_pose_moments(state)
+
+
+@torch.no_grad()
+def search_object_pose(obj, frame: int, score: Callable[[], float], step: float, levels: int = 2) -> int:
+    """Refine `frame`'s object pose by a greedy local search; returns the moves kept.
+
+    At each level (step, step / 2, ...), the pose is shifted by +-step along
+    the world axes and turned about them through the object's centre by the
+    angle that moves its surfels by about `step` (metres); every move that
+    lowers `score` (the image error at `frame`) is kept. Gradients move a
+    pose by a few millimetres over a whole fit, so a pose that went astray by
+    more is only found again by trying.
+    """
+    means = obj.params["means"]
+    radius = float((means - means.mean(0)).norm(dim=1).pow(2).mean().sqrt().clamp_min(1e-3))
+    best = score()
+    kept = 0
+    for level in range(levels):
+        s = step / 2 ** level
+        for axis in range(3):
+            for sign in (1.0, -1.0):
+                for turn in (False, True):
+                    q0, t0 = obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone()
+                    vec = torch.zeros(3, dtype=torch.float64)
+                    vec[axis] = sign * (s / radius if turn else s)
+                    if turn:
+                        R = quat_to_matrix(normalize_quat(q0)).double()
+                        centre = R @ means.mean(0).double() + t0.double()
+                        Rm = _axis_angle_matrix(vec)
+                        obj.pose_quats[frame] = matrix_to_quat(Rm @ R).to(q0)
+                        obj.pose_trans[frame] = (Rm @ (t0.double() - centre) + centre).to(t0)
+                    else:
+                        obj.pose_trans[frame] = t0 + vec.to(t0)
+                    err = score()
+                    if err < best:
+                        best, kept = err, kept + 1
+                    else:
+                        obj.pose_quats[frame], obj.pose_trans[frame] = q0, t0
+    return kept
+
+
+def _axis_angle_matrix(vec: Tensor) -> Tensor:  # [3] -> [3, 3], Rodrigues
+    angle = float(vec.norm())
+    if angle == 0.0:
+        return torch.eye(3, dtype=vec.dtype)
+    k = vec / angle
+    K = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=vec.dtype)
+    return torch.eye(3, dtype=vec.dtype) + math.sin(angle) * K + (1.0 - math.cos(angle)) * (K @ K)
 
 
 # Pose candidates are scored on at most this many training views at half
