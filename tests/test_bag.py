@@ -524,6 +524,9 @@ def test_more_refused_inputs(tmp_path, monkeypatch):
     (d / "metadata.yaml").write_text("just: [unbalanced\n")
     with pytest.raises(BagError, match="metadata.yaml: not rosbag2 metadata"):
         BagReader(d)
+    (d / "metadata.yaml").write_text("a: " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(BagError, match=r"metadata.yaml: not rosbag2 metadata \(nested too deeply to parse\)"):
+        BagReader(d)
     path = write_bag(tmp_path / "ok.mcap", sample_messages(1))
 
     def refuse(*args, **kwargs):
@@ -660,3 +663,11 @@ def test_cli_recover(tmp_path, good_bag, monkeypatch, capsys):
     assert "bad magic" in capsys.readouterr().err
     assert not (tmp_path / "m.mcap").exists() and not (tmp_path / "j.mcap").exists()
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
+def test_bag_info_reads_nested_qos_text_as_unparsable():
+    from dytact_nodes.cli.bag import _qos_summary
+
+    assert _qos_summary("[" * 100_000 + "]" * 100_000) == "unparsable"
+    assert _qos_summary("- {reliability: reliable, durability: volatile, history: keep_last, depth: 10}") == \
+        "reliable, volatile, keep_last 10"

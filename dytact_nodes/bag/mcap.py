@@ -502,8 +502,10 @@ class BagReader:
             try:
                 info = yaml.safe_load(meta.read_text())["rosbag2_bagfile_information"]
                 names = info["relative_file_paths"]
-            except (yaml.YAMLError, KeyError, TypeError) as exc:
+            except (yaml.YAMLError, KeyError, TypeError, UnicodeDecodeError) as exc:
                 raise BagError(f"{meta}: not rosbag2 metadata ({exc!s:.200})") from None
+            except RecursionError:  # PyYAML composes nested collections recursively
+                raise BagError(f"{meta}: not rosbag2 metadata (nested too deeply to parse)") from None
             if info.get("storage_identifier", "mcap") != "mcap":
                 raise BagError(f"{meta}: storage_identifier {info.get('storage_identifier')!r}, "
                                "only 'mcap' is supported")

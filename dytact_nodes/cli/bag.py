@@ -120,7 +120,7 @@ def _qos_summary(qos: str) -> str:
         profiles = yaml.safe_load(qos) or []
         return "; ".join(f"{p.get('reliability')}, {p.get('durability')}, {p.get('history')} {p.get('depth')}"
                          for p in profiles) or "-"
-    except (yaml.YAMLError, AttributeError, TypeError):
+    except (yaml.YAMLError, AttributeError, TypeError, RecursionError):
         return "unparsable"
 
 
