@@ -163,3 +163,26 @@ def test_training_psnr_is_the_psnr_of_the_pooled_views():
     health = fit_health(result.state.model, data, range(5), config)
     assert health["training_psnr"] == pytest.approx(result.health["training_psnr"])
     assert health["foreground"] == "masks"
+
+
+def test_health_names_a_frame_whose_object_pose_went_astray():
+    from dytact_core.fit.window import render_views
+
+    capture = generate_capture(_tiny())
+    config = preset("tiny", iterations=10)
+    result = estimate_contacts(capture, config, progress=False)
+    data = FitData.from_capture(capture, config)
+    model = result.state.model
+    # Targets the model explains up to a little noise (about 40 dB), so one frame's error stands out.
+    gen = torch.Generator().manual_seed(0)
+    for j in range(5):
+        render = render_views(model, j, data.viewmats, data.Ks, 64, 64)
+        data.images[j] = render + 0.01 * torch.randn(render.shape, generator=gen)
+    before = fit_health(model, data, range(5), config)
+    assert min(before["frame_psnr"]) > 35 and not any("frames [" in w for w in before["warnings"])
+    with torch.no_grad():
+        model.objects[0].pose_trans[3] += torch.tensor([0.02, 0.0, 0.0])
+    after = fit_health(model, data, range(5), config)
+    assert after["frame_psnr"][3] < before["frame_psnr"][3] - 3
+    assert after["frame_psnr"][:3] == before["frame_psnr"][:3]
+    assert any(w.startswith("frames [3] render more than 3 dB worse") for w in after["warnings"]), after["warnings"]

@@ -11,6 +11,8 @@ it and says so in plain words:
 - ``training_psnr``: PSNR (dB) of the fitted model's renders, composited as
   the fit composites them, against the fit's own targets, over every
   training camera of the frames checked;
+- ``frame_psnr``: the same per frame, the per-frame residual: a frame whose
+  object (or hand) pose went astray renders worse than its neighbours;
 - ``hand_offset_mm``: per hand, the mean distance (mm) between the
   corrected hand mesh and the tracked one over those frames;
 - ``foreground``: what told the fit the foreground from the background
@@ -33,23 +35,34 @@ from dytact_core.fit.window import FitData, render_views
 # a clean fit reaches 30-40 dB on its own views, one whose surfels spread over an
 # unmodelled background about 7 dB.
 MIN_TRAINING_PSNR = 20.0
+# A frame this far (dB) below the median frame renders what its cameras saw much worse than
+# the others: a lost object track (a pose centimetres off) costs several dB in its frames.
+MAX_FRAME_PSNR_DROP = 3.0
 # The tracker is off by millimetres (5-8 mm mean vertex error on the synthetic
 # captures); a correction of centimetres means the fit followed something else.
 MAX_HAND_OFFSET_MM = 15.0
 
 
+def _psnr(mse: float) -> float:
+    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
+
+
 @torch.no_grad()
-def training_psnr(model: DyTactModel, data: FitData, frames: Sequence[int], config: FitConfig) -> float:
-    """PSNR (dB) of the model's renders of `frames` against `data`'s targets, all cameras pooled."""
-    se, n = 0.0, 0
+def frame_errors(model: DyTactModel, data: FitData, frames: Sequence[int], config: FitConfig) -> list[float]:
+    """Per frame of `frames`, the mean squared error of the model's renders against `data`'s
+    targets over every training camera."""
+    out = []
     for j in frames:
         render = render_views(model, j, data.viewmats, data.Ks, data.width, data.height, config.background,
                               config.backend, config.convention, data.backgrounds)
-        target = data.images[j].to(render)
-        se += float(((render - target) ** 2).sum())
-        n += target.numel()
-    mse = se / max(n, 1)
-    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
+        out.append(float(((render - data.images[j].to(render)) ** 2).mean()))
+    return out
+
+
+def training_psnr(model: DyTactModel, data: FitData, frames: Sequence[int], config: FitConfig) -> float:
+    """PSNR (dB) of the model's renders of `frames` against `data`'s targets, all cameras pooled."""
+    errors = frame_errors(model, data, frames, config)
+    return _psnr(float(np.mean(errors)) if errors else 0.0)
 
 
 @torch.no_grad()
@@ -66,7 +79,9 @@ def hand_offsets_mm(model: DyTactModel, frames: Sequence[int]) -> dict[str, floa
 def fit_health(model: DyTactModel, data: FitData, frames: Sequence[int], config: FitConfig) -> dict:
     """The checks of the module docstring over `frames`, as a JSON-ready dict."""
     frames = list(frames)
-    psnr = training_psnr(model, data, frames, config)
+    errors = frame_errors(model, data, frames, config)
+    psnr = _psnr(float(np.mean(errors)) if errors else 0.0)
+    per_frame = [_psnr(e) for e in errors]
     offsets = hand_offsets_mm(model, frames)
     warnings = []
     if data.foreground == "none":
@@ -76,13 +91,21 @@ def fit_health(model: DyTactModel, data: FitData, frames: Sequence[int], config:
     if psnr < MIN_TRAINING_PSNR:
         warnings.append(f"training-view PSNR is {psnr:.1f} dB (below {MIN_TRAINING_PSNR:.0f}): the fit does not "
                         "explain its own images, and its contacts may be worse than the tracked mesh's")
+    if len(per_frame) >= 3:
+        median = float(np.median(per_frame))
+        bad = [j for j, p in zip(frames, per_frame) if p < median - MAX_FRAME_PSNR_DROP]
+        if bad:
+            warnings.append(f"frames {bad} render more than {MAX_FRAME_PSNR_DROP:.0f} dB worse than the median frame "
+                            f"({median:.1f} dB): the object's or a hand's pose there may have gone astray")
     for side, mm in offsets.items():
         if mm > MAX_HAND_OFFSET_MM:
             warnings.append(f"the corrected {side} hand lies {mm:.1f} mm (mean) from the tracked one (above "
                             f"{MAX_HAND_OFFSET_MM:.0f}): the fit moved it far from the tracker")
-    return {"training_psnr": psnr, "hand_offset_mm": offsets, "foreground": data.foreground,
+    return {"training_psnr": psnr, "frame_psnr": per_frame, "hand_offset_mm": offsets,
+            "foreground": data.foreground,
             "background": data.background_source, "frames": [frames[0], frames[-1]] if frames else [],
             "warnings": warnings}
 
 
-__all__ = ["MAX_HAND_OFFSET_MM", "MIN_TRAINING_PSNR", "fit_health", "hand_offsets_mm", "training_psnr"]
+__all__ = ["MAX_FRAME_PSNR_DROP", "MAX_HAND_OFFSET_MM", "MIN_TRAINING_PSNR", "fit_health", "frame_errors",
+           "hand_offsets_mm", "training_psnr"]
