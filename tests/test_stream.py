@@ -35,7 +35,10 @@ def _stream(capture, cfg):
 
 @pytest.mark.parametrize("pose_refine", [False, True])
 def test_stream_matches_offline(capture, pose_refine):
-    cfg = preset("tiny", iterations=6, window=3, stride=2, threads=1, hand_pose_refine=pose_refine)
+    # The solid background: with background_model "images" and no plates, a stream estimates each
+    # camera's background from the frames it has (test_process_plates covers the plates).
+    cfg = preset("tiny", iterations=6, window=3, stride=2, threads=1, hand_pose_refine=pose_refine,
+                 background_model="solid")
     offline = estimate_contacts(capture, cfg, progress=False)
     fitter, results, arrivals = _stream(capture, cfg)
     # Windows (0,3) (2,5) (4,6): frames become final when the next window starts.

@@ -201,7 +201,7 @@ class FitConfig:
     object_follow_distance: float = 0.01
     use_object_track: bool = True
     retrack: tuple[float, ...] = (0.3, 0.6)
-    retrack_search: float = 0.0
+    retrack_search: float = 0.003
     cameras_per_step: int = 0
     image_scale: float = 1.0
     coarse_steps: int = 0
@@ -211,9 +211,9 @@ class FitConfig:
     readout: str = "disks"
     readout_extent: float = 1.0
     readout_min_opacity: float = 0.1
-    readout_offset: float = 0.0
+    readout_offset: float = 0.001
     hand_readout: str = "mesh"
-    vertex_values: str = "faces"
+    vertex_values: str = "corners"
     lr: LearningRates = field(default_factory=LearningRates)
     losses: LossWeights = field(default_factory=LossWeights)
     density: DensityConfig = field(default_factory=DensityConfig)
@@ -223,8 +223,8 @@ class FitConfig:
     seed: int = 0
     threads: int = 0
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    background_model: str = "solid"
-    mask_tolerance: int = 0
+    background_model: str = "images"
+    mask_tolerance: int = 2
     log_every: int = 10
 
     def __post_init__(self) -> None:
