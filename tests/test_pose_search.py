@@ -64,3 +64,60 @@ def test_retrack_search_is_checked():
     assert preset("tiny", retrack_search=0.002).retrack_search == 0.002
     with pytest.raises(ConfigError, match="'retrack_search' must be in"):
         preset("tiny", retrack_search=-0.001)
+
+
+def test_retracking_searches_only_frames_whose_error_jumps(monkeypatch):
+    from dataclasses import replace
+
+    from dytact_core.fit import FitData
+    from dytact_core.fit.window import render_views, retrack_objects
+    from dytact_core.pipeline import estimate_contacts
+    from dytact_core.synth import SynthConfig, generate_capture
+
+    capture = generate_capture(SynthConfig(frames=6, views=2, heldout_views=0, width=96, height=96, supersample=1,
+                                           object_points=300))
+    config = preset("tiny", iterations=10, retrack_search=0.003)
+    state = estimate_contacts(capture, config, progress=False).state
+    data = FitData.from_capture(capture, config)
+    # Targets the model explains (up to a little noise): no frame's error jumps.
+    gen = torch.Generator().manual_seed(0)
+    for j in range(6):
+        render = render_views(state.model, j, data.viewmats, data.Ks, 96, 96)
+        data.images[j] = render + 0.002 * torch.randn(render.shape, generator=gen)
+    obj = state.model.objects[0]
+    poses = obj.pose_trans.detach().clone(), obj.pose_quats.detach().clone()
+
+    def retrack(search: float) -> tuple[torch.Tensor, torch.Tensor]:
+        state.config = replace(state.config, retrack_search=search)
+        retrack_objects(state, data, 0, 6)
+        return obj.pose_trans.detach().clone(), obj.pose_quats.detach().clone()
+
+    def restore(trans: torch.Tensor) -> None:
+        with torch.no_grad():
+            obj.pose_trans.copy_(trans)
+            obj.pose_quats.copy_(poses[1])
+
+    plain = retrack(0.0)
+    restore(poses[0])
+    searched = retrack(0.003)
+    assert torch.equal(plain[0], searched[0]) and torch.equal(plain[1], searched[1])
+    # Frame 5 pushed 9 mm off, with the candidate poses out of the way (each frame keeps its own):
+    # its error jumps, so it and no other frame is searched, and the search lowers its error.
+    import dytact_core.fit.window as window
+
+    searched_frames = []
+
+    def spy(obj, frame, score, step, **kw):
+        searched_frames.append(frame)
+        return search_object_pose(obj, frame, score, step, **kw)
+
+    monkeypatch.setattr(window, "init_object_pose", lambda *args, **kwargs: None)
+    monkeypatch.setattr(window, "search_object_pose", spy)
+    shifted = poses[0].clone()
+    shifted[5] += torch.tensor([0.009, 0.0, 0.0])
+    restore(shifted)
+    error = window._image_error(state.model, data, 5, state.config)
+    before = error()
+    trans, _ = retrack(0.003)
+    assert searched_frames == [5]
+    assert error() < before and torch.equal(trans[:5], poses[0][:5])

@@ -201,7 +201,7 @@ class FitConfig:
     object_follow_distance: float = 0.01
     use_object_track: bool = True
     retrack: tuple[float, ...] = (0.3, 0.6)
-    retrack_search: float = 0.003
+    retrack_search: float = 0.0
     cameras_per_step: int = 0
     image_scale: float = 1.0
     coarse_steps: int = 0

@@ -411,37 +411,59 @@ def retrack_objects(state: FitState, data: FitData, start: int, stop: int) -> No
     a few millimetres in a fit). With opaque, aligned hands the images tell
     the candidates apart much better.
 
-    With FitConfig.retrack_search > 0, each frame's chosen pose is then
-    refined by :func:`search_object_pose`, before the next frame carries it on.
+    With FitConfig.retrack_search > 0, a frame whose image error, after the
+    choice, is over SUSPECT_ERROR_RATIO times the median of the window's
+    frames before it (a jump: its pose went astray) has its pose refined by
+    :func:`search_object_pose` before the next frame carries it on. Frames
+    that render as well as their predecessors are left alone: a search on
+    them only chases noise (on a sphere, whose turns barely change its
+    images, it spun the object's texture out of line: held-out PSNR 29.2 ->
+    26.7 dB).
     """
     cfg = state.config
+    errors: list[float] = []
     for j in range(max(start, 1), stop):
         score = _image_error(state.model, data, j, cfg)
         for k, obj in enumerate(state.model.objects):
             init_object_pose(state.model, obj, j, cfg.object_follow_distance, score, keep_current=True,
                              track=data.track_pose(j) if k == 0 else None)
-            if cfg.retrack_search > 0:
+        err = score()
+        if cfg.retrack_search > 0 and len(errors) >= 2 and err > SUSPECT_ERROR_RATIO * float(np.median(errors)):
+            for obj in state.model.objects:
                 search_object_pose(obj, j, score, cfg.retrack_search)
+            err = score()
+        errors.append(err)
     _clear_pose_moments(state)
 
 
+# A frame whose image error jumps past this multiple of the earlier frames' median is
+# suspected of a lost pose and searched (FitConfig.retrack_search).
+SUSPECT_ERROR_RATIO = 1.25
+
+
 @torch.no_grad()
-def search_object_pose(obj, frame: int, score: Callable[[], float], step: float, levels: int = 2) -> int:
+def search_object_pose(obj, frame: int, score: Callable[[], float], step: float, levels: int = 2,
+                       passes: int = 4) -> int:
     """Refine `frame`'s object pose by a greedy local search; returns the moves kept.
 
     At each level (step, step / 2, ...), the pose is shifted by +-step along
     the world axes and turned about them through the object's centre by the
     angle that moves its surfels by about `step` (metres); every move that
-    lowers `score` (the image error at `frame`) is kept. Gradients move a
-    pose by a few millimetres over a whole fit, so a pose that went astray by
-    more is only found again by trying.
+    lowers `score` (the image error at `frame`) is kept, and the level is
+    tried again, up to `passes` times, while a pass keeps a move (so a pose
+    can travel about passes x 1.5 x step). Gradients move a pose by a few
+    millimetres over a whole fit, so a pose that went astray by more is only
+    found again by trying.
     """
     means = obj.params["means"]
     radius = float((means - means.mean(0)).norm(dim=1).pow(2).mean().sqrt().clamp_min(1e-3))
     best = score()
     kept = 0
-    for level in range(levels):
-        s = step / 2 ** level
+    for level in range(levels * passes):
+        if level % passes and not moved:
+            continue  # this level's last pass kept nothing: on to the next level
+        moved = False
+        s = step / 2 ** (level // passes)
         for axis in range(3):
             for sign in (1.0, -1.0):
                 for turn in (False, True):
@@ -458,7 +480,7 @@ def search_object_pose(obj, frame: int, score: Callable[[], float], step: float,
                         obj.pose_trans[frame] = t0 + vec.to(t0)
                     err = score()
                     if err < best:
-                        best, kept = err, kept + 1
+                        best, kept, moved = err, kept + 1, True
                     else:
                         obj.pose_quats[frame], obj.pose_trans[frame] = q0, t0
     return kept
