@@ -5,7 +5,8 @@ every foreground mask eroded or dilated by up to 2 px, fitted with the cpu
 preset's settings at fewer steps. DyTact's accumulated contact must beat the
 tracked mesh's (both baselines, rendered and per-vertex F1) by a margin:
 `bench/accuracy_margin.py` measures the gains over several capture and
-fitting seeds, which is where the test's margin comes from.
+fitting seeds, which is where the test's margin comes from (see
+tests/test_accuracy.py).
 """
 from __future__ import annotations
 

@@ -118,7 +118,7 @@ def test_fit_data_uses_the_plates_and_the_whole_image():
     # The targets are the captured images, background included: nothing is masked away.
     np.testing.assert_allclose(data.images[3, 1].numpy(), capture.frames[3].images[1] / 255.0, atol=1e-6)
     assert data.mask_weights is not None and float(data.mask_weights.min()) == 0.0
-    solid = FitData.from_capture(capture, preset("tiny"))
+    solid = FitData.from_capture(capture, preset("tiny", background_model="solid", mask_tolerance=0))
     assert solid.backgrounds is None and solid.foreground == "masks" and solid.mask_weights is None
     # A render over black put in front of the background: alpha 0 shows the plate, alpha 1 the render.
     colors, alphas = torch.zeros(2, 64, 64, 3), torch.zeros(2, 64, 64, 1)
@@ -132,12 +132,12 @@ def test_without_masks_or_plates_the_background_comes_from_the_frames():
     capture = generate_capture(_tiny(background="texture", masks=False))
     data = FitData.from_capture(capture, preset("tiny", background_model="images"))
     assert data.masks is None and data.background_source == "frames" and data.foreground == "frames"
-    assert FitData.from_capture(capture, preset("tiny")).foreground == "none"
+    assert FitData.from_capture(capture, preset("tiny", background_model="solid")).foreground == "none"
 
 
 def test_health_warns_about_a_fit_without_foreground_information():
     capture = generate_capture(_tiny(background="texture", masks=False))
-    result = estimate_contacts(capture, preset("tiny", iterations=10), progress=False)
+    result = estimate_contacts(capture, preset("tiny", iterations=10, background_model="solid"), progress=False)
     health = result.health
     assert health["foreground"] == "none" and health["background"] == "solid"
     assert any("without foreground information" in w for w in health["warnings"])
@@ -149,7 +149,7 @@ def test_health_warns_about_a_fit_without_foreground_information():
 
 def test_training_psnr_is_the_psnr_of_the_pooled_views():
     capture = generate_capture(_tiny())
-    config = preset("tiny", iterations=5)
+    config = preset("tiny", iterations=5, background_model="solid")
     result = estimate_contacts(capture, config, progress=False)
     data = FitData.from_capture(capture, config)
     from dytact_core.fit.window import render_views
@@ -169,7 +169,7 @@ def test_health_names_a_frame_whose_object_pose_went_astray():
     from dytact_core.fit.window import render_views
 
     capture = generate_capture(_tiny())
-    config = preset("tiny", iterations=10)
+    config = preset("tiny", iterations=10, background_model="solid")
     result = estimate_contacts(capture, config, progress=False)
     data = FitData.from_capture(capture, config)
     model = result.state.model
