@@ -42,10 +42,10 @@ dytact_contact:
     readout_min_opacity: 0.1
     # hand side of the readout: the fitted hand mesh or the hand surfels
     hand_readout: mesh
-    # a vertex's contact: the mean over its faces, or the value at the vertex (corners, with hand_readout mesh)
-    vertex_values: faces
+    # a vertex's contact: the value at the vertex (corners, with hand_readout mesh), or the mean over its faces
+    vertex_values: corners
     # metres taken off every readout distance (>= 0, below tau)
-    readout_offset: 0.0
+    readout_offset: 0.001
     # seconds to wait for the last frame after the fitting node's end of stream and the last surfels
     end_grace: 2.0
     # seconds to wait, before the first output, for the readers that said they are ready

@@ -85,11 +85,13 @@ def test_contact_stage_from_messages_equals_the_library(tiny_capture, hand_reado
     from dytact_core.stream import hand_meshes, surfel_arrays
     from dytact_nodes.msg.outputs import hand_mesh_msg
 
-    cfg = preset("tiny", hand_readout=hand_readout)
+    values = "corners" if hand_readout == "mesh" else "faces"  # corners need the mesh's samples
+    cfg = preset("tiny", hand_readout=hand_readout, vertex_values=values)
     model = init_state(tiny_capture, cfg).model
     frames = range(tiny_capture.num_frames)
     instant, acc = model_contacts(model, frames, tiny_capture.stamps_ns, cfg.tau, config=cfg)
-    stage = ContactStage(cfg.tau, readout=cfg.readout, hand_readout=hand_readout)
+    stage = ContactStage(cfg.tau, readout=cfg.readout, hand_readout=hand_readout, vertex_values=values,
+                         readout_offset=cfg.readout_offset)
     assert stage.inputs[-1] == ("/dytact/hand/mesh" if hand_readout == "mesh" else "/dytact/surfels/object")
     for j in frames:
         stamp = int(tiny_capture.stamps_ns[j])
@@ -119,7 +121,7 @@ def test_contact_stage_mesh_readout_needs_the_mesh(surfels):
 def test_contact_stage_matches_direct_computation(surfels, readout):
     """The contact node's contacts from clouds equal instant_contacts on the model's arrays."""
     rng = np.random.default_rng(1)
-    stage = ContactStage(tau=0.004, readout=readout, hand_readout="surfels")
+    stage = ContactStage(tau=0.004, readout=readout, hand_readout="surfels", vertex_values="faces", readout_offset=0.0)
     verts, faces = canonical_hand("right")
     acc = {s: ContactAccumulator(faces, len(verts), s) for s in ("left", "right")}
     objects = np.concatenate([surfels["object0"]["positions"], surfels["object1"]["positions"]])
@@ -456,3 +458,17 @@ def test_the_recorder_knows_the_type_of_every_output_topic():
 
     assert "/dytact/hand/mesh" in OUTPUT_TOPICS
     assert set(OUTPUT_TOPICS) <= set(OUTPUT_TYPES)
+
+
+def test_contact_stage_defaults_are_the_fit_config_readout():
+    """A contact node started with its defaults reads contacts the way the library does."""
+    from dytact_core.fit import FitConfig
+    from dytact_nodes.nodes.contact import PARAMS
+    from dytact_nodes.nodes.wiring import ARGUMENTS
+
+    cfg, settings = FitConfig(), ContactStage().settings()
+    node = {p.name: p.default for p in PARAMS}
+    launch = {a.name: a.default for a in ARGUMENTS}
+    for key in ("tau", "readout", "readout_extent", "readout_min_opacity", "hand_readout", "vertex_values",
+                "readout_offset"):
+        assert settings[key] == getattr(cfg, key) == node[key] == launch[key], key

@@ -265,7 +265,7 @@ class FitConfig:
                               f"{self.vertex_values!r}")
         if self.vertex_values == "corners" and self.hand_readout != "mesh":
             raise ConfigError(f"FitConfig: field 'vertex_values' 'corners' needs hand_readout 'mesh', got "
-                              f"{self.hand_readout!r}")
+                              f"{self.hand_readout!r} (with the surfel readout set vertex_values=faces)")
         if not (0.0 <= self.readout_extent < float("inf")):
             raise ConfigError(f"FitConfig: field 'readout_extent' must be finite and >= 0, got {self.readout_extent!r}")
         if not 0.0 <= self.retrack_search < 0.1:

@@ -49,9 +49,9 @@ PARAMS = (
     Param("readout_min_opacity", 0.1, "object surfels fainter than this are left out (>= 0)", at_least(0.0)),
     Param("hand_readout", "mesh", "hand side of the readout: the fitted hand mesh or the hand surfels",
           one_of("mesh", "surfels")),
-    Param("vertex_values", "faces", "a vertex's contact: the mean over its faces, or the value at the vertex "
-          "(corners, with hand_readout mesh)", one_of("faces", "corners")),
-    Param("readout_offset", 0.0, "metres taken off every readout distance (>= 0, below tau)", at_least(0.0)),
+    Param("vertex_values", "corners", "a vertex's contact: the value at the vertex (corners, with hand_readout "
+          "mesh), or the mean over its faces", one_of("faces", "corners")),
+    Param("readout_offset", 0.001, "metres taken off every readout distance (>= 0, below tau)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the fitting node's end of stream and the "
           "last surfels",
           at_least(0.0)),

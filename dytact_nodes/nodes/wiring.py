@@ -74,8 +74,8 @@ ARGUMENTS = (
     Argument("readout_extent", 1.0, "disk radius in standard deviations of the surfel"),
     Argument("readout_min_opacity", 0.1, "object surfels fainter than this are left out"),
     Argument("hand_readout", "mesh", "hand side of the readout: mesh (the fitted hand mesh) | surfels"),
-    Argument("vertex_values", "faces", "a vertex's contact: faces (mean over its faces) | corners (at the vertex)"),
-    Argument("readout_offset", 0.0, "metres taken off every readout distance (>= 0, below tau)"),
+    Argument("vertex_values", "corners", "a vertex's contact: corners (at the vertex) | faces (mean over its faces)"),
+    Argument("readout_offset", 0.001, "metres taken off every readout distance (>= 0, below tau)"),
 )
 _BY_NAME = {a.name: a for a in ARGUMENTS}
 _TRUE, _FALSE = {"true", "1", "yes", "on"}, {"false", "0", "no", "off"}

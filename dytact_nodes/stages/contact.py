@@ -41,7 +41,7 @@ class ContactStage:
 
     def __init__(self, tau: float = 0.004, hand_model: str = "procedural", mano_dir: str | None = None,
                  readout: str = "disks", readout_extent: float = 1.0, readout_min_opacity: float = 0.1,
-                 hand_readout: str = "mesh", vertex_values: str = "faces", readout_offset: float = 0.0) -> None:
+                 hand_readout: str = "mesh", vertex_values: str = "corners", readout_offset: float = 0.001) -> None:
         if not tau > 0:
             raise ConfigError(f"contact stage: tau must be positive, got {tau}")
         if readout not in ("centres", "disks"):
@@ -50,7 +50,7 @@ class ContactStage:
             raise ConfigError(f"contact stage: hand_readout must be 'mesh' or 'surfels', got {hand_readout!r}")
         if vertex_values not in ("faces", "corners") or (vertex_values == "corners" and hand_readout != "mesh"):
             raise ConfigError(f"contact stage: vertex_values must be 'faces' or (with hand_readout 'mesh') "
-                              f"'corners', got {vertex_values!r}")
+                              f"'corners', got {vertex_values!r} with hand_readout {hand_readout!r}")
         if not 0.0 <= readout_offset < tau:
             raise ConfigError(f"contact stage: readout_offset must be in [0, tau={tau}), got {readout_offset!r}")
         self.hand_readout = hand_readout
