@@ -24,9 +24,11 @@ from dytact_core.synth import SynthConfig, generate_capture  # noqa: E402
 from dytact_nodes.batch import fit_many, fit_options, run_capture  # noqa: E402
 from dytact_nodes.cli import main  # noqa: E402
 
-# Windows of 2 frames, so a chunk's windows are warm-started in order; 3 steps each.
-FIT_ARGS = ["--preset", "tiny", "--iterations", "3", "--window", "2"]
-OPTIONS = fit_options("tiny", iterations=3, window=2)
+# Windows of 2 frames, so a chunk's windows are warm-started in order; 3 steps each. The solid
+# background: an estimated one depends on the frames a chunk sees, and the first chunk is compared
+# with the sequential fit exactly.
+FIT_ARGS = ["--preset", "tiny", "--iterations", "3", "--window", "2", "--set", "background_model=solid"]
+OPTIONS = fit_options("tiny", {"background_model": "solid"}, iterations=3, window=2)
 NAMES = ("c0", "c1", "c2")
 
 

@@ -76,7 +76,7 @@ def test_the_pipeline_readout_is_the_diagnosis_readout(capture, model, hand_read
     # and the diagnosis's per-frame maps (mesh_contact_map for the mesh).
     from dytact_core.pipeline import model_contacts
 
-    cfg = preset("tiny", hand_readout=hand_readout)
+    cfg = preset("tiny", hand_readout=hand_readout, vertex_values="corners" if hand_readout == "mesh" else "faces")
     instant, acc = model_contacts(model, range(capture.num_frames), capture.stamps_ns, cfg.tau, config=cfg)
     maps = oracle_maps(capture, model, cfg, readouts=(oracle, "DyTact"))
     for side, a in acc.items():

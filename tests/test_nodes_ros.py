@@ -315,8 +315,12 @@ def test_terminated_replay_exits_143_and_marks_the_bag_it_keeps(tmp_path, tiny_b
     proc = _start(cmd + (["--processes"] if processes else []), log)
 
     def recorded() -> int:
+        # The recorder writes a staging sibling of `out`, renamed to `out` when the run ends.
+        live = list(tmp_path.glob(".r_term.mcap.*.partial/r_term.mcap"))
+        if not live:
+            return 0
         try:
-            with BagReader(out) as r:
+            with BagReader(live[0]) as r:
                 return sum(1 for _ in r.messages([CONTACT_INSTANT]))
         except Exception:
             return 0

@@ -63,15 +63,16 @@ def _bag(path, capture, move_to_end=(), replace=None):
 
 
 def _assemble(bag):
+    """The assembler over a bag: its frames, and after each message (topic, frames out so far)."""
     with BagReader(bag) as r:
         a = FrameAssembler(bag_inputs(r))
-        frames, held = [], []
+        frames, trace = [], []
         for m in r.messages(a.inputs.all_topics()):
             got = a.add(m.topic, m.data)
             frames += got
-            held.append(a.held_frames)
+            trace.append((m.topic, len(frames)))
         frames += a.finish()
-    return a, frames, held
+    return a, frames, trace
 
 
 def _windows(out):
@@ -110,9 +111,10 @@ def test_bag_with_a_plate_for_one_camera_only_is_refused(tmp_path, plate_capture
 
 def test_assembler_holds_frames_until_the_plates_arrive(tmp_path, plate_capture):
     late = {camera_topics(c.name)["background"] for c in plate_capture.cameras}
-    a, frames, held = _assemble(_bag(tmp_path / "late.mcap", plate_capture, move_to_end=late))
+    a, frames, trace = _assemble(_bag(tmp_path / "late.mcap", plate_capture, move_to_end=late))
     assert a.inputs.backgrounds
-    assert max(held) == plate_capture.num_frames  # every frame waited for the plates
+    last_plate = max(i for i, (topic, _) in enumerate(trace) if topic in late)
+    assert trace[last_plate - 1][1] == 0  # every frame waited for the plates (held, or in the reorder buffer)
     assert [f.stamp_ns for f, _ in frames] == [int(s) for s in plate_capture.stamps_ns]
     assert a.dropped_frames == 0
     for got, want in zip(a.backgrounds, plate_capture.backgrounds):
@@ -219,7 +221,7 @@ def test_process_without_foreground_information_says_so(tmp_path, plate_bag, cap
             w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
     out = tmp_path / "out.mcap"
     code = main(["process", str(bare), "--out", str(out), "--preset", "tiny", "--iterations", "4", "--window", "3",
-                 "--stride", "2", "--threads", "1"])
+                 "--stride", "2", "--threads", "1", "--set", "background_model=solid"])
     captured = capsys.readouterr()
     assert code == 0
     assert f"WARNING: windows 1, 2: {NO_FOREGROUND}" in captured.err
