@@ -130,8 +130,12 @@ def test_fit_data_uses_the_plates_and_the_whole_image():
 
 def test_without_masks_or_plates_the_background_comes_from_the_frames():
     capture = generate_capture(_tiny(background="texture", masks=False))
-    data = FitData.from_capture(capture, preset("tiny", background_model="images"))
+    config = preset("tiny", background_model="images")
+    data = FitData.from_capture(capture, config)
     assert data.masks is None and data.background_source == "frames" and data.foreground == "frames"
+    result = estimate_contacts(capture, config.override(iterations=3), progress=False)
+    assert any(w.startswith("the fit ran without foreground information (no masks, no background plates): the "
+                            "background was estimated from the frames") for w in result.health["warnings"])
     assert FitData.from_capture(capture, preset("tiny", background_model="solid")).foreground == "none"
 
 

@@ -88,6 +88,11 @@ def fit_health(model: DyTactModel, data: FitData, frames: Sequence[int], config:
         warnings.append("the fit ran without foreground information (no masks, no background plates, "
                         "background_model 'solid'): its contacts can be far worse than the tracked mesh's; "
                         "give masks or plates, or set background_model=images")
+    elif data.foreground == "frames":
+        warnings.append("the fit ran without foreground information (no masks, no background plates): the "
+                        "background was estimated from the frames, and an object that stays still in most "
+                        "frames becomes part of it; its contacts can be worse than the tracked mesh's (on a "
+                        "cylinder grasp the object was lost); give masks or plates")
     if psnr < MIN_TRAINING_PSNR:
         warnings.append(f"training-view PSNR is {psnr:.1f} dB (below {MIN_TRAINING_PSNR:.0f}): the fit does not "
                         "explain its own images, and its contacts may be worse than the tracked mesh's")
