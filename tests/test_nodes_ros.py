@@ -264,6 +264,19 @@ def test_recorder_bag_survives_sigkill(tmp_path, tiny_bag, ros_domain):
     assert all(isinstance(m.msg, JointState) and len(m.msg.position) == 61 for m in msgs)
 
 
+def _staged_instants(out: Path) -> int:
+    """Instant-contact messages replay's recorder has written so far: it records into a staging
+    sibling of `out` (``.NAME.XXXX.partial/NAME``), renamed to `out` when the run ends."""
+    live = list(out.parent.glob(f".{out.name}.*.partial/{out.name}"))
+    if not live:
+        return 0
+    try:
+        with BagReader(live[0]) as r:
+            return sum(1 for _ in r.messages([CONTACT_INSTANT]))
+    except Exception:
+        return 0
+
+
 def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag, ros_domain):
     """Ctrl-C while the second window fits: the output bag is complete up to there and has its summary."""
     out = tmp_path / "out.mcap"
@@ -272,20 +285,9 @@ def test_stop_in_the_middle_of_a_window_leaves_a_readable_bag(tmp_path, tiny_bag
     log = tmp_path / "replay.log"
     proc = _start(cmd, log)
 
-    def instants() -> int:
-        # The recorder writes a staging sibling of `out`, renamed to `out` when the run ends.
-        live = list(tmp_path.glob(".out.mcap.*.partial/out.mcap"))
-        if not live:
-            return 0
-        try:
-            with BagReader(live[0]) as r:
-                return sum(1 for _ in r.messages([CONTACT_INSTANT]))
-        except Exception:
-            return 0
-
     try:
         # Windows of 2 frames, 30 steps each: the stop lands while the second window fits.
-        _wait_for(lambda: instants() >= 2 or proc.poll() is not None, 240, "the first window's contacts")
+        _wait_for(lambda: _staged_instants(out) >= 2 or proc.poll() is not None, 240, "the first window's contacts")
         assert proc.poll() is None, log.read_text()
     finally:
         code = _stop(proc, timeout=60)
@@ -314,19 +316,8 @@ def test_terminated_replay_exits_143_and_marks_the_bag_it_keeps(tmp_path, tiny_b
     log = tmp_path / "replay.log"
     proc = _start(cmd + (["--processes"] if processes else []), log)
 
-    def recorded() -> int:
-        # The recorder writes a staging sibling of `out`, renamed to `out` when the run ends.
-        live = list(tmp_path.glob(".r_term.mcap.*.partial/r_term.mcap"))
-        if not live:
-            return 0
-        try:
-            with BagReader(live[0]) as r:
-                return sum(1 for _ in r.messages([CONTACT_INSTANT]))
-        except Exception:
-            return 0
-
     try:
-        _wait_for(lambda: recorded() >= 1 or proc.poll() is not None, 240, "the first contacts")
+        _wait_for(lambda: _staged_instants(out) >= 1 or proc.poll() is not None, 240, "the first contacts")
         assert proc.poll() is None, log.read_text()
     finally:
         code = _stop(proc, signal.SIGTERM, timeout=60)

@@ -192,8 +192,13 @@ def test_fit_node_counts_a_frame_later_than_its_reorder_buffer_and_exits_1(tmp_p
                 proc.wait()
     stamps = _input_stamps(tiny_bag)
     assert fit.returncode == 1, text
-    assert f"dropped the frame at {stamps[2]} ns: it completed after the frame at {stamps[3]} ns" in text
-    assert "done: 4 frames, 1 dropped" in text and "1 frame(s) completed more than reorder_frames (1)" in text
+    assert "done: 4 frames, 1 dropped" in text, text
+    # Over DDS, frame 2 either completes after frames 3 and 4 (a late frame, named), or some of its
+    # messages arrive once the synchronizer has moved past its stamp (late messages, counted).
+    late_frame = (f"dropped the frame at {stamps[2]} ns: it completed after the frame at {stamps[3]} ns" in text
+                  and "1 frame(s) completed more than reorder_frames (1)" in text)
+    late_messages = "could not be synchronized" in text and "'late':" in text
+    assert late_frame or late_messages, text
 
 
 def test_process_refuses_to_overwrite(tmp_path, tiny_bag):
