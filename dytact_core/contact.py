@@ -355,6 +355,11 @@ def frame_maps(
 REDUCE_RULES = ("mean", "max", "corners")
 
 
+def vertex_rule(vertex_values: str) -> str:
+    """The :func:`frame_maps` rule of FitConfig.vertex_values: "corners" -> "corners", "faces" -> "mean"."""
+    return "corners" if vertex_values == "corners" else "mean"
+
+
 def _corner_maps(face_ids: np.ndarray, values: np.ndarray, faces: np.ndarray,
                  num_vertices: int) -> tuple[np.ndarray, np.ndarray]:
     """:func:`frame_maps` with reduce="corners": values (6F,) of :func:`face_samples` of faces (F, 3)."""

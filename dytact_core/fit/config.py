@@ -291,7 +291,9 @@ class FitConfig:
     @property
     def reduce(self) -> str:
         """The :func:`dytact_core.contact.frame_maps` rule of `vertex_values`."""
-        return "corners" if self.vertex_values == "corners" else "mean"
+        from dytact_core.contact import vertex_rule
+
+        return vertex_rule(self.vertex_values)
 
     def to_dict(self) -> dict:
         return asdict(self)

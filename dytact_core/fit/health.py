@@ -21,7 +21,6 @@ it and says so in plain words:
 """
 from __future__ import annotations
 
-import math
 from typing import Sequence
 
 import numpy as np
@@ -29,7 +28,7 @@ import torch
 
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel
-from dytact_core.fit.window import FitData, render_views
+from dytact_core.fit.window import FitData, _psnr, render_views
 
 # Below this training-view PSNR the model does not explain what its cameras saw:
 # a clean fit reaches 30-40 dB on its own views, one whose surfels spread over an
@@ -41,10 +40,6 @@ MAX_FRAME_PSNR_DROP = 3.0
 # The tracker is off by millimetres (5-8 mm mean vertex error on the synthetic
 # captures); a correction of centimetres means the fit followed something else.
 MAX_HAND_OFFSET_MM = 15.0
-
-
-def _psnr(mse: float) -> float:
-    return float("inf") if mse <= 0 else -10.0 * math.log10(mse)
 
 
 @torch.no_grad()

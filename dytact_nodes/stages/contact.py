@@ -73,14 +73,13 @@ class ContactStage:
                 "vertex_values": self.vertex_values, "readout_offset": self.readout_offset}
 
     def _accumulator(self, side: str):
-        from dytact_core.contact import ContactAccumulator
+        from dytact_core.contact import ContactAccumulator, vertex_rule
         from dytact_core.evaluate import canonical_hand
 
         if side not in self.accumulators:
             verts, faces = canonical_hand(side, self.hand_model, self.mano_dir)
             self.canonical[side] = verts
-            reduce = "corners" if self.vertex_values == "corners" else "mean"
-            self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side, reduce)
+            self.accumulators[side] = ContactAccumulator(faces, verts.shape[0], side, vertex_rule(self.vertex_values))
         return self.accumulators[side]
 
     @property
