@@ -8,7 +8,9 @@ import torch
 
 from dytact_core.errors import ConfigError
 from dytact_core.fit import FitData, preset
-from dytact_core.fit.background import boundary_weights, estimate_backgrounds, grow_masks, plate_backgrounds
+from dytact_core.fit.window import fit_window, init_state
+from dytact_core.fit.background import (boundary_weights, estimate_backgrounds, footprint_backgrounds, grow_masks,
+                                        plate_backgrounds)
 from dytact_core.fit.health import MIN_TRAINING_PSNR, fit_health, training_psnr
 from dytact_core.losses import mask_loss
 from dytact_core.pipeline import estimate_contacts
@@ -64,6 +66,62 @@ def test_estimate_without_masks_is_the_median_of_all_frames():
     assert est.known.all()
     # The square covers each pixel in at most 3 of 9 frames, so the median is the background.
     np.testing.assert_allclose(est.images, bg, atol=1e-7)
+
+
+def _scene_with_a_still_object(T: int = 9, C: int = 2, H: int = 20, W: int = 24, seed: int = 1):
+    """`_scene`'s moving square plus a square that never moves (an object left standing)."""
+    images, masks, bg = _scene(T, C, H, W, seed)
+    rng = np.random.default_rng(seed + 1)
+    still = np.zeros((C, H, W), dtype=bool)
+    still[:, 13:18, 15:21] = True
+    images[:, still] = rng.random((int(still.sum()), 3), dtype=np.float32)
+    masks = np.maximum(masks, still[None].astype(np.float32))
+    return images, masks, bg, still
+
+
+@pytest.mark.parametrize("margin", [0, 1, 2])
+def test_footprint_estimate_matches_the_pixel_by_pixel_median(margin):
+    images, masks, bg, still = _scene_with_a_still_object()
+    fallback = np.full(bg.shape, 0.5, dtype=np.float32)
+    est = footprint_backgrounds(images, masks > 0.5, margin, fallback)
+    med, known = _reference_estimate(images, masks, margin)
+    assert est.known.all() and est.source == "frames"
+    np.testing.assert_allclose(est.images[known], med[known], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(est.images[known], bg[known], atol=1e-7)
+    # The still square is in every frame: no frame shows what is behind it, so it is
+    # filled from the background around it, never left as the square's own colour.
+    assert not known[:, still[0]].any()
+    hidden = est.images[:, still[0]]
+    assert np.isfinite(hidden).all() and hidden.min() >= 0.0 and hidden.max() <= 1.0
+    square = images[0][:, still[0]]
+    assert np.abs(hidden - square).mean() > 0.1
+    # The median of all frames keeps the still square: the failure this estimate avoids.
+    np.testing.assert_allclose(estimate_backgrounds(images, None, 0).images[:, still[0]], square, atol=1e-7)
+
+
+def test_footprint_estimate_keeps_the_fallback_of_a_camera_never_seen_uncovered():
+    images, masks, bg, _ = _scene_with_a_still_object(C=2)
+    feet = masks > 0.5
+    feet[:, 1] = True  # camera 1 is covered everywhere in every frame
+    fallback = np.random.default_rng(3).random(bg.shape, dtype=np.float32)
+    est = footprint_backgrounds(images, feet, 1, fallback)
+    np.testing.assert_array_equal(est.images[1], fallback[1])
+    with pytest.raises(ConfigError, match="footprints must be"):
+        footprint_backgrounds(images, feet[:, :1], 1, fallback)
+
+
+def test_a_fit_without_masks_or_plates_estimates_its_background_outside_its_footprint():
+    capture = generate_capture(_tiny(background="texture", masks=False))
+    config = preset("tiny", background_model="images", iterations=4)
+    data = FitData.from_capture(capture, config)
+    before = data.backgrounds.clone()
+    T = capture.num_frames
+    fit_window(capture, (0, T), init_state(capture, config), data=data, progress=False)
+    assert not torch.equal(data.backgrounds, before)  # re-estimated during the fit
+    off = config.override(background_margin=0)
+    data_off = FitData.from_capture(capture, off)
+    fit_window(capture, (0, T), init_state(capture, off), data=data_off, progress=False)
+    assert torch.equal(data_off.backgrounds, before)  # margin 0: the median of all frames throughout
 
 
 def test_estimate_checks_shapes():

@@ -97,6 +97,46 @@ def estimate_backgrounds(images: np.ndarray, masks: np.ndarray | None, tolerance
     return Backgrounds(med, known, "frames")
 
 
+def footprint_backgrounds(images: np.ndarray, footprints: np.ndarray, margin: int,
+                          fallback: np.ndarray) -> Backgrounds:
+    """Each camera's background from frames whose foreground is where the model renders.
+
+    Without masks the median over all frames holds the hands and the object
+    wherever they stay put for half the frames (an object waiting to be
+    picked up, a hand holding it still), and the fit then has no reason to
+    cover them. The model's own render marks where they are: a pixel counts
+    as background in a frame when it lies more than `margin` pixels outside
+    that frame's footprint (the model's alpha over 0.5), so a render that is
+    off by a few pixels still keeps the scene's edge out of the estimate.
+    Pixels inside every frame's footprint are filled in from the known
+    background around them (the scene covers them throughout, so only the
+    render's translucent fringe sees them); a camera with no known pixel
+    keeps `fallback`.
+
+    Parameters
+    ----------
+    images : [F, C, H, W, 3] float32 in [0, 1], the frames fitted so far
+    footprints : [F, C, H, W] bool, where the model renders the scene in them
+    margin : pixels the footprints are grown by
+    fallback : [C, H, W, 3] the current estimate
+    """
+    if footprints.shape != images.shape[:-1]:
+        raise ConfigError(f"footprint_backgrounds: footprints must be {images.shape[:-1]}, got {footprints.shape}")
+    free = ~grow_masks(footprints.astype(np.float32), margin)
+    values = np.where(free[..., None], images, np.nan)
+    known = free.any(axis=0)  # [C, H, W]
+    med = fallback.astype(np.float32).copy()
+    med[known] = np.nanmedian(values[:, known], axis=0)
+    for c in range(med.shape[0]):
+        if known[c].all() or not known[c].any():
+            continue
+        holes = (~known[c]).astype(np.uint8)
+        img = np.clip(med[c] * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        filled = cv2.inpaint(img, holes, 3, cv2.INPAINT_TELEA).astype(np.float32) / 255.0
+        med[c][~known[c]] = filled[~known[c]]
+    return Backgrounds(med, np.ones(med.shape[:-1], dtype=bool), "frames")
+
+
 def plate_backgrounds(plates: list[np.ndarray], width: int, height: int) -> Backgrounds:
     """The capture's plates ((H0, W0, 3) uint8 per camera) resized to the fitting size."""
     out = []
@@ -108,4 +148,5 @@ def plate_backgrounds(plates: list[np.ndarray], width: int, height: int) -> Back
     return Backgrounds(images, np.ones(images.shape[:-1], dtype=bool), "plate")
 
 
-__all__ = ["Backgrounds", "boundary_weights", "estimate_backgrounds", "grow_masks", "plate_backgrounds"]
+__all__ = ["Backgrounds", "boundary_weights", "estimate_backgrounds", "footprint_backgrounds", "grow_masks",
+           "plate_backgrounds"]

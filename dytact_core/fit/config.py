@@ -169,16 +169,23 @@ class FitConfig:
         integer in [0, 2**32), which every generator seeded from it accepts
     threads : torch intra-op threads (0 = leave torch's default; at most MAX_THREADS)
     background : colour behind the surfels, the same as the masked targets'
-    background_model : what the renders are composited over: "solid" (default),
-        the `background` colour, against targets masked to it; or "images",
+    background_model : what the renders are composited over: "images" (default),
         each camera's background image, against the whole captured image: the
         capture's plates where it has them, else a per-pixel median over the
         frames where a pixel is background (by the masks grown by
-        `mask_tolerance` + 1 px; without masks, over all frames). Pixels no
-        frame shows as background keep the masked target
+        `mask_tolerance` + 1 px; without masks, see `background_margin`).
+        Pixels no frame shows as background keep the masked target. Or
+        "solid": the `background` colour, against targets masked to it
     mask_tolerance : pixels (at the fitting resolution) a foreground mask may be
         off: the silhouette term skips a band this wide either side of each
-        mask's boundary (default 0: none)
+        mask's boundary (0: none)
+    background_margin : without masks or plates, the background is estimated
+        from the frames alone: first the median over all frames, then, at the
+        start of each window and at each re-tracking step, again over the
+        frames fitted so far where the pixel lies more than this many pixels
+        (at the fitting resolution) outside the model's own render (its
+        footprint); pixels inside every frame's footprint are filled in from
+        their surroundings. 0: the median over all frames throughout
     log_every : progress-bar refresh period in steps
     """
 
@@ -225,6 +232,7 @@ class FitConfig:
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     background_model: str = "images"
     mask_tolerance: int = 2
+    background_margin: int = 6
     log_every: int = 10
 
     def __post_init__(self) -> None:
@@ -235,7 +243,7 @@ class FitConfig:
             if not value > 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be positive, got {value!r}")
         for name in ("window", "stride", "object_surfels", "cameras_per_step", "threads", "coarse_steps",
-                     "mask_tolerance"):
+                     "mask_tolerance", "background_margin"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"FitConfig: field {name!r} must be >= 0, got {getattr(self, name)!r}")
         # Upper bounds, checked before any work: past them a fit runs or allocates until it is killed.
