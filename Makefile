@@ -14,15 +14,18 @@ export ROS_DOMAIN_ID ?= $(shell shuf -i 1-100 -n 1)
 .PHONY: demo test test-slow bench clean
 
 $(VENV)/.created:
+	@echo "make: creating the virtual environment $(VENV) ($(PYTHON) -m venv)"
 	$(PYTHON) -m venv $(VENV)
 	touch $@
 
 # torch first and pinned: the CPU build; anything unpinned pulls a CUDA build.
 $(VENV)/.torch: $(VENV)/.created
+	@echo "make: installing torch 2.13.0 (the CPU build) and numpy into $(VENV); a few minutes on a fresh clone, quiet while pip works"
 	$(PIP) install torch==2.13.0 numpy 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import torch" && touch $@
 
 $(VENV)/.installed: $(VENV)/.torch pyproject.toml
+	@echo "make: installing dytact (editable) with its extras ros, test, hdf5, ray: ROS 2 Jazzy wheels, numba, scipy, opencv, ray..."
 	$(PIP) install -e ".[ros,test,hdf5,ray]" 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import dytact_core, dytact_nodes, rclpy, numba, smplx, ray" && touch $@
 
@@ -30,13 +33,16 @@ $(VENV)/.installed: $(VENV)/.torch pyproject.toml
 # reference on CPU. --no-deps: its torch requirement is unpinned, and the
 # reference needs none of its other dependencies; nothing is compiled.
 $(VENV)/.gsplat: $(VENV)/.installed
+	@echo "make: installing gsplat 1.5.3 (no dependencies) for the CPU parity test"
 	$(PIP) install --no-deps gsplat==1.5.3 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import gsplat.cuda._torch_impl_2dgs" && touch $@
 
 demo: $(VENV)/.installed
+	@echo "make: set-up done; running dytact demo (about 1.5 min on 2 cores)"
 	$(VENV)/bin/dytact demo
 
 test: $(VENV)/.gsplat
+	@echo "make: set-up done; running the test suite (pytest -q)"
 	$(PY) -m pytest -q
 
 test-slow: $(VENV)/.gsplat

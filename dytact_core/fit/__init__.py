@@ -1,33 +1,43 @@
-"""Fitting the DyTact model to a capture, window by window."""
+"""Fitting the DyTact model to a capture, window by window.
+
+The names below load on first use (PEP 562), not when the package is
+imported: ``dytact --help`` imports ``dytact_core.fit.cli`` to build its
+parser, and the modules here import torch, which takes seconds to load.
+"""
 from __future__ import annotations
 
-from dytact_core.fit.config import PRESETS, DensityConfig, FitConfig, LearningRates, apply_overrides, preset
-from dytact_core.fit.model import DyTactModel, Group, Scene
-from dytact_core.fit.window import (
-    FitData,
-    FitState,
-    fit_window,
-    init_state,
-    load_checkpoint,
-    render_views,
-    save_checkpoint,
-)
+import importlib
 
-__all__ = [
-    "PRESETS",
-    "DensityConfig",
-    "DyTactModel",
-    "FitConfig",
-    "FitData",
-    "FitState",
-    "Group",
-    "LearningRates",
-    "Scene",
-    "apply_overrides",
-    "fit_window",
-    "init_state",
-    "load_checkpoint",
-    "preset",
-    "render_views",
-    "save_checkpoint",
-]
+# Each public name -> the submodule that defines it.
+_EXPORTS = {
+    "PRESETS": "config",
+    "DensityConfig": "config",
+    "FitConfig": "config",
+    "LearningRates": "config",
+    "apply_overrides": "config",
+    "preset": "config",
+    "DyTactModel": "model",
+    "Group": "model",
+    "Scene": "model",
+    "FitData": "window",
+    "FitState": "window",
+    "fit_window": "window",
+    "init_state": "window",
+    "load_checkpoint": "window",
+    "render_views": "window",
+    "save_checkpoint": "window",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    globals()[name] = value  # later look-ups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -5,7 +5,8 @@ core's next to the code they drive (`dytact_core.fit.cli`...), the ROS
 layer's in this package (`dytact_nodes.cli.bag`, `.pipeline`, `.batch`).
 Those modules stay light at import time (heavy imports happen inside the
 handlers), so `dytact --help` is fast and core commands work even where ROS
-is broken.
+is broken: building the parser imports neither torch nor numpy, numba or
+rclpy (tests/test_cli_startup.py; timings in bench/cli_startup.py).
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import signal
 import sys
 import threading
 
+from dytact_core import __version__
 from dytact_core.errors import DytactError
 
 # Modules that add subcommands, in --help order.
@@ -34,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="dytact",
         description="DyTact: dynamic hand-object contact from multi-view video.",
     )
+    parser.add_argument("--version", action="version", version=f"dytact {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
