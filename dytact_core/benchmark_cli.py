@@ -23,13 +23,33 @@ def register(subparsers) -> None:
     e.add_argument("--views", type=int, default=8, help="training views per capture (default 8)")
     e.add_argument("--workers", type=int, default=2,
                    help="fits run at a time, each in its own process (default 2); the rows do not depend on it")
+    e.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], metavar="SEED",
+                   help="fitting seeds of the full method's row, one fit each (default 0 1 2)")
+    e.add_argument("--report-only", action="store_true",
+                   help="rewrite OUT/report.md from OUT/results.json without fitting")
     add_fit_options(e)
     e.set_defaults(func=run_eval)
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from dytact_core.errors import ConfigError
+
+    if args.report_only:
+        from dytact_core.benchmark import rewrite_report
+
+        if not (args.out / "results.json").is_file():
+            raise ConfigError(f"{args.out / 'results.json'}: no results to report (run the benchmark first)")
+        rewrite_report(args.out)
+        print(f"report: {args.out / 'report.md'}")
+        return 0
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
     from dytact_core.benchmark import default_cases, run_benchmark
 
-    run_benchmark(args.out, config_from_args(args), default_cases(args.frames, args.views), workers=args.workers)
+    config = config_from_args(args)
+    cases = default_cases(args.frames, args.views)
+    for case in cases:  # every capture's settings before the first is synthesized (--frames 5: the handover needs 7)
+        case.synth.validate()
+    run_benchmark(args.out, config, cases, seeds=tuple(args.seeds), workers=args.workers)
     print(f"report: {args.out / 'report.md'}")
     return 0

@@ -24,11 +24,16 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return out
 
 
-def add_fit_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every command that fits (fit, eval, demo, nodes)."""
+def add_fit_options(p: argparse.ArgumentParser, window: int | None = None) -> None:
+    """Options shared by every command that fits (fit, eval, demo, nodes).
+
+    `window`: the command's own frames per window, where it differs from the
+    presets' 0 (`process` and `replay` fit a stream in windows of 8); the
+    help states it, so it says what runs (tests/test_cli_help.py)."""
     p.add_argument("--preset", default="cpu", help="paper | cpu | tiny (default cpu)")
     p.add_argument("--iterations", type=int, default=None, help="steps per window (default: the preset's)")
-    p.add_argument("--window", type=int, default=None, help="frames per window, 0 = all (default 0)")
+    p.add_argument("--window", type=int, default=window,
+                   help=f"frames per window, 0 = all (default {0 if window is None else window})")
     p.add_argument("--stride", type=int, default=None, help="frames between window starts (default: window)")
     p.add_argument("--mano-dir", default=None, help="folder with MANO_*.pkl (uses the official MANO model)")
     p.add_argument("--device", default=None, help="torch device (default cpu)")

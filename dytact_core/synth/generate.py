@@ -175,8 +175,10 @@ class SynthConfig:
             raise ConfigError(f"synth: field 'object' is {self.object!r}, expected one of {OBJECT_NAMES}")
         if self.scenario not in SCENARIOS:
             raise ConfigError(f"synth: field 'scenario' is {self.scenario!r}, expected one of {SCENARIOS}")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
-            raise ConfigError(f"synth: field 'seed' must be a non-negative integer, got {self.seed!r}")
+        from dytact_core.synth.scenario import PHASES, split_frames
+
+        names, weights = PHASES[self.scenario]
+        split_frames(self.frames, weights, names)  # refuses fewer frames than phases, before any work
         self._validate_realism()
 
     def _validate_realism(self) -> None:

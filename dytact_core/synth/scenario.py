@@ -212,6 +212,14 @@ class Motion:
     phases: list[str]
 
 
+# Each scenario's phases and their shares of the frames; a capture needs a frame per phase.
+PHASES = {
+    "grasp": (("approach", "close", "hold", "release", "retreat"), (4, 3, 5, 2, 2)),
+    "handover": (("right approach", "right close", "carry", "left approach", "left close", "right release",
+                  "finish"), (3, 2, 3, 2, 2, 2, 2)),
+}
+
+
 def split_frames(total: int, weights: list[float], names: list[str]) -> list[int]:
     """Distribute `total` frames over phases in proportion to `weights`, at least one each."""
     if total < len(weights):
@@ -277,8 +285,8 @@ def _open_to(g: Grasp, f: float) -> np.ndarray:
 
 def grasp_motion(planner: GraspPlanner, shape, T: int) -> Motion:
     """Single right hand: approach, close, lift and rotate, put down, release, retreat."""
-    names = ["approach", "close", "hold", "release", "retreat"]
-    n_app, n_close, n_hold, n_rel, n_ret = split_frames(T, [4, 3, 5, 2, 2], names)
+    names, weights = PHASES["grasp"]
+    n_app, n_close, n_hold, n_rel, n_ret = split_frames(T, list(weights), list(names))
     rest = table_pose(shape)
     g = planner.plan(rest, _TOP_APPROACH, _TOP_FORWARD)
     a = _TOP_APPROACH / np.linalg.norm(_TOP_APPROACH)
@@ -314,8 +322,8 @@ def grasp_motion(planner: GraspPlanner, shape, T: int) -> Motion:
 
 def handover_motion(planners: dict[str, GraspPlanner], shape, T: int) -> Motion:
     """Right hand picks the object up and lifts it; the left hand takes it from below and lowers it."""
-    names = ["right approach", "right close", "carry", "left approach", "left close", "right release", "finish"]
-    counts = split_frames(T, [3, 2, 3, 2, 2, 2, 2], names)
+    names, weights = PHASES["handover"]
+    counts = split_frames(T, list(weights), list(names))
     rest = table_pose(shape)
     gR = planners["right"].plan(rest, _TOP_APPROACH, _TOP_FORWARD)
     aR = _TOP_APPROACH / np.linalg.norm(_TOP_APPROACH)

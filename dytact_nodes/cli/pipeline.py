@@ -22,6 +22,9 @@ NODES = {
 }
 
 
+WINDOW = 8  # frames per window of `replay` and `process`: a stream is fitted as its frames arrive
+
+
 def _pipeline_options(p: argparse.ArgumentParser) -> None:
     from dytact_core.fit.cli import add_fit_options
 
@@ -32,7 +35,7 @@ def _pipeline_options(p: argparse.ArgumentParser) -> None:
                    "and tiny; fix it to compare runs)")
     p.add_argument("--allow-drops", action="store_true",
                    help="exit 0 even when input frames never reach the output (default: exit 1)")
-    add_fit_options(p)
+    add_fit_options(p, window=WINDOW)
 
 
 def register(subparsers) -> None:
@@ -45,14 +48,14 @@ def register(subparsers) -> None:
     p.add_argument("--processes", action="store_true", help="one process per node")
     p.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1)")
     p.add_argument("--timeout", type=float, default=3600.0, help="give up after this many seconds")
-    p.set_defaults(func=run_replay, window_default=8)
+    p.set_defaults(func=run_replay)
 
     p = subparsers.add_parser(
         "process", help="run the DyTact pipeline over a bag offline (no DDS)",
         description="Read the bag directly, fit it window by window and write the same topics as "
                     "`dytact replay` to OUT.mcap. Deterministic for a fixed --seed and --threads.")
     _pipeline_options(p)
-    p.set_defaults(func=run_process, window_default=8)
+    p.set_defaults(func=run_process)
 
     p = subparsers.add_parser(
         "node", help="run one DyTact ROS node (play, fit, contact, record)",
@@ -90,8 +93,6 @@ def register(subparsers) -> None:
 def _config(args: argparse.Namespace):
     from dytact_core.fit.cli import config_from_args
 
-    if args.window is None:
-        args.window = args.window_default
     config = config_from_args(args)
     if args.threads is not None:
         config = config.override(threads=args.threads)
