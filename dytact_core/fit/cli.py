@@ -58,6 +58,22 @@ def config_from_args(args: argparse.Namespace):
     return preset(args.preset, **overrides)
 
 
+def verdict(warnings: list[str], reasons: bool = True) -> list[str]:
+    """The last lines of a fit's report: whether to trust its contacts, in plain words.
+
+    The fit health's warnings (:mod:`dytact_core.fit.health`) go to stderr
+    when the fit ends, which can be many lines of contact counts above the
+    end of the report, where a user looks; so the verdict comes last, with
+    each failed check's gist (the warning up to its first colon) unless
+    `reasons` is False (where the WARNING lines are printed right above)."""
+    if not warnings:
+        return ["fit quality: OK (the training-view PSNR, per-frame residual, hand correction and foreground "
+                "checks passed)"]
+    lines = [f"DO NOT TRUST these contacts: the fit failed {len(warnings)} quality check(s)"
+             + (":" if reasons else "; the WARNING lines say which")]
+    return lines + ([f"  - {w.split(': ')[0]}" for w in warnings] if reasons else [])
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fit",
@@ -114,13 +130,15 @@ def run(args: argparse.Namespace) -> int:
     for j, c in enumerate(counts):
         print(f"  frame {j:3d}  stamp {int(result.stamps_ns[j])}  contact points " +
               "  ".join(f"{s}={n}" for s, n in c.items()))
-    for side, acc in result.accumulated.items():
-        print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact")
     health = result.health
+    caveat = " (do not trust: see the fit quality below)" if health["warnings"] else ""
+    for side, acc in result.accumulated.items():
+        print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact{caveat}")
     print(f"fit took {seconds:.1f} s ({seconds / capture.num_frames:.2f} s per frame), "
           f"{summary['surfels']} surfels, {summary['model_mb']:.2f} MB -> {args.out}")
-    print(f"  training-view PSNR {health['training_psnr']:.2f} dB, corrected hands from the tracker "
+    print(f"fit quality: training-view PSNR {health['training_psnr']:.2f} dB, corrected hands from the tracker "
           + ", ".join(f"{s} {mm:.1f} mm" for s, mm in health["hand_offset_mm"].items())
-          + f", foreground from {health['foreground']}"
-          + (f" ({len(health['warnings'])} WARNING lines above)" if health["warnings"] else ""))
+          + f", foreground from {health['foreground']}")
+    for line in verdict(health["warnings"]):
+        print(line)
     return 0

@@ -108,6 +108,10 @@ def _print_summary(summary) -> None:
         print(line)
     for warning in summary.warnings:
         print(f"WARNING: {warning}", file=sys.stderr)
+    from dytact_core.fit.cli import verdict
+
+    for line in verdict(summary.warnings, reasons=False):
+        print(line)
 
 
 def _finish(summary, args: argparse.Namespace) -> int:
