@@ -179,6 +179,8 @@ class SynthConfig:
 
         names, weights = PHASES[self.scenario]
         split_frames(self.frames, weights, names)  # refuses fewer frames than phases, before any work
+        if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0:
+            raise ConfigError(f"synth: field 'seed' must be a non-negative integer, got {self.seed!r}")
         self._validate_realism()
 
     def _validate_realism(self) -> None:
