@@ -46,7 +46,7 @@ class Block:
     reason: str
 
     def where(self) -> str:
-        return f"{self.path.relative_to(ROOT)}:{self.line}"
+        return f"{_name(self.path)}:{self.line}"
 
 
 def blocks(path: Path) -> list[Block]:
@@ -65,6 +65,10 @@ def _lines(code: str) -> list[str]:
     return code.replace("\\\n", " ").splitlines()
 
 
+def _name(path: Path) -> str:
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def commands(path: Path) -> list[tuple[str, str]]:
     """(where, command text) for every `dytact ...` in the file's shell blocks and inline code spans."""
     found = []
@@ -77,7 +81,15 @@ def commands(path: Path) -> list[tuple[str, str]]:
     prose = FENCE.sub(lambda m: "\n" * m.group(0).count("\n"), path.read_text())
     for m in re.finditer(r"`([^`\n]+)`", prose):
         if re.match(r"dytact(\s|$)", m.group(1)) and not re.match(r"dytact [\w-]+:", m.group(1)):  # not output
-            found.append((f"{path.relative_to(ROOT)}:{prose.count(chr(10), 0, m.start()) + 1}", m.group(1)))
+            found.append((f"{_name(path)}:{prose.count(chr(10), 0, m.start()) + 1}", m.group(1)))
+    # A table row about one command (| `dytact fit CAPTURE --out DIR` | ... `--preset`, `--window` ... |):
+    # the flags its cells name are that command's.
+    for k, line in enumerate(prose.splitlines()):
+        spans = re.findall(r"`([^`\n]+)`", line)
+        if line.startswith("| `dytact ") and spans:
+            flags = [f for f in spans[1:] if re.fullmatch(r"--[\w-]+", f)]
+            if flags:
+                found.append((f"{_name(path)}:{k + 1}", " ".join([spans[0], *flags])))
     return found
 
 
@@ -178,6 +190,13 @@ def test_the_command_check_finds_what_is_wrong():
     assert check_command("dytact node fit --ros-args -p preset:=tiny") == []
     assert check_command("dytact node fly") == ["dytact node: no node 'fly'"]
     assert check_command("dytact fit CAP --out o [--frames a:b]") == ["dytact fit: no option --frames"]
+
+
+def test_a_table_row_lends_its_command_to_the_flags_in_it(tmp_path):
+    page = tmp_path / "page.md"
+    page.write_text("| `dytact eval` | the benchmark (`--seeds`, `--report-only`, `--bogus`) |\n")
+    assert [c for _, c in commands(page)] == ["dytact eval", "dytact eval --seeds --report-only --bogus"]
+    assert check_command(commands(page)[1][1]) == ["dytact eval: no option --bogus"]
 
 
 @pytest.mark.parametrize("path", documents(), ids=lambda p: str(p.relative_to(ROOT)))
