@@ -24,11 +24,16 @@ def parse_overrides(items: list[str]) -> dict[str, str]:
     return out
 
 
-def add_fit_options(p: argparse.ArgumentParser) -> None:
-    """Options shared by every command that fits (fit, eval, demo, nodes)."""
+def add_fit_options(p: argparse.ArgumentParser, window: int | None = None) -> None:
+    """Options shared by every command that fits (fit, eval, demo, nodes).
+
+    `window`: the command's own frames per window, where it differs from the
+    presets' 0 (`process` and `replay` fit a stream in windows of 8); the
+    help states it, so it says what runs (tests/test_cli_help.py)."""
     p.add_argument("--preset", default="cpu", help="paper | cpu | tiny (default cpu)")
     p.add_argument("--iterations", type=int, default=None, help="steps per window (default: the preset's)")
-    p.add_argument("--window", type=int, default=None, help="frames per window, 0 = all (default 0)")
+    p.add_argument("--window", type=int, default=window,
+                   help=f"frames per window, 0 = all (default {0 if window is None else window})")
     p.add_argument("--stride", type=int, default=None, help="frames between window starts (default: window)")
     p.add_argument("--mano-dir", default=None, help="folder with MANO_*.pkl (uses the official MANO model)")
     p.add_argument("--device", default=None, help="torch device (default cpu)")
@@ -51,6 +56,22 @@ def config_from_args(args: argparse.Namespace):
     if args.seed is not None:
         overrides["seed"] = args.seed
     return preset(args.preset, **overrides)
+
+
+def verdict(warnings: list[str], reasons: bool = True) -> list[str]:
+    """The last lines of a fit's report: whether to trust its contacts, in plain words.
+
+    The fit health's warnings (:mod:`dytact_core.fit.health`) go to stderr
+    when the fit ends, which can be many lines of contact counts above the
+    end of the report, where a user looks; so the verdict comes last, with
+    each failed check's gist (the warning up to its first colon) unless
+    `reasons` is False (where the WARNING lines are printed right above)."""
+    if not warnings:
+        return ["fit quality: OK (the training-view PSNR, per-frame residual, hand correction and foreground "
+                "checks passed)"]
+    lines = [f"DO NOT TRUST these contacts: the fit failed {len(warnings)} quality check(s)"
+             + (":" if reasons else "; the WARNING lines say which")]
+    return lines + ([f"  - {w.split(': ')[0]}" for w in warnings] if reasons else [])
 
 
 def register(subparsers) -> None:
@@ -109,13 +130,15 @@ def run(args: argparse.Namespace) -> int:
     for j, c in enumerate(counts):
         print(f"  frame {j:3d}  stamp {int(result.stamps_ns[j])}  contact points " +
               "  ".join(f"{s}={n}" for s, n in c.items()))
-    for side, acc in result.accumulated.items():
-        print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact")
     health = result.health
+    caveat = " (do not trust: see the fit quality below)" if health["warnings"] else ""
+    for side, acc in result.accumulated.items():
+        print(f"  {side}: {int(np.count_nonzero(acc.frames_in_contact))} template vertices ever in contact{caveat}")
     print(f"fit took {seconds:.1f} s ({seconds / capture.num_frames:.2f} s per frame), "
           f"{summary['surfels']} surfels, {summary['model_mb']:.2f} MB -> {args.out}")
-    print(f"  training-view PSNR {health['training_psnr']:.2f} dB, corrected hands from the tracker "
+    print(f"fit quality: training-view PSNR {health['training_psnr']:.2f} dB, corrected hands from the tracker "
           + ", ".join(f"{s} {mm:.1f} mm" for s, mm in health["hand_offset_mm"].items())
-          + f", foreground from {health['foreground']}"
-          + (f" ({len(health['warnings'])} WARNING lines above)" if health["warnings"] else ""))
+          + f", foreground from {health['foreground']}")
+    for line in verdict(health["warnings"]):
+        print(line)
     return 0
