@@ -11,7 +11,7 @@ import torch
 
 from dytact_core.errors import ConfigError, FitError
 from dytact_core.fit import FitConfig, fit_window, init_state, load_checkpoint, preset, save_checkpoint
-from dytact_core.fit.window import FitData, pose_smoothness
+from dytact_core.fit.window import CHECKPOINT_VERSION, FitData, pose_smoothness
 from dytact_core.pipeline import estimate_contacts, windows
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -126,7 +126,7 @@ def test_checkpoint_errors(tiny_capture, tmp_path):
 def test_checkpoint_that_runs_code_is_refused(tiny_capture, tmp_path, writer):
     marker = tmp_path / "marker"
     evil = tmp_path / "checkpoint.pt"
-    payload = {"version": 2, "config": _RunsCode(marker)}
+    payload = {"version": CHECKPOINT_VERSION, "config": _RunsCode(marker)}
     if writer == "torch":
         torch.save(payload, evil)
     else:
@@ -140,16 +140,16 @@ def test_checkpoint_that_runs_code_is_refused(tiny_capture, tmp_path, writer):
 
 def test_checkpoint_missing_fields_and_old_version(tiny_capture, tmp_path):
     partial = tmp_path / "partial.pt"
-    torch.save({"version": 2, "config": {}}, partial)
+    torch.save({"version": CHECKPOINT_VERSION, "config": {}}, partial)
     with pytest.raises(FitError, match=r"partial.pt: checkpoint lacks field\(s\) \['model', "):
         load_checkpoint(partial, tiny_capture)
     old = tmp_path / "old.pt"
-    torch.save({"version": 1}, old)
-    with pytest.raises(FitError, match=r"old.pt: field 'version' is 1, expected 2"):
+    torch.save({"version": 2}, old)  # before the camera gains
+    with pytest.raises(FitError, match=rf"old.pt: field 'version' is 2, expected {CHECKPOINT_VERSION}"):
         load_checkpoint(old, tiny_capture)
     # A config field this version does not know (a checkpoint from another version).
     unknown = tmp_path / "unknown.pt"
-    torch.save({"version": 2, **{k: {} for k in ("model", "optimizers", "strategy_states", "counters")},
+    torch.save({"version": CHECKPOINT_VERSION, **{k: {} for k in ("model", "optimizers", "strategy_states", "counters")},
                 "config": {**preset("tiny").to_dict(), "retired_option": 1}, "generator": torch.zeros(1),
                 "torch_rng": torch.zeros(1), "numpy_rng": [], "python_rng": [], "history": []}, unknown)
     with pytest.raises(FitError, match=r"unknown.pt: field 'config': FitConfig: unknown field\(s\) \['retired_option'\]"):

@@ -54,6 +54,7 @@ class LearningRates:
     hand_transl: float = 2e-4
     hand_shape: float = 2e-3
     shading: float = 5e-3
+    camera_gains: float = 5e-3
     refine: float = 1e-4
 
 
@@ -99,6 +100,12 @@ class FitConfig:
     shading : surfel colours are albedos lit by a learnt static SH irradiance of
         their world normals (dytact_core.surfels.shading; default True); False:
         one fixed colour per surfel, as in the paper
+    camera_gains : learn one colour gain (red, green, blue) per training camera,
+        applied to its renders of the hands and the object (default True): a
+        rig's cameras differ in exposure and white balance, and one colour per
+        surfel cannot match them all. The gains' geometric mean over the
+        cameras is held at 1, so held-out views and exports see the average
+        camera
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
         (axis-angle of every joint, translation), posed through LBS (default
         True); the paper keeps the tracked MANO fixed (False). The visible
@@ -203,6 +210,7 @@ class FitConfig:
     hand_pose_refine: bool = True
     hand_shape_refine: bool = True
     shading: bool = True
+    camera_gains: bool = True
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01

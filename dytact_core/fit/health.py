@@ -49,7 +49,8 @@ def frame_errors(model: DyTactModel, data: FitData, frames: Sequence[int], confi
     out = []
     for j in frames:
         render = render_views(model, j, data.viewmats, data.Ks, data.width, data.height, config.background,
-                              config.backend, config.convention, data.backgrounds)
+                              config.backend, config.convention, data.backgrounds,
+                              model.camera_gains(torch.arange(data.viewmats.shape[0])))
         out.append(float(((render - data.images[j].to(render)) ** 2).mean()))
     return out
 

@@ -112,6 +112,7 @@ class DyTactModel(nn.Module):
         mano: dict[str, Tensor] | None = None,  # side -> [T, 3 + P + 10 + 3] tracked parameters
         shape_refine: bool = False,
         shading: bool = False,
+        num_cameras: int = 0,
     ) -> None:
         super().__init__()
         self.source = source
@@ -138,6 +139,8 @@ class DyTactModel(nn.Module):
         self.objects = nn.ModuleList(objects)
         self.refine = refine
         self.lighting = Lighting() if shading else None
+        # Per training camera, the log of a colour gain on its renders (FitConfig.camera_gains).
+        self.log_gains = nn.Parameter(torch.zeros(num_cameras, 3)) if num_cameras else None
 
     @classmethod
     def from_capture(cls, capture: Capture, config: FitConfig) -> "DyTactModel":
@@ -184,7 +187,8 @@ class DyTactModel(nn.Module):
             )
         model = cls(hands, models, verts, objects, refine, source=capture.source,
                     mano=mano if config.hand_pose_refine else None,
-                    shape_refine=config.hand_shape_refine, shading=config.shading)
+                    shape_refine=config.hand_shape_refine, shading=config.shading,
+                    num_cameras=len(capture.cameras) if config.camera_gains else 0)
         model.init_colors_from_images(capture)
         return model
 
@@ -329,6 +333,13 @@ class DyTactModel(nn.Module):
                     normals[g.start:g.stop] = outward(normals[g.start:g.stop], cat[0][g.start:g.stop].detach())
             cat[4] = cat[4] * self.lighting(normals)
         return Scene(*cat, groups=groups, face_scales=face_scales, hand_vertices=hand_vertices)
+
+    def camera_gains(self, cams: Tensor) -> Tensor | None:
+        """[K, 3] colour gains of training cameras `cams`, their geometric mean over all
+        cameras held at 1; None without gains (FitConfig.camera_gains off)."""
+        if self.log_gains is None:
+            return None
+        return torch.exp(self.log_gains - self.log_gains.mean(dim=0, keepdim=True))[cams.to(self.log_gains.device)]
 
     def group_params(self) -> dict[str, nn.ParameterDict]:
         """Resizable parameters of every group, by group name (what the strategies edit)."""

@@ -49,7 +49,8 @@ from dytact_core.surfels import BindingStrategy, ContactGuidedStrategy, DefaultS
 from dytact_core.surfels.rotations import normalize_quat, quat_to_matrix
 
 # 2: numpy's RNG state is stored as a tensor, so checkpoints load with weights_only.
-CHECKPOINT_VERSION = 2
+# 3: the per-camera colour gains (FitConfig.camera_gains).
+CHECKPOINT_VERSION = 3
 
 
 # -- the fitting data: images as tensors, cameras as matrices -------------------------
@@ -219,6 +220,8 @@ def build_optimizers(model: DyTactModel, config: FitConfig) -> dict[str, dict[st
         opts["refine"] = {"mlp": _adam(model.refine.parameters(), lr.refine)}
     if model.lighting is not None:
         opts["lighting"] = {"coeffs": _adam([model.lighting.coeffs], lr.shading)}
+    if model.log_gains is not None:
+        opts["camera_gains"] = {"log_gains": _adam([model.log_gains], lr.camera_gains)}
     if model.shape_delta is not None:
         opts["hand_shape"] = {s: _adam([model.shape_delta[s]], lr.hand_shape) for s in model.sides}
     return opts
@@ -549,7 +552,7 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
     def score() -> float:
         with torch.no_grad():
             render = render_views(model, frame, data.viewmats[views], Ks, w, h, config.background, config.backend,
-                                  config.convention, backgrounds)
+                                  config.convention, backgrounds, model.camera_gains(views))
             return float((render - target.to(render)).abs().mean())
     return score
 
@@ -717,12 +720,19 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
     # -- forward ----------------------------------------------------------------------
     scene = model.scene(frame)
     viewmats, Ks = data.viewmats[cams].to(cfg.device), data.Ks[cams].to(cfg.device)
-    bg = torch.tensor(cfg.background if data.backgrounds is None else (0.0, 0.0, 0.0), dtype=torch.float32,
-                      device=cfg.device)
+    gains = model.camera_gains(cams)
+    solid = cfg.background if data.backgrounds is None and gains is None else (0.0, 0.0, 0.0)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                    viewmats, Ks, data.width, data.height, background=bg, backend=cfg.backend,
+                    viewmats, Ks, data.width, data.height,
+                    background=torch.tensor(solid, dtype=torch.float32, device=cfg.device), backend=cfg.backend,
                     convention=cfg.convention)
-    colors = data.composite(out.colors, out.alphas, cams)
+    colors = out.colors
+    if gains is not None:  # scale the scene's colours only, then put the background behind
+        colors = colors * gains[:, None, None, :]
+        if data.backgrounds is None:
+            colors = colors + (1.0 - out.alphas) * torch.tensor(cfg.background, dtype=colors.dtype,
+                                                                device=colors.device)
+    colors = data.composite(colors, out.alphas, cams)
     target = data.images[frame, cams].to(cfg.device)
 
     # -- losses -----------------------------------------------------------------------
@@ -869,15 +879,24 @@ def render_views(
     backend: str = "auto",
     convention: str | None = None,
     backgrounds: Tensor | None = None,  # [C, H, W, 3]
+    gains: Tensor | None = None,  # [C, 3]
 ) -> Tensor:  # [C, H, W, 3]
     """Colour images of the fitted scene at `frame` from arbitrary cameras, clipped to [0, 1],
-    over the solid `background` colour or, when given, over per-camera `backgrounds`."""
+    over the solid `background` colour or, when given, over per-camera `backgrounds`;
+    with `gains` (training cameras' colour gains, DyTactModel.camera_gains), the
+    scene's colours scaled by them (none: the average camera's, for any other camera)."""
     scene = model.scene(frame)
-    bg = torch.tensor(background if backgrounds is None else (0.0, 0.0, 0.0), dtype=scene.means.dtype)
+    solid = background if backgrounds is None and gains is None else (0.0, 0.0, 0.0)
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                    viewmats.to(scene.means), Ks.to(scene.means), width, height, background=bg, backend=backend,
-                    convention=convention)
-    colors = out.colors if backgrounds is None else out.colors + (1.0 - out.alphas) * backgrounds.to(out.colors)
+                    viewmats.to(scene.means), Ks.to(scene.means), width, height,
+                    background=torch.tensor(solid, dtype=scene.means.dtype), backend=backend, convention=convention)
+    colors = out.colors
+    if gains is not None:  # scale the scene's colours only, then put the background behind
+        colors = colors * gains[:, None, None, :].to(colors)
+        if backgrounds is None:
+            backgrounds = torch.tensor(background, dtype=colors.dtype).expand(colors.shape[0], 1, 1, 3)
+    if backgrounds is not None:
+        colors = colors + (1.0 - out.alphas) * backgrounds.to(colors)
     return colors.clamp(0, 1)
 
 
