@@ -239,16 +239,24 @@ def score_maps(capture: Capture, maps: dict[str, np.ndarray], hand_model: str = 
     "vertex F1", "vertex P", "vertex R" (accumulated, per vertex), "instant P",
     "instant R", "instant F1" (every frame and vertex pooled).
     """
+    rows = score_maps_by_side(capture, maps, hand_model, mano_dir, rendered)
+    first = next(iter(rows.values()))
+    return {k: float(np.mean([r[k] for r in rows.values()])) for k in first}
+
+
+def score_maps_by_side(capture: Capture, maps: dict[str, np.ndarray], hand_model: str = "procedural",
+                       mano_dir: str | None = None, rendered: bool = True) -> dict[str, dict[str, float]]:
+    """:func:`score_maps` of each hand on its own: side -> its scores."""
     gt = _require_gt(capture)
     acc = {s: m.sum(axis=0) for s, m in maps.items()}
-    rows = []
+    rows = {}
     manus = contact_metrics(acc, capture, hand_model=hand_model, mano_dir=mano_dir) if rendered else None
     for side, m in maps.items():
         pa, ra, fa = _prf(np.clip(acc[side], 0, 1) >= 0.5, np.clip(gt.accumulated[side], 0, 1) >= 0.5)
         pi, ri, fi = _prf(m >= 0.5, gt.contact_value[side] >= 0.5)
-        rows.append({"F1": manus[side]["f1"] if manus else float("nan"), "vertex F1": fa, "vertex P": pa,
-                     "vertex R": ra, "instant P": pi, "instant R": ri, "instant F1": fi})
-    return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
+        rows[side] = {"F1": manus[side]["f1"] if manus else float("nan"), "vertex F1": fa, "vertex P": pa,
+                      "vertex R": ra, "instant P": pi, "instant R": ri, "instant F1": fi}
+    return rows
 
 
 def instant_f1(capture: Capture, maps: dict[str, np.ndarray]) -> float:
@@ -516,5 +524,5 @@ def format_decomposition(result: dict) -> str:
 
 
 __all__ = ["ERROR_REGIONS", "READOUTS", "baseline_maps", "decomposition", "format_decomposition", "format_error_regions",
-           "heldout_error_regions", "instant_f1", "model_frames", "object_pose_errors", "oracle_maps", "score_maps", "surfel_statistics",
+           "heldout_error_regions", "instant_f1", "model_frames", "object_pose_errors", "oracle_maps", "score_maps", "score_maps_by_side", "surfel_statistics",
            "TrueDepths", "visible_mask"]

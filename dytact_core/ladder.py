@@ -25,7 +25,7 @@ import numpy as np
 
 from dytact_core.benchmark import BenchCase, default_cases, error_closed
 from dytact_core.capture import Capture
-from dytact_core.diagnose import BASELINES, baseline_maps, object_pose_errors, oracle_maps, score_maps
+from dytact_core.diagnose import BASELINES, baseline_maps, object_pose_errors, oracle_maps, score_maps_by_side
 from dytact_core.errors import ConfigError
 from dytact_core.evaluate import heldout_metrics
 from dytact_core.fit import FitConfig
@@ -84,14 +84,18 @@ def score_fit(capture: Capture, result, config: FitConfig) -> dict:
     """Every score of one fit (a :class:`~dytact_core.pipeline.ContactResult` of `capture`)."""
     model = result.state.model
     row: dict = {}
+    def scores(name: str, maps: dict[str, np.ndarray]) -> None:  # pooled over hands, and per hand
+        sides = score_maps_by_side(capture, maps, config.hand_model, config.mano_dir)
+        first = next(iter(sides.values()))
+        row[name] = {k: float(np.mean([r[k] for r in sides.values()])) for k in first}
+        row[f"{name} by hand"] = sides
+
     for name, reduce in BASELINES.items():
-        maps = baseline_maps(capture, config.tau, config.hand_model, config.mano_dir, reduce)
-        row[name] = score_maps(capture, maps, config.hand_model, config.mano_dir)
+        scores(name, baseline_maps(capture, config.tau, config.hand_model, config.mano_dir, reduce))
     for values in VERTEX_VALUES:
         cfg = config.override(vertex_values=values)
-        maps = oracle_maps(capture, model, cfg, hand_model=config.hand_model, mano_dir=config.mano_dir,
-                           readouts=("DyTact",))["DyTact"]
-        row[f"DyTact ({values})"] = score_maps(capture, maps, config.hand_model, config.mano_dir)
+        scores(f"DyTact ({values})", oracle_maps(capture, model, cfg, hand_model=config.hand_model,
+                                                 mano_dir=config.mano_dir, readouts=("DyTact",))["DyTact"])
     views = heldout_metrics(model, capture, backend=config.backend, convention=config.convention)
     pose = object_pose_errors(capture, model)
     row["PSNR"] = views["psnr"]
@@ -114,7 +118,9 @@ def run_one(case: BenchCase, config: FitConfig) -> dict:
 
 def summary_lines(rows: list[dict], readout: str) -> list[str]:
     """Markdown: per capture (rung), the medians over seeds of DyTact's `readout`
-    ("DyTact (faces)" or "DyTact (corners)") against both baselines."""
+    ("DyTact (faces)" or "DyTact (corners)") against both baselines. "worst
+    closed" is the least share of a baseline's error closed, over both
+    baselines, F1 and vertex F1, and each hand on its own as well as pooled."""
     cols = ("F1", "vertex F1", "instant F1")
     out = ["| capture / rung | seeds | " + " | ".join(f"{c} (base / per-vertex base / DyTact)" for c in cols)
            + " | worst closed | PSNR | pose max mm |", "|---|---|" + "---|" * (len(cols) + 3)]
@@ -131,10 +137,23 @@ def summary_lines(rows: list[dict], readout: str) -> list[str]:
             cells.append(f"{base:.3f} / {vbase:.3f} / {med:.3f}")
             if c != "instant F1":
                 closed += [error_closed(med, base), error_closed(med, vbase)]
+                closed += _closed_by_hand(rs, readout, c)
         psnr = float(np.median([r["PSNR"] for r in rs]))
         pose = float(np.median([r["object pose error mm max"] for r in rs]))
         out.append(f"| {name} | {len(rs)} | " + " | ".join(cells) + f" | {min(closed):+.0%} | {psnr:.2f} | "
                    f"{pose:.1f} |")
+    return out
+
+
+def _closed_by_hand(rows: list[dict], readout: str, col: str) -> list[float]:
+    """Per hand, the error DyTact's median `col` closes of each baseline's (rows
+    written before the per-hand scores have none)."""
+    if any(f"{readout} by hand" not in r for r in rows):
+        return []
+    out = []
+    for side in rows[0][f"{readout} by hand"]:
+        med = float(np.median([r[f"{readout} by hand"][side][col] for r in rows]))
+        out += [error_closed(med, rows[0][f"{b} by hand"][side][col]) for b in BASELINES]
     return out
 
 
