@@ -15,14 +15,11 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from dytact_core.capture import Capture
 from dytact_core.evaluate import (
-    canonical_hand,
     contact_metrics,
-    evaluation_cameras,
     heldout_metrics,
     mano_baseline,
     mean_over_sides,
@@ -30,11 +27,10 @@ from dytact_core.evaluate import (
 from dytact_core.errors import ConfigError
 from dytact_core.diagnose import BASELINES, TrueDepths, baseline_maps, instant_f1, oracle_maps, surfel_statistics
 from dytact_core.fit import FitConfig, preset
-from dytact_core.fit.window import render_views
-from dytact_core.metrics import render_vertex_values
 from dytact_core.paths import read_json_object
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
+from dytact_core.viz.heatmap import heatmap_panel, view_panel, write_png
 
 # The tracked mesh read the way DyTact's readout was (a vertex's value the mean of its faces) and at
 # its own vertices, where the truth is defined (dytact_core.diagnose.BASELINES).
@@ -80,79 +76,6 @@ def row_names(rows: dict) -> list[str]:
 def fit_rows(rows: dict) -> list[str]:
     """A capture's rows that are fits (every row but the baselines), in table order."""
     return [n for n in row_names(rows) if n not in BASELINE_ROWS]
-
-
-def _heat(values: np.ndarray, coverage: np.ndarray) -> np.ndarray:
-    """(H, W) values in [0, 1] -> (H, W, 3) uint8: grey hand, dark red to yellow contact."""
-    v = np.clip(values, 0, 1)[..., None]
-    hot = np.concatenate([np.ones_like(v), v, np.zeros_like(v)], axis=-1) * (0.35 + 0.65 * v)
-    img = np.where(v > 0.05, hot, 0.55) * coverage[..., None]
-    return (img * 255).astype(np.uint8)
-
-
-# Heatmap panel layout: a title strip above each row, a colour bar on the right.
-_TITLE_H, _BAR_W = 22, 64
-
-
-def _title_strip(text: str, width: int) -> np.ndarray:
-    strip = np.full((_TITLE_H, width, 3), 255, np.uint8)
-    cv2.putText(strip, text, (6, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    return strip
-
-
-def colour_bar(height: int, width: int = _BAR_W) -> np.ndarray:
-    """(height, width, 3) uint8: the heatmap's colours from contact 1 (top) to 0 (bottom),
-    exactly as :func:`_heat` draws them (grey below 0.05), labelled 1, 0.5 and 0."""
-    bar = np.full((height, width, 3), 255, np.uint8)
-    top, bottom = _TITLE_H + 8, height - 8
-    values = np.linspace(1.0, 0.0, bottom - top)[:, None].repeat(14, axis=1)
-    bar[top:bottom, 6:20] = _heat(values, np.ones_like(values))
-    for v in (1.0, 0.5, 0.0):
-        y = int(round(top + (1.0 - v) * (bottom - top - 1)))
-        cv2.line(bar, (20, y), (24, y), (0, 0, 0), 1)
-        cv2.putText(bar, f"{v:g}", (27, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(bar, "contact", (2, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    return bar
-
-
-def heatmap_panel(side: str, gt: np.ndarray, pred: np.ndarray, hand_model: str = "procedural",
-                  f1: float | None = None) -> np.ndarray:
-    """Ground truth (top row) and predicted (bottom row) accumulated contact, four views,
-    each row under its title ("ground truth", "DyTact" with `f1` when given), with a
-    colour bar on the right. RGB uint8."""
-    verts, faces = canonical_hand(side, hand_model)
-    cams = evaluation_cameras(verts, n=4, size=192)
-    titles = (f"ground truth ({side} hand)", "DyTact" + ("" if f1 is None else f"  (F1 {f1:.3f})"))
-    rows = []
-    for title, values in zip(titles, (gt, pred)):
-        tiles = []
-        for cam in cams:
-            img, cov = render_vertex_values(verts, faces, np.clip(values, 0, 1), cam, return_coverage=True)
-            tiles.append(_heat(img, cov))
-        row = np.concatenate(tiles, axis=1)
-        rows += [_title_strip(title, row.shape[1]), row]
-    maps = np.concatenate(rows, axis=0)
-    return np.concatenate([maps, colour_bar(maps.shape[0])], axis=1)
-
-
-def view_panel(state, capture: Capture, frame: int) -> np.ndarray:
-    """Held-out views at `frame`: truth (top) and the fitted model's render (bottom)."""
-    import torch
-
-    gt = capture.gt
-    cams = gt.heldout_cameras
-    viewmats = torch.from_numpy(np.stack([c.viewmat for c in cams])).float()
-    Ks = torch.from_numpy(np.stack([c.K for c in cams])).float()
-    renders = render_views(state.model, frame, viewmats, Ks, cams[0].width, cams[0].height,
-                           backend=state.config.backend, convention=state.config.convention).cpu().numpy()
-    truth = np.concatenate(gt.heldout_images[frame], axis=1)
-    pred = np.concatenate([(r * 255).round().astype(np.uint8) for r in renders], axis=1)
-    return np.concatenate([truth, pred], axis=0)
-
-
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), np.ascontiguousarray(rgb[..., ::-1])):
-        raise OSError(f"{path}: could not write the image")
 
 
 SEEDS = (0, 1, 2)
@@ -304,9 +227,9 @@ def _run_job(case: BenchCase, name: str, cfg: FitConfig, out: Path, panels: bool
     if panels:
         for side in pred:
             panel = heatmap_panel(side, capture.gt.accumulated[side], pred[side], cfg.hand_model, f1=m[side]["f1"])
-            _write_png(out / f"{slug}_{side}_contact.png", panel)
+            write_png(out / f"{slug}_{side}_contact.png", panel)
         grasp = int(np.argmax([c.sum() for c in capture.gt.contact["right" if "right" in pred else "left"]]))
-        _write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))
+        write_png(out / f"{slug}_views.png", view_panel(result.state, capture, grasp))
     return row, lines
 
 

@@ -121,7 +121,7 @@ def test_the_refinement_ablation_switches_the_mlp_against_the_config():
 
 
 def test_heatmap_panel_has_row_titles_and_a_colour_bar_in_the_map_colours():
-    from dytact_core.benchmark import _BAR_W, _TITLE_H, _heat, colour_bar, heatmap_panel
+    from dytact_core.viz.heatmap import BAR_W as _BAR_W, TITLE_H as _TITLE_H, colour_bar, heat as _heat, heatmap_panel
     from dytact_core.evaluate import canonical_hand
 
     V = canonical_hand("right")[0].shape[0]

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from dytact_core.capture import save_capture, write_png
     from dytact_core.paths import atomic_output, refuse_existing
     from dytact_core.synth.generate import REALISM_FIELDS, SynthConfig, generate_capture, mm_per_pixel
-    from dytact_core.synth.sheet import contact_sheet, grasp_frame
+    from dytact_core.viz.sheet import contact_sheet, grasp_frame
 
     if args.out.exists() and not args.out.is_dir():
         raise ConfigError(f"synth: field '--out' is {str(args.out)!r}, which exists and is not a folder")

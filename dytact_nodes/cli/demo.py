@@ -56,7 +56,7 @@ def ground_truth_capture(bag: str | Path, scratch: Path):
 def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool = False) -> int:
     import cv2
 
-    from dytact_core.benchmark import heatmap_panel
+    from dytact_core.viz.heatmap import heatmap_panel
     from dytact_core.evaluate import contact_metrics
     from dytact_core.fit import preset
 

@@ -1,4 +1,4 @@
-"""Contact sheets: every view of one frame, tiled, with camera names."""
+"""Contact sheets: every view of one frame, tiled, with camera names (`dytact synth`)."""
 from __future__ import annotations
 
 import math
