@@ -387,6 +387,8 @@ class AccumulatedContact:
     per_vertex : (V,) float64 sum over frames of the vertex's contact value
     frames_in_contact : (V,) int64 frames in which the vertex's value was > 0
     num_frames : int frames accumulated
+    per_frame_vertex : (num_frames, V) float64 each frame's own vertex values (the rows sum to
+        `per_vertex`), or None where the accumulator did not keep them (ContactAccumulator's keep_frames)
     """
 
     side: str
@@ -394,6 +396,7 @@ class AccumulatedContact:
     per_vertex: np.ndarray
     frames_in_contact: np.ndarray
     num_frames: int
+    per_frame_vertex: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -427,9 +430,13 @@ class ContactAccumulator:
     num_vertices : V of the template
     side : "left" or "right"
     reduce : "mean", "max" or "corners", see :func:`frame_maps`
+    keep_frames : also keep each frame's vertex values (``dytact fit`` writes them as
+        ``{s}/vertex_contact``; the hand mesh of ``dytact view`` is coloured by them). Off for
+        streams, whose length has no bound
     """
 
-    def __init__(self, faces: Any, num_vertices: int, side: str, reduce: str = "mean") -> None:
+    def __init__(self, faces: Any, num_vertices: int, side: str, reduce: str = "mean",
+                 keep_frames: bool = False) -> None:
         if side not in ("left", "right"):
             raise ConfigError(f"ContactAccumulator: side must be 'left' or 'right', got {side!r}")
         if reduce not in REDUCE_RULES:
@@ -444,6 +451,7 @@ class ContactAccumulator:
         self.per_vertex = np.zeros(self.num_vertices)
         self.frames_in_contact = np.zeros(self.num_vertices, dtype=np.int64)
         self.num_frames = 0
+        self.frames: list[np.ndarray] | None = [] if keep_frames else None
 
     def add(self, face_ids: Any, values: Any) -> None:
         """Add one frame: every surfel's face (N,) and contact value (N,), zeros included."""
@@ -452,9 +460,12 @@ class ContactAccumulator:
         self.per_vertex += per_vertex
         self.frames_in_contact += per_vertex > 0
         self.num_frames += 1
+        if self.frames is not None:
+            self.frames.append(per_vertex)
 
     def result(self) -> AccumulatedContact:
         return AccumulatedContact(
             side=self.side, per_face=self.per_face.copy(), per_vertex=self.per_vertex.copy(),
             frames_in_contact=self.frames_in_contact.copy(), num_frames=self.num_frames,
+            per_frame_vertex=None if self.frames is None else np.stack(self.frames).reshape(-1, self.num_vertices),
         )

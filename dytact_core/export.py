@@ -34,8 +34,10 @@ Optional keys, written where the writer has them (:data:`OPTIONAL_TOP`, :data:`O
 ==============================  ============  =====================================================
 ``{s}/accumulated_face``        (F,) float64  sum over frames of the face's value (``dytact fit``;
                                               an output bag does not carry it)
-``{s}/vertex_contact``          (T, V)        each frame's contact per vertex (float64; ``dytact
-                                              export``: the step between consecutive maps)
+``{s}/vertex_contact``          (T, V)        each frame's contact per vertex (float64; ``dytact fit``:
+                                              the accumulator's frame maps, ``dytact export``: the
+                                              step between consecutive maps; the rows sum to
+                                              ``{s}/accumulated_vertex``)
 ``object_poses``                (T, K, 4, 4)  fitted object -> world transforms (float64; export)
 ``{s}/mano_global_orient``      (T, 3)        tracked MANO parameters of each frame (float64;
 ``{s}/mano_hand_pose``          (T, 45)       export, when the bag has ``/hand/<s>/mano``)
@@ -177,6 +179,8 @@ def contacts_to_arrays(
         points[side] = cols
         maps[side] = (acc.per_vertex, acc.frames_in_contact)
         optional[f"{side}/accumulated_face"] = np.asarray(acc.per_face, dtype=np.float64)
+        if acc.per_frame_vertex is not None:
+            optional[f"{side}/vertex_contact"] = np.asarray(acc.per_frame_vertex, dtype=np.float64)
     settings: dict[str, Any] = {"contact": dict(contact_settings or {"tau": float(tau)})}
     if config is not None:
         settings["fit"] = config.to_dict()
@@ -202,7 +206,8 @@ def contacts_from_arrays(arrays: Mapping[str, np.ndarray]
                                                 ("positions", "normals", "distance", "value")), side,
                                               arrays[f"{side}/contact_face_id"][rows], int(stamps[j]))
         acc[side] = AccumulatedContact(side, arrays[f"{side}/accumulated_face"], arrays[f"{side}/accumulated_vertex"],
-                                       arrays[f"{side}/frames_in_contact"], len(stamps))
+                                       arrays[f"{side}/frames_in_contact"], len(stamps),
+                                       arrays.get(f"{side}/vertex_contact"))
     return instant, acc
 
 

@@ -155,16 +155,19 @@ def model_contacts(
     accumulators: dict[str, ContactAccumulator] | None = None,
     config: FitConfig | None = None,
     scenes: list | None = None,
+    keep_frames: bool = False,
 ) -> tuple[list[dict[str, InstantContact]], dict[str, ContactAccumulator]]:
     """Per-frame instant contacts of every hand, added to `accumulators` (new ones if None).
 
     `config` picks the readout (default: FitConfig's, the corrected hand mesh against
     the object surfels' disks); `scenes`: the model's scene at each of `frames`, when
-    the caller has built them already."""
+    the caller has built them already; `keep_frames`: new accumulators keep each frame's
+    vertex values (:class:`~dytact_core.contact.ContactAccumulator`)."""
     config = config or FitConfig(tau=tau)
     if accumulators is None:
         accumulators = {
-            side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side, config.reduce)
+            side: ContactAccumulator(model.hands[side].faces, model.hands[side].num_vertices, side, config.reduce,
+                                     keep_frames)
             for side in model.sides
         }
     instant = []
@@ -205,7 +208,7 @@ def estimate_contacts(
     acc = None
     data = FitData.from_capture(capture, config)
     for state, final in fit_windows(capture, config, progress, data):
-        frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc, config)
+        frames, acc = model_contacts(state.model, final, capture.stamps_ns, config.tau, acc, config, keep_frames=True)
         instant.extend(frames)
     health = fit_health(state.model, data, range(capture.num_frames), config)
     if progress:

@@ -48,7 +48,9 @@ def _required(arrays):
 def test_fit_and_export_write_the_same_keys_dtypes_and_shapes(both):
     fit, export = both
     assert _required(fit) == _required(export)
-    assert set(fit) - _required(fit) == {"right/accumulated_face"}  # the bag's map is per vertex only
+    # The bag's map is per vertex only; both have each frame's vertex contact.
+    assert set(fit) - _required(fit) == {"right/accumulated_face", "right/vertex_contact"}
+    np.testing.assert_allclose(fit["right/vertex_contact"].sum(axis=0), fit["right/accumulated_vertex"], atol=1e-12)
     assert {k.split("/", 1)[-1] for k in set(export) - _required(export)} <= set(OPTIONAL_SIDE) | set(OPTIONAL_TOP)
     for key in _required(fit):
         a, b = fit[key].dtype, export[key].dtype
