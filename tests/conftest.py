@@ -34,3 +34,19 @@ def processed_bag(tmp_path_factory):
         return bag, out
 
     return make
+
+
+@pytest.fixture(scope="session")
+def fit_output(tmp_path_factory):
+    """(capture folder, `dytact fit` output folder): a 5-frame, 2-view synthetic capture with ground truth,
+    fitted with the tiny preset (2 steps, one window); the smallest fit output the suite makes."""
+    from dytact_core.capture import save_capture
+    from dytact_core.synth import SynthConfig, generate_capture
+    from dytact_nodes.cli import main
+
+    d = tmp_path_factory.mktemp("fit_output")
+    capture = save_capture(generate_capture(SynthConfig(views=2, heldout_views=0, frames=5, width=32, height=32,
+                                                        seed=3)), d / "capture")
+    assert main(["fit", str(capture), "--out", str(d / "fit"), "--preset", "tiny", "--iterations", "2",
+                 "--window", "5"]) == 0
+    return capture, d / "fit"

@@ -6,7 +6,6 @@ import json
 import numpy as np
 import pytest
 
-from dytact_core.capture import save_capture
 from dytact_core.errors import CaptureError
 from dytact_core.export import (
     CONTACTS_VERSION,
@@ -19,26 +18,20 @@ from dytact_core.export import (
     template_faces,
 )
 from dytact_core.fit import preset
-from dytact_core.synth import SynthConfig, generate_capture
 from dytact_nodes.bag.capture import capture_dir_to_bag
 from dytact_nodes.bag.export import export_bag
-from dytact_nodes.cli import main
 from dytact_nodes.stages.process import process
-
-FIT_ARGS = ["--preset", "tiny", "--iterations", "2", "--window", "5"]
 
 
 @pytest.fixture(scope="module")
-def both(tmp_path_factory):
+def both(fit_output, tmp_path_factory):
     """The same capture's contacts.npz from `dytact fit` and from its bag through process and export."""
+    capture, fit = fit_output
     d = tmp_path_factory.mktemp("schema")
-    capture = save_capture(generate_capture(SynthConfig(views=2, heldout_views=0, frames=5, width=32, height=32,
-                                                        seed=3)), d / "capture")
-    assert main(["fit", str(capture), "--out", str(d / "fit"), *FIT_ARGS]) == 0
     bag = capture_dir_to_bag(capture, d / "in.mcap")
     process(bag, d / "out.mcap", preset("tiny", iterations=2, window=5, threads=1), log=lambda s: None)
     export_bag(d / "out.mcap", d / "export.npz")
-    return load_contacts(d / "fit" / "contacts.npz"), load_contacts(d / "export.npz")
+    return load_contacts(fit / "contacts.npz"), load_contacts(d / "export.npz")
 
 
 def _required(arrays):

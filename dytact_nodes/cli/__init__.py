@@ -28,6 +28,7 @@ COMMAND_MODULES = [
     "dytact_nodes.cli.bag",
     "dytact_nodes.cli.pipeline",
     "dytact_nodes.cli.batch",
+    "dytact_nodes.cli.view",
 ]
 
 
