@@ -284,3 +284,25 @@ def load_contacts(path: str | Path) -> dict[str, np.ndarray]:
                            "the output bag to rewrite it")
     check_contacts(arrays, str(path))
     return arrays
+
+
+def read_hdf5(path: str | Path) -> dict[str, np.ndarray]:
+    """An HDF5 export (``dytact export --format hdf5``) back as the same flat dict of arrays (strings decoded).
+
+    Needs h5py (``pip install 'dytact[hdf5]'``)."""
+    try:
+        import h5py
+    except ImportError:
+        raise CaptureError(f"{path}: reading HDF5 needs h5py: pip install 'dytact[hdf5]'") from None
+
+    out: dict[str, np.ndarray] = {}
+    try:
+        with h5py.File(path, "r") as f:
+            def visit(name: str, obj: Any) -> None:
+                if isinstance(obj, h5py.Dataset):
+                    value = obj[()]
+                    out[name] = value.astype(str) if value.dtype.kind == "S" else np.asarray(value)
+            f.visititems(visit)
+    except OSError as exc:
+        raise CaptureError(f"{path}: not a readable HDF5 file ({exc})") from None
+    return out

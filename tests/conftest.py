@@ -21,17 +21,23 @@ def ros_domain(monkeypatch) -> int:
 @pytest.fixture(scope="session")
 def processed_bag(tmp_path_factory):
     """Make (input bag, output bag): a 5-frame, 2-view synthetic bag and `dytact process` of it
-    (tiny preset, 2 steps per window of `window` frames) in a fresh folder named `name`."""
+    (tiny preset, 2 steps per window of `window` frames) in a fresh folder named `name`, made once
+    per (seed, window) in a session."""
     from dytact_core.fit import preset
     from dytact_nodes.cli.demo import synthetic_bag
     from dytact_nodes.stages.process import process
 
+    made: dict[tuple[int, int], tuple] = {}
+
     def make(name: str, seed: int, window: int):
-        d = tmp_path_factory.mktemp(name)
-        bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=seed)
-        out = d / "out.mcap"
-        process(bag, out, preset("tiny", iterations=2, window=window, threads=1), log=lambda s: None)
-        return bag, out
+        # One bag per (seed, window), however many test modules ask: tests only read them.
+        if (seed, window) not in made:
+            d = tmp_path_factory.mktemp(name)
+            bag = synthetic_bag(d / "in.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=seed)
+            out = d / "out.mcap"
+            process(bag, out, preset("tiny", iterations=2, window=window, threads=1), log=lambda s: None)
+            made[seed, window] = bag, out
+        return made[seed, window]
 
     return make
 

@@ -51,7 +51,7 @@ def test_arrays_follow_the_messages(contact_bag):
     np.testing.assert_array_equal(a["right/mano_transl"], transl)
 
 
-@pytest.mark.parametrize("fmt", ["npz", "hdf5"])
+@pytest.mark.parametrize("fmt", ["npz", "hdf5", "parquet"])
 def test_export_round_trip(tmp_path, contact_bag, fmt):
     _, out = contact_bag
     path = tmp_path / f"x.{fmt}"
@@ -59,8 +59,12 @@ def test_export_round_trip(tmp_path, contact_bag, fmt):
     if fmt == "npz":
         with np.load(path) as f:
             back = {k: f[k] for k in f.files}
-    else:
+    elif fmt == "hdf5":
         back = read_hdf5(path)
+    else:
+        from dytact_core.learn.parquet import read_parquet
+
+        back = read_parquet(path)
     assert set(back) == set(arrays)
     for key, value in arrays.items():
         np.testing.assert_array_equal(back[key], value, err_msg=key)
@@ -105,7 +109,7 @@ def test_export_errors(tmp_path, contact_bag):
     bag, out = contact_bag
     with pytest.raises(BagError, match=r"no '/dytact/contact/instant' topic"):
         bag_arrays(bag)
-    with pytest.raises(BagError, match=r"format must be npz or hdf5, got 'csv'"):
+    with pytest.raises(BagError, match=r"format must be one of npz, hdf5, parquet, got 'csv'"):
         export_bag(out, tmp_path / "x.csv", fmt="csv")
 
 
@@ -155,7 +159,7 @@ def test_export_overwrite_replaces_only_an_earlier_export(tmp_path, contact_bag,
         else:
             with open(target, "wb") as f:
                 np.savez(f, weights=np.ones(3))
-        said = "is not an npz or HDF5 export (contacts schema)"
+        said = "is not an npz, HDF5 or Parquet export (contacts schema)"
     before = tree_hash(tmp_path)
     assert cli.main(["export", str(out), "--out", str(target), "--overwrite"]) == 2
     assert capsys.readouterr().err.splitlines() == [

@@ -108,7 +108,7 @@ def test_contact_points_and_truth_are_those_of_the_files(recording):
 
 
 def test_view_of_a_processed_bag_with_its_input(processed_bag, tmp_path):
-    bag, out = processed_bag("view", seed=3, window=5)
+    bag, out = processed_bag("view", seed=3, window=2)
     rrd = tmp_path / "bag.rrd"
     assert main(["view", str(out), "--input", str(bag), "--out", str(rrd)]) == 0
     rows = read_rrd(rrd)

@@ -1,6 +1,6 @@
-"""Robot-learning export: a DyTact output bag as per-frame arrays (npz or HDF5), and a streaming iterator.
+"""Robot-learning export: a DyTact output bag as per-frame arrays (npz, HDF5, Parquet), and a streaming iterator.
 
-``dytact export OUT.mcap --format npz|hdf5`` reads the output of ``dytact
+``dytact export OUT.mcap --format npz|hdf5|parquet`` reads the output of ``dytact
 replay`` / ``dytact process`` (or of a recorder on a live graph) and writes
 the contacts schema of :mod:`dytact_core.export` (version 2, the same file
 ``dytact fit`` writes): tau from the bag's contact config, ``config`` the
@@ -10,7 +10,9 @@ model the bag was made with, and the optional ``{s}/vertex_contact``,
 ``{s}/accumulated_face``: the bag's map is per vertex.
 
 The HDF5 file holds the same arrays as datasets (``{s}/...`` as groups),
-with ``version`` and ``tau`` as root attributes too.
+with ``version`` and ``tau`` as root attributes too. The Parquet table has
+one row per frame (:mod:`dytact_core.learn.parquet`). ``dytact export`` also
+takes a ``dytact fit`` contacts.npz, to write it in another format.
 
 For pipelines that stream, :func:`iter_contacts` yields one
 :class:`ContactFrame` per frame from a bag, without holding the bag in memory.
@@ -24,7 +26,14 @@ from typing import Any, Iterator, NamedTuple
 import numpy as np
 
 from dytact_core.errors import BagError
-from dytact_core.export import CONTACTS_VERSION, check_contacts, save_contacts, schema_arrays, template_faces
+from dytact_core.export import (  # noqa: F401  (read_hdf5: read back what write_hdf5 writes)
+    CONTACTS_VERSION,
+    check_contacts,
+    read_hdf5,
+    save_contacts,
+    schema_arrays,
+    template_faces,
+)
 from dytact_core.paths import atomic_output, refuse_existing
 
 from ..msg.outputs import (
@@ -203,23 +212,24 @@ def write_hdf5(path: str | Path, arrays: dict[str, np.ndarray]) -> Path:
     return path
 
 
-def read_hdf5(path: str | Path) -> dict[str, np.ndarray]:
-    """An HDF5 export back as the same flat dict of arrays (strings decoded)."""
-    import h5py
+FORMATS = ("npz", "hdf5", "parquet")
+SUFFIXES = {"npz": ".npz", "hdf5": ".h5", "parquet": ".parquet"}
+REPLACEABLE = dict(kind="file", what="an npz, HDF5 or Parquet export (contacts schema)")
 
-    out: dict[str, np.ndarray] = {}
-    with h5py.File(path, "r") as f:
-        def visit(name: str, obj: Any) -> None:
-            if isinstance(obj, h5py.Dataset):
-                value = obj[()]
-                out[name] = value.astype(str) if value.dtype.kind == "S" else np.asarray(value)
-        f.visititems(visit)
-    return out
+
+def check_format(fmt: str) -> None:
+    """Refuse an unknown format, and parquet without pyarrow (before any reading)."""
+    if fmt not in FORMATS:
+        raise BagError(f"export: format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if fmt == "parquet":
+        from dytact_core.learn.parquet import require_pyarrow
+
+        require_pyarrow()
 
 
 def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: str | Path | None = None,
                tau: float = float("nan"), overwrite: bool = False) -> dict[str, np.ndarray]:
-    """Export `bag` to `out` in `fmt` ("npz" or "hdf5"); returns the arrays.
+    """Export `bag` to `out` in `fmt` ("npz", "hdf5" or "parquet"); returns the arrays.
 
     `input_bag` supplies the MANO poses when the output bag did not record
     them. An existing `out` is refused unless `overwrite`, and then too
@@ -227,29 +237,39 @@ def export_bag(bag: str | Path, out: str | Path, fmt: str = "npz", input_bag: st
     file is written beside it and renamed into place
     (:func:`dytact_core.paths.atomic_output`).
     """
-    if fmt not in ("npz", "hdf5"):
-        raise BagError(f"export: format must be npz or hdf5, got {fmt!r}")
-    replaceable = dict(kind="file", replaces=is_export, what="an npz or HDF5 export (contacts schema)")
-    refuse_existing(out, overwrite, **replaceable)  # before reading the bag, which takes a while
+    check_format(fmt)
+    refuse_existing(out, overwrite, replaces=is_export, **REPLACEABLE)  # before reading the bag, which takes a while
     arrays = bag_arrays(bag, tau)
     if input_bag is not None:
         _add_input_mano(arrays, input_bag)
-    with atomic_output(out, overwrite, inputs=[bag] + ([input_bag] if input_bag is not None else []),
-                       **replaceable) as staged:
-        (write_npz if fmt == "npz" else write_hdf5)(staged, arrays)
+    write_export(arrays, out, fmt, overwrite, inputs=[bag] + ([input_bag] if input_bag is not None else []))
     return arrays
 
 
+def write_export(arrays: dict[str, np.ndarray], out: str | Path, fmt: str, overwrite: bool = False,
+                 inputs: list = ()) -> Path:
+    """Write the schema's arrays to `out` in `fmt`, whole or not at all (an earlier export only is replaced)."""
+    from dytact_core.learn.parquet import write_parquet
+
+    check_format(fmt)
+    writer = {"npz": write_npz, "hdf5": write_hdf5, "parquet": write_parquet}[fmt]
+    with atomic_output(out, overwrite, inputs=list(inputs), replaces=is_export, **REPLACEABLE) as staged:
+        writer(staged, arrays)
+    return Path(out)
+
+
 _HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+_PARQUET_SIGNATURE = b"PAR1"
 
 
 def is_export(path: Path) -> bool:
-    """Whether `path` is a file ``export`` may replace: an npz holding the schema's ``version``, or HDF5."""
+    """Whether `path` is a file ``export`` may replace: an npz holding the schema's ``version``, HDF5, or Parquet."""
     import zipfile
 
     try:
         with open(path, "rb") as f:
-            if f.read(len(_HDF5_SIGNATURE)) == _HDF5_SIGNATURE:
+            head = f.read(len(_HDF5_SIGNATURE))
+            if head == _HDF5_SIGNATURE or head.startswith(_PARQUET_SIGNATURE):
                 return True
         with zipfile.ZipFile(path) as z:
             return "version.npy" in z.namelist()

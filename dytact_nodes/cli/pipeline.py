@@ -3,7 +3,7 @@
     dytact replay BAG --out OUT.mcap [--processes]   # player, fitting, contact, recorder nodes over DDS
     dytact process BAG --out OUT.mcap                # the same stages reading the bag directly (no DDS)
     dytact node play|fit|contact|record [ARGS] [--ros-args -p NAME:=VALUE ...]
-    dytact export OUT.mcap --format npz|hdf5 [--out FILE]
+    dytact export OUT.mcap --format npz|hdf5|parquet [--out FILE]
     dytact demo                                      # the sample bag through the nodes, F1, heatmap
 
 Heavy imports (rclpy, torch) happen inside the handlers.
@@ -66,12 +66,15 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_node_command)
 
     p = subparsers.add_parser(
-        "export", help="export a DyTact output bag as per-frame arrays (npz or hdf5)",
+        "export", help="export a DyTact output bag as per-frame arrays (npz, hdf5 or parquet)",
         description="Per-frame arrays for robot learning: stamps, contact points, values, normals, "
-                    "per-vertex contact, hand and object poses. Schema in dytact_nodes/bag/export.py.")
-    p.add_argument("bag", type=Path, help="output bag of `dytact replay` / `dytact process`")
-    p.add_argument("--format", choices=("npz", "hdf5"), default="npz")
-    p.add_argument("--out", type=Path, default=None, help="output file (default: BAG with .npz / .h5)")
+                    "per-vertex contact, hand and object poses. Schema in dytact_core/export.py; the Parquet "
+                    "table (one row per frame) in dytact_core/learn/parquet.py. Also converts the "
+                    "contacts.npz of `dytact fit` to another format.")
+    p.add_argument("bag", type=Path, help="output bag of `dytact replay` / `dytact process`, or a contacts .npz")
+    p.add_argument("--format", choices=("npz", "hdf5", "parquet"), default="npz",
+                   help="npz (default), hdf5 (needs h5py) or parquet (needs pyarrow: pip install 'dytact[parquet]')")
+    p.add_argument("--out", type=Path, default=None, help="output file (default: BAG with .npz / .h5 / .parquet)")
     p.add_argument("--tau", type=float, default=float("nan"), help="contact threshold the bag was made with, "
                    "for bags that do not record it (default: the bag's; NaN when it has none)")
     p.add_argument("--input", type=Path, default=None,
@@ -148,12 +151,21 @@ def run_node_command(args: argparse.Namespace) -> int:
 
 
 def run_export(args: argparse.Namespace) -> int:
-    from ..bag.export import export_bag
+    from ..bag.export import SUFFIXES, check_format, export_bag, write_export
 
-    suffix = ".npz" if args.format == "npz" else ".h5"
-    out = args.out or args.bag.with_suffix(suffix)
-    arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input, tau=args.tau,
-                        overwrite=args.overwrite)
+    out = args.out or args.bag.with_suffix(SUFFIXES[args.format])
+    if args.bag.suffix == ".npz":  # a contacts file (`dytact fit`'s): the same arrays in another format
+        from dytact_core.errors import ConfigError
+        from dytact_core.export import load_contacts
+
+        if args.input is not None:
+            raise ConfigError(f"{args.bag}: --input adds MANO poses to a bag's export, not to a contacts file")
+        check_format(args.format)
+        arrays = load_contacts(args.bag)
+        write_export(arrays, out, args.format, args.overwrite, inputs=[args.bag])
+    else:
+        arrays = export_bag(args.bag, out, fmt=args.format, input_bag=args.input, tau=args.tau,
+                            overwrite=args.overwrite)
     print(f"wrote {out}: {int(arrays['stamps_ns'].shape[0])} frames, sides {[str(s) for s in arrays['sides']]}")
     return 0
 
