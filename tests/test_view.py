@@ -47,11 +47,29 @@ def test_contact_colors_follow_the_documented_map():
 
 
 @pytest.fixture(scope="module")
-def recording(fit_output, tmp_path_factory):
+def recorded(fit_output, tmp_path_factory):
     capture, fit = fit_output
     out = tmp_path_factory.mktemp("view") / "fit.rrd"
     assert main(["view", str(fit), "--out", str(out)]) == 0
-    return read_rrd(out), load_contacts(fit / "contacts.npz"), load_capture(capture)
+    return out
+
+
+@pytest.fixture(scope="module")
+def recording(recorded, fit_output):
+    capture, fit = fit_output
+    return read_rrd(recorded), load_contacts(fit / "contacts.npz"), load_capture(capture)
+
+
+def test_the_tracked_mesh_is_hidden_by_default(recorded):
+    reader = RrdReader(recorded)
+    (blueprint,) = reader.blueprints()
+    hidden = []
+    for chunk in reader.stream(store=blueprint).to_chunks():
+        batch = chunk.to_record_batch()
+        if "EntityBehavior:visible" in batch.schema.names:
+            if batch.column("EntityBehavior:visible").to_pylist() == [[False]]:
+                hidden.append(chunk.entity_path.split("/overrides/")[-1])
+    assert hidden == ["world/hand/right/tracked/visualizers"]
 
 
 def test_recording_holds_every_entity_on_the_stamp_timeline(recording):
@@ -138,3 +156,21 @@ def test_view_errors_are_one_line(fit_output, tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "needs rerun-sdk" in err and "dytact[viz]" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "b.rrd").exists()
+
+
+def test_view_finds_a_moved_capture_only_when_told(fit_output, tmp_path, capsys):
+    import json
+    import shutil
+
+    capture, fit = fit_output
+    moved = tmp_path / "fit"
+    shutil.copytree(fit, moved)
+    summary = json.loads((moved / "summary.json").read_text())
+    summary["capture"] = "capture_that_moved"
+    (moved / "summary.json").write_text(json.dumps(summary))
+    assert main(["view", str(moved), "--out", str(tmp_path / "a.rrd")]) == 2
+    err = capsys.readouterr().err
+    assert "field 'capture' is 'capture_that_moved', not a capture folder here; pass --capture" in err
+    assert main(["view", str(moved), "--capture", str(capture), "--out", str(tmp_path / "a.rrd")]) == 0
+    shutil.copytree(capture, tmp_path / "capture_that_moved")  # beside the fit folder: found there
+    assert main(["view", str(moved), "--out", str(tmp_path / "b.rrd")]) == 0

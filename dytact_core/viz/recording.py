@@ -107,7 +107,8 @@ def fit_view_data(folder: str | Path, capture_dir: str | Path | None = None) -> 
     """The :class:`ViewData` of a ``dytact fit`` output folder (contacts.npz, checkpoint.pt, summary.json).
 
     The capture (cameras, images, tracked hands, ground truth) is the one
-    summary.json names, or `capture_dir`; the meshes and surfels come from
+    summary.json names (a relative name: from here, else from beside the
+    folder), or `capture_dir`; the meshes and surfels come from
     the checkpoint of the fit on it.
     """
     import torch
@@ -127,10 +128,12 @@ def fit_view_data(folder: str | Path, capture_dir: str | Path | None = None) -> 
     summary = read_json_object(folder / "summary.json", ConfigError)
     if capture_dir is None:
         named = summary.get("capture")
-        if not isinstance(named, str) or not Path(named).is_dir():
+        # As given to `dytact fit`: relative to where it ran, often the folder beside the fit's.
+        found = [p for p in ((Path(named), folder.parent / named) if isinstance(named, str) else ()) if p.is_dir()]
+        if not found:
             raise ConfigError(f"{folder / 'summary.json'}: field 'capture' is {named!r}, not a capture folder "
                               "here; pass --capture CAPTURE_DIR")
-        capture_dir = named
+        capture_dir = found[0]
     capture = load_capture(capture_dir)
     stamps = np.asarray(contacts["stamps_ns"])
     if not np.array_equal(capture.stamps_ns, stamps):
