@@ -235,7 +235,8 @@ def merge_chunks(parts: Sequence[ChunkResult], stamps_ns: np.ndarray) -> Chunked
         raise FitError(f"merge_chunks: frames must be 0-{T - 1} once each; lost {lost[:10]}, "
                        f"more than once {twice[:10]}")
     first = parts[0]
-    accs = {side: ContactAccumulator(first.faces[side], first.num_vertices[side], side) for side in first.faces}
+    accs = {side: ContactAccumulator(first.faces[side], first.num_vertices[side], side, keep_frames=True)
+            for side in first.faces}
     instant, owner = [], np.zeros(T, dtype=np.int64)
     for j, i, k in rows:
         part = parts[i]
@@ -252,6 +253,8 @@ def add_frame_maps(acc: ContactAccumulator, per_face: np.ndarray, per_vertex: np
     acc.per_vertex += per_vertex
     acc.frames_in_contact += per_vertex > 0
     acc.num_frames += 1
+    if acc.frames is not None:
+        acc.frames.append(per_vertex)
 
 
 def fit_chunked(capture: Capture, config: FitConfig, chunk: int, overlap: int = 0,

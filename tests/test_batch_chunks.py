@@ -68,6 +68,8 @@ def test_merge_sums_owned_frames_in_order_and_refuses_gaps():
     assert acc.num_frames == 7
     np.testing.assert_array_equal(acc.per_vertex, want.per_vertex)
     np.testing.assert_array_equal(acc.frames_in_contact, want.frames_in_contact)
+    # Each frame's own vertex map, in frame order (what contacts.npz keeps as {s}/vertex_contact).
+    np.testing.assert_array_equal(acc.per_frame_vertex, [m["right"][1] for p in parts for m in p.maps])
 
     with pytest.raises(FitError, match=r"lost \[4, 5\]"):
         merge_chunks([parts[0], parts[2]], np.arange(7))

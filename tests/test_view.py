@@ -174,3 +174,23 @@ def test_view_finds_a_moved_capture_only_when_told(fit_output, tmp_path, capsys)
     assert main(["view", str(moved), "--capture", str(capture), "--out", str(tmp_path / "a.rrd")]) == 0
     shutil.copytree(capture, tmp_path / "capture_that_moved")  # beside the fit folder: found there
     assert main(["view", str(moved), "--out", str(tmp_path / "b.rrd")]) == 0
+
+
+def test_spawn_and_serve_open_the_written_recording(fit_output, tmp_path, capsys, monkeypatch):
+    import dytact_nodes.cli.view as view
+
+    _, fit = fit_output
+    started = []
+    monkeypatch.setattr(view.subprocess, "Popen", lambda cmd, **kw: started.append(("spawn", cmd)))
+    monkeypatch.setattr(view.subprocess, "call", lambda cmd, **kw: started.append(("serve", cmd)) or 0)
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["view", str(fit), "--out", str(tmp_path / "a.rrd"), "--spawn"]) == 2
+    assert "no display" in capsys.readouterr().err and not (tmp_path / "a.rrd").exists() and not started
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert main(["view", str(fit), "--out", str(tmp_path / "a.rrd"), "--spawn"]) == 0
+    assert main(["view", str(fit), "--out", str(tmp_path / "b.rrd"), "--serve"]) == 0
+    assert [(how, cmd[1:]) for how, cmd in started] == [
+        ("spawn", ["-m", "rerun", str(tmp_path / "a.rrd")]),
+        ("serve", ["-m", "rerun", "--serve-web", str(tmp_path / "b.rrd")])]
+    assert all(RrdReader(tmp_path / n).recordings() for n in ("a.rrd", "b.rrd"))
