@@ -194,3 +194,16 @@ def test_spawn_and_serve_open_the_written_recording(fit_output, tmp_path, capsys
         ("spawn", ["-m", "rerun", str(tmp_path / "a.rrd")]),
         ("serve", ["-m", "rerun", "--serve-web", str(tmp_path / "b.rrd")])]
     assert all(RrdReader(tmp_path / n).recordings() for n in ("a.rrd", "b.rrd"))
+
+
+def test_a_contacts_file_without_per_frame_maps_shows_the_final_map(fit_output, tmp_path):
+    from dytact_core.viz.recording import fit_view_data, write_recording
+
+    _, fit = fit_output
+    data = fit_view_data(fit)
+    data.contacts = {k: v for k, v in data.contacts.items() if k != "right/vertex_contact"}  # an older fit's file
+    rows = read_rrd(write_recording(data, tmp_path / "old.rrd"))
+    assert all("contact" not in row for row in rows["/world/hand/right/corrected"].values())  # no made-up values
+    assert list(rows["/canonical/right/accumulated"]) == [None]  # static: the final map
+    np.testing.assert_array_equal(rows["/canonical/right/accumulated"][None]["contact"],
+                                  data.contacts["right/accumulated_vertex"])

@@ -8,12 +8,15 @@ objects):
 =======================================  ==========================================================
 entity                                   what
 =======================================  ==========================================================
-``world/cameras/{C}``                    the camera as a pinhole (static), its image per frame at
+``world/cameras/{C}``                    the camera as a pinhole (static; C escaped as Rerun's entity
+                                         path parts are), its image per frame at
                                          ``world/cameras/{C}/image``
 ``world/hand/{s}/corrected``             the fitted (corrected) hand mesh per frame, its vertices
                                          coloured by the frame's contact (``{s}/vertex_contact``)
                                          in the map of :func:`dytact_core.viz.heatmap.heat`; the raw
-                                         values ride along as the component ``contact``
+                                         values ride along as the component ``contact`` (grey and
+                                         no values for a contacts.npz of an older fit, without
+                                         ``{s}/vertex_contact``)
 ``world/hand/{s}/tracked``               the tracked MANO mesh, for comparison (hidden by default)
 ``world/object/surfels``                 the object surfel centres per frame, in their fitted colour
 ``world/object/pose{K}``                 object K's pose (object -> world) per frame, as axes
@@ -183,8 +186,9 @@ def write_recording(data: ViewData, path: str | Path, application_id: str = "dyt
     rec = rr.RecordingStream(application_id, recording_id=f"dytact-view-{path.stem}")
     rec.save(path)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    for cam in data.cameras:
-        rec.log(f"world/cameras/{cam.name}", rr.Transform3D(translation=cam.center, mat3x3=cam.R.T),
+    cam_paths = [f"world/cameras/{rr.escape_entity_path_part(cam.name)}" for cam in data.cameras]
+    for cam, entity in zip(data.cameras, cam_paths):
+        rec.log(entity, rr.Transform3D(translation=cam.center, mat3x3=cam.R.T),
                 rr.Pinhole(image_from_camera=cam.K, width=cam.width, height=cam.height,
                            camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.1), static=True)
     finals = {}
@@ -209,17 +213,22 @@ def write_recording(data: ViewData, path: str | Path, application_id: str = "dyt
         rec.set_time("stamp", timestamp=np.datetime64(int(stamps[t]), "ns"))
         rec.set_time("frame", sequence=t)
         if data.images is not None:
-            for cam, img in zip(data.cameras, data.images[t]):
-                rec.log(f"world/cameras/{cam.name}/image", rr.Image(img))
+            for entity, img in zip(cam_paths, data.images[t]):
+                rec.log(f"{entity}/image", rr.Image(img))
         for side in data.sides:
             faces = contacts[f"{side}/faces"]
             per_frame = contacts.get(f"{side}/vertex_contact")
             if side in data.hand_mesh and t < len(data.hand_mesh[side]):
-                values = per_frame[t] if per_frame is not None else np.zeros(len(data.hand_mesh[side][t]))
-                rec.log(f"world/hand/{side}/corrected",
-                        rr.Mesh3D(vertex_positions=data.hand_mesh[side][t], triangle_indices=faces,
-                                  vertex_colors=contact_colors(values)),
-                        _values(rr, contact=values))
+                verts = data.hand_mesh[side][t]
+                if per_frame is None:  # no per-frame maps (a contacts.npz of an older fit): grey, no values
+                    rec.log(f"world/hand/{side}/corrected", rr.Mesh3D(
+                        vertex_positions=verts, triangle_indices=faces, vertex_colors=contact_colors(
+                            np.zeros(len(verts)))))
+                else:
+                    rec.log(f"world/hand/{side}/corrected",
+                            rr.Mesh3D(vertex_positions=verts, triangle_indices=faces,
+                                      vertex_colors=contact_colors(per_frame[t])),
+                            _values(rr, contact=per_frame[t]))
             if side in data.tracked_mesh and t < len(data.tracked_mesh[side]):
                 rec.log(f"world/hand/{side}/tracked",
                         rr.Mesh3D(vertex_positions=data.tracked_mesh[side][t], triangle_indices=faces,
@@ -244,11 +253,11 @@ def write_recording(data: ViewData, path: str | Path, application_id: str = "dyt
         if data.object_surfels is not None and t < len(data.object_surfels):
             centres, colours = data.object_surfels[t]
             rec.log("world/object/surfels", rr.Points3D(centres, colors=colours, radii=0.001))
-        if poses is not None:
+        if poses is not None and t < len(poses):
             for k, pose in enumerate(poses[t]):
                 rec.log(f"world/object/pose{k}", rr.Transform3D(translation=pose[:3, 3], mat3x3=pose[:3, :3]),
                         rr.TransformAxes3D(AXIS_LENGTH))
-    rec.send_blueprint(_blueprint(rrb, data))
+    rec.send_blueprint(_blueprint(rrb, data, cam_paths))
     rec.flush()
     rec.disconnect()
     return path
@@ -270,12 +279,12 @@ def _log_map(rec, rr, entity: str, vertices: np.ndarray, faces: np.ndarray, valu
             _values(rr, contact=values), static=static)
 
 
-def _blueprint(rrb, data: ViewData):
+def _blueprint(rrb, data: ViewData, cam_paths: list[str]):
     """The world (tracked meshes hidden), the canonical hand, and one image view per camera."""
     hidden = {f"world/hand/{s}/tracked": rrb.EntityBehavior(visible=False) for s in data.tracked_mesh}
     views = [rrb.Spatial3DView(name="world", origin="world", overrides=hidden),
              rrb.Spatial3DView(name="accumulated (canonical hand)", origin="canonical")]
     if data.cameras:
-        views.append(rrb.Grid(*[rrb.Spatial2DView(name=c.name, origin=f"world/cameras/{c.name}")
-                                for c in data.cameras]))
+        views.append(rrb.Grid(*[rrb.Spatial2DView(name=c.name, origin=entity)
+                                for c, entity in zip(data.cameras, cam_paths)]))
     return rrb.Blueprint(rrb.Horizontal(*views), collapse_panels=True)
