@@ -79,6 +79,8 @@ dytact_fit:
     masks: auto
     # use the latched background plates /capture/<cam>/background: auto | on | off
     backgrounds: auto
+    # input subscriptions: auto (best effort where a publisher offers only that, e.g. a camera driver's sensor-data profile; reliable elsewhere) | reliable | best_effort
+    reliability: auto
     # match stamps within this many ms (0: exact)
     epsilon_ms: 0.0
     # seconds to wait for the last frame after the end-of-stream signal and the last input
@@ -110,6 +112,8 @@ dytact_player:
     start_offset: 0.0
     # topics to play (empty: all)
     # topics: [a, b]  (string[], empty by default)
+    # topics to publish best effort, as a camera driver with the sensor-data profile does
+    # best_effort: [a, b]  (string[], empty by default)
     # publish /clock
     clock: false
     # wait until every per-frame topic has this many subscribers

@@ -20,6 +20,15 @@ parameters or input, or the node failed (:attr:`DytactNode.error`).
 The start-up handshake (:mod:`dytact_nodes.nodes.ready`) is here too:
 :meth:`DytactNode.announce_ready` says on ``/dytact/ready`` that the node
 can take the stream once its subscriptions have matched their publishers.
+
+Names: the code names topics as the contract does (``/dytact/surfels/hand``),
+and that is how bags store them; on the wire a node creates every one of
+them relative (:func:`wire_name`), so ``-r __ns:=/rig1`` or a remap moves the
+whole pipeline, and its log lines print the resolved name
+(:meth:`DytactNode.resolved`). Parameters: an override of a parameter the
+node does not declare (``presset:=tiny``) stops it at start-up with the
+closest declared name (:func:`undeclared_error`); a string parameter whose
+choices are ``on``/``off`` takes the booleans YAML makes of ``-p masks:=off``.
 """
 from __future__ import annotations
 
@@ -58,7 +67,48 @@ def at_least(low: float) -> Callable[[Any], str | None]:
 
 
 def one_of(*choices: str) -> Callable[[Any], str | None]:
-    return lambda v: None if v in choices else f"must be one of {list(choices)}"
+    def check(v: Any) -> str | None:
+        return None if v in choices else f"must be one of {list(choices)}"
+
+    check.choices = choices  # see switch_text
+    return check
+
+
+# ROS infrastructure topics rclpy itself names absolute; every other name a node creates goes relative.
+GLOBAL_TOPICS = frozenset({"/clock", "/parameter_events", "/rosout"})
+# Parameters rclpy reads itself, which a node never declares (QoS overrides of its publishers).
+FOREIGN_PREFIXES = ("qos_overrides.",)
+
+
+def wire_name(topic: str) -> str:
+    """`topic` as a node creates it: a contract name (``/dytact/ready``) made relative (``dytact/ready``), so that
+    the node's namespace and the remap rules apply to it; ROS's own (:data:`GLOBAL_TOPICS`) as they are."""
+    return topic[1:] if topic.startswith("/") and topic not in GLOBAL_TOPICS else topic
+
+
+def switch_text(spec: "Param", value: Any) -> Any:
+    """`value` for a string parameter whose choices are on/off: YAML reads ``off`` and ``on`` (also ``false``,
+    ``no``, ...) as booleans, so a boolean stands for "on" or "off"; anything else as it is."""
+    choices = getattr(spec.check, "choices", ())
+    if isinstance(value, bool) and isinstance(spec.default, str) and {"on", "off"} <= set(choices):
+        return "on" if value else "off"
+    return value
+
+
+def undeclared_error(given: Sequence[str], declared: Sequence[str], also: Sequence[str] = ()) -> str | None:
+    """The one-line error for the given parameter names that are neither `declared` (the node's own, which
+    the error lists) nor in `also` (rclpy's, ``use_sim_time``), None when there is none."""
+    import difflib
+
+    unknown = [n for n in given if n not in declared and n not in also and not n.startswith(FOREIGN_PREFIXES)]
+    if not unknown:
+        return None
+    parts = []
+    for name in unknown:
+        close = difflib.get_close_matches(name, declared, n=1, cutoff=0.6)
+        parts.append(f"{name!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    return (f"unknown parameter{'s' if len(parts) > 1 else ''} {', '.join(parts)}; "
+            f"declared: {', '.join(sorted(declared))}")
 
 
 class DytactNode(Node):
@@ -79,13 +129,20 @@ class DytactNode(Node):
         self._outputs_matched = False  # see publish_outputs
         self._callbacks_stopped = threading.Event()  # see stop_callbacks
         self.add_on_set_parameters_callback(self._validate)
+        from dytact_core.errors import ConfigError
+
+        # Overrides rclpy holds for this node (-p, --params-file, parameter_overrides) that nothing declares
+        # would be ignored in silence: `presset:=tiny` would run the cpu preset.
+        problem = undeclared_error(list(self._parameter_overrides), [p.name for p in params], list(self._parameters))
+        if problem:
+            raise ConfigError(f"{self.get_name()}: {problem}")
         for p in params:
             default = Parameter.Type.STRING_ARRAY if p.default == [] else p.default
-            # A float parameter takes an integer too (`-p rate:=2` arrives as an int): typed by
-            # _validate instead of by rclpy, which would reject it.
-            floating = isinstance(p.default, float)
+            # A float parameter takes an integer too (`-p rate:=2` arrives as an int), an on/off one a
+            # boolean (`-p masks:=off`): typed by _validate instead of by rclpy, which would reject them.
+            loose = isinstance(p.default, float) or switch_text(p, True) == "on"
             self.declare_parameter(p.name, default, ParameterDescriptor(
-                description=p.description, dynamic_typing=floating,
+                description=p.description, dynamic_typing=loose,
                 additional_constraints=f"{type_name(p.default)}, default {p.default!r}"))
         self._cross_check({p.name: self.param(p.name) for p in params})
 
@@ -95,7 +152,23 @@ class DytactNode(Node):
 
     def create_subscription(self, msg_type: Any, topic: str, callback: Callable[[Any], Any], *args: Any,
                             **kwargs: Any) -> Any:
-        return super().create_subscription(msg_type, topic, self._while_running(callback), *args, **kwargs)
+        return super().create_subscription(msg_type, wire_name(topic), self._while_running(callback), *args,
+                                           **kwargs)
+
+    def create_publisher(self, msg_type: Any, topic: str, *args: Any, **kwargs: Any) -> Any:
+        return super().create_publisher(msg_type, wire_name(topic), *args, **kwargs)
+
+    def resolved(self, topic: str) -> str:
+        """The name contract topic `topic` has on the wire for this node: namespaced and remapped."""
+        return self.resolve_topic_name(wire_name(topic))
+
+    def graph_topics(self) -> dict[str, list[str]]:
+        """Contract name -> types of the topics the graph has in this node's namespace (discovery).
+
+        A topic remapped out of the namespace is not seen here: give its node the names instead."""
+        ns = self.get_namespace().rstrip("/")
+        return {name[len(ns):]: types for name, types in self.get_topic_names_and_types()
+                if name.startswith(ns + "/")}
 
     def _while_running(self, callback: Callable[..., Any]) -> Callable[..., Any]:
         """`callback`, skipped once :meth:`stop_callbacks` was called or the context is shut down (SIGTERM).
@@ -127,7 +200,7 @@ class DytactNode(Node):
         spec = self._params.get(name)
         if spec is not None and isinstance(spec.default, float) and isinstance(value, int):
             return float(value)
-        return value
+        return switch_text(spec, value) if spec is not None else value
 
     def _validate(self, changes: list[Parameter]) -> SetParametersResult:
         for change in changes:
@@ -137,9 +210,14 @@ class DytactNode(Node):
                 reason = f"parameter {change.name!r} must be a number, got {change.value!r}"
                 self.get_logger().error(reason)
                 return SetParametersResult(successful=False, reason=reason)
+            if spec is not None and isinstance(spec.default, str) and not isinstance(switch_text(spec, change.value),
+                                                                                     str):
+                reason = f"parameter {change.name!r} must be a string, got {change.value!r}"
+                self.get_logger().error(reason)
+                return SetParametersResult(successful=False, reason=reason)
             if spec is None or spec.check is None or change.value is None:
                 continue
-            value = float(change.value) if isinstance(spec.default, float) else change.value
+            value = float(change.value) if isinstance(spec.default, float) else switch_text(spec, change.value)
             problem = spec.check(value)
             if problem:
                 reason = f"parameter {change.name!r} {problem}, got {change.value!r}"
@@ -147,7 +225,8 @@ class DytactNode(Node):
                 return SetParametersResult(successful=False, reason=reason)
         if hasattr(self, "_params_ready"):
             merged = {name: self.param(name) for name in self._params}
-            merged.update({c.name: c.value for c in changes})
+            merged.update({c.name: switch_text(self._params[c.name], c.value) if c.name in self._params else c.value
+                           for c in changes})
             reason = self.check_together(merged)
             if reason:
                 self.get_logger().error(reason)

@@ -47,7 +47,8 @@ Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
 ``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off;
 auto: on when every camera has a mask topic), ``backgrounds`` (auto|on|off;
-the same for ``/capture/<cam>/background``), ``epsilon_ms`` (0: exact
+the same for ``/capture/<cam>/background``), ``reliability`` (auto|reliable|best_effort, of the input
+subscriptions: :func:`dytact_nodes.nodes.qos.with_reliability`), ``epsilon_ms`` (0: exact
 stamps), ``end_grace``, ``idle_timeout``, ``discovery_settle``,
 ``buffer_frames``, ``reorder_frames``, ``output_wait``. They are read when the inputs are
 subscribed.
@@ -68,7 +69,7 @@ from ..msg.outputs import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SUR
                            config_msg, progress_msg, progress_text)
 from ..stages.frames import QUEUE_FRAMES, REORDER_FRAMES
 from .base import DytactNode, Param, at_least, one_of, run_node
-from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
+from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, topic_qos
 
 PARAMS = (
     Param("preset", "cpu", "fitting preset: paper | cpu | tiny", one_of("paper", "cpu", "tiny")),
@@ -85,6 +86,9 @@ PARAMS = (
     Param("masks", "auto", "use /capture/<cam>/mask: auto | on | off", one_of("auto", "on", "off")),
     Param("backgrounds", "auto", "use the latched background plates /capture/<cam>/background: auto | on | off",
           one_of("auto", "on", "off")),
+    Param("reliability", "auto", "input subscriptions: auto (best effort where a publisher offers only that, "
+          "e.g. a camera driver's sensor-data profile; reliable elsewhere) | reliable | best_effort",
+          one_of(*RELIABILITY_MODES)),
     Param("epsilon_ms", 0.0, "match stamps within this many ms (0: exact)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal and the last input",
           at_least(0.0)),
@@ -220,20 +224,20 @@ class FitNode(DytactNode):
         """
         from ..stages.inputs import Inputs, uses
 
-        names = {n for n, _ in self.get_topic_names_and_types()}
+        names = set(self.graph_topics())
         found = Inputs.from_topics(names, self.param("masks"), self.param("backgrounds"))
         cameras = tuple(self.param("cameras")) or found.cameras
         sides = tuple(self.param("hands")) or found.sides
         if not cameras or not sides:
-            self._log_wait(["/capture/<cam>/image_raw" if not cameras else "", "/hand/<side>/mano" if not sides
-                            else ""])
+            self._log_wait([f"{self.resolved('/capture')}/<cam>/image_raw" if not cameras else "",
+                            f"{self.resolved('/hand')}/<side>/mano" if not sides else ""])
             return None
         inputs = Inputs(cameras, sides, uses(self.param("masks"), "mask", cameras, names, "masks"),
                         uses(self.param("backgrounds"), "background", cameras, names, "backgrounds"))
-        unpublished = [t for t in inputs.all_topics() if not self.count_publishers(t)]
+        unpublished = [t for t in inputs.all_topics() if not self.count_publishers(self.resolved(t))]
         if unpublished:
             self._discovered = None
-            self._log_wait(unpublished)
+            self._log_wait([self.resolved(t) for t in unpublished])
             return None
         discovered = not (self.param("cameras") and self.param("hands") and self.param("masks") != "auto"
                           and self.param("backgrounds") != "auto")
@@ -250,7 +254,7 @@ class FitNode(DytactNode):
         from ..stages.fit import FitStage
         from ..stages.frames import FrameAssembler
         from ..stages.inputs import input_type
-        from .qos import subscription_qos
+        from .qos import reliability_name, subscription_qos, with_reliability
 
         cfg = self.config()
         self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
@@ -261,8 +265,12 @@ class FitNode(DytactNode):
                               on_warning=self.get_logger().warning)
         subs = {}
         frame_topics = set(inputs.frame_topics())
+        best_effort = []
         for topic in inputs.all_topics():
             qos = topic_qos(topic) if topic in frame_topics else subscription_qos(self, topic)
+            qos = with_reliability(self, topic, qos, self.param("reliability"))
+            if reliability_name(qos) == "best effort":
+                best_effort.append(self.resolved(topic))
             subs[topic] = self.create_subscription(message_class(input_type(topic)), topic,
                                                    lambda data, t=topic: self._on_input(t, data), qos, raw=True,
                                                    callback_group=self.inputs_group)
@@ -270,7 +278,9 @@ class FitNode(DytactNode):
         self.get_logger().info(
             f"fitting {len(inputs.cameras)} cameras {list(inputs.cameras)}, hands {list(inputs.sides)}, masks "
             f"{'on' if inputs.masks else 'off'}, background plates {'on' if inputs.backgrounds else 'off'}; preset "
-            f"{cfg.preset}, {cfg.iterations} steps, window {cfg.window}, stride {cfg.stride or cfg.window}")
+            f"{cfg.preset}, {cfg.iterations} steps, window {cfg.window}, stride {cfg.stride or cfg.window}; inputs "
+            f"under {self.resolved('/capture')}, {self.resolved('/hand')}, {self.resolved('/object')}"
+            + (f"; best effort on {', '.join(best_effort)}" if best_effort else ""))
 
     def _log_wait(self, topics: Sequence[str]) -> None:
         topics = [t for t in topics if t]

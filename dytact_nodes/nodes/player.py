@@ -10,6 +10,8 @@ transient_local. Parameters:
 ``loop``                 start again at the end
 ``start_offset``         seconds of the bag to skip (>= 0)
 ``topics``               only these topics (default: every topic whose type is installed)
+``best_effort``          publish these topics best effort (volatile), as a camera driver with the
+                         sensor-data profile does (default: every topic as the contract says, reliable)
 ``clock``                publish ``/clock`` (rosgraph_msgs/Clock) with each message's log time
 ``wait_for_nodes``       before playing, wait until each of these nodes (by name) has said on
                          ``/dytact/ready`` that it is ready, and every publisher has matched the
@@ -39,6 +41,8 @@ import threading
 import time
 from typing import Any, Sequence
 
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
 from ..bag.mcap import BagReader, is_latched
 from ..msg.definitions import TF_MESSAGE, message_class
 from ..msg.outputs import end_of_stream_msg
@@ -51,6 +55,7 @@ PARAMS = (
     Param("loop", False, "start again at the end"),
     Param("start_offset", 0.0, "seconds of the bag to skip", at_least(0.0)),
     Param("topics", [], "topics to play (empty: all)"),
+    Param("best_effort", [], "topics to publish best effort, as a camera driver with the sensor-data profile does"),
     Param("clock", False, "publish /clock"),
     Param("wait_for_subscribers", 0, "wait until every per-frame topic has this many subscribers", at_least(0)),
     Param("subscribers", [], "TOPIC=N: wait for N subscribers on TOPIC (overrides wait_for_subscribers)"),
@@ -78,6 +83,10 @@ class PlayerNode(DytactNode):
         if unknown:
             raise BagError(f"{bag}: topic(s) {unknown} are not in the bag (has {sorted(self.reader.topics)})")
         self.publishers_: dict[str, Any] = {}
+        best_effort = set(self.param("best_effort"))
+        if best_effort - wanted:
+            raise BagError(f"player: parameter 'best_effort' names topic(s) {sorted(best_effort - wanted)} that are "
+                           "not played")
         for topic in sorted(wanted):
             info = self.reader.topics[topic]
             try:
@@ -89,7 +98,11 @@ class PlayerNode(DytactNode):
                 else:
                     self.get_logger().warning(f"skipping {topic!r}: no Python class for {info.type_name!r}")
                 continue
-            self.publishers_[topic] = self.create_publisher(cls, topic, topic_qos(topic))
+            qos = topic_qos(topic)
+            if topic in best_effort:
+                qos = QoSProfile(history=qos.history, depth=qos.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                                 durability=DurabilityPolicy.VOLATILE)
+            self.publishers_[topic] = self.create_publisher(cls, topic, qos)
         self.clock_pub = None
         if self.param("clock"):
             from rosgraph_msgs.msg import Clock
@@ -137,13 +150,13 @@ class PlayerNode(DytactNode):
         while not self._stop.is_set():
             missing = self.ready.missing(nodes)
             short = [] if missing else self.ready.unmatched(self._all_publishers(), nodes)
-            short += [f"{t} ({self.publishers_[t].get_subscription_count()} of {n} subscriptions)"
+            short += [f"{self.resolved(t)} ({self.publishers_[t].get_subscription_count()} of {n} subscriptions)"
                       for t, n in want.items() if self.publishers_[t].get_subscription_count() < n]
             if not missing and not short:
                 if nodes:
                     self.get_logger().info(f"{', '.join(nodes)} ready after {time.monotonic() - start:.1f} s: playing")
                 return True
-            waiting = ([f"node(s) {', '.join(missing)} to say ready on {READY}"] if missing else []) + \
+            waiting = ([f"node(s) {', '.join(missing)} to say ready on {self.resolved(READY)}"] if missing else []) + \
                       ([f"subscriptions on {', '.join(short)}"] if short else [])
             now = time.monotonic()
             if timeout and now - start > timeout:

@@ -12,6 +12,15 @@ player publishes it latched, and the fitting node takes the first one of
 each camera (see :func:`subscription_qos` for how it subscribes so that it
 also matches a volatile camera driver or ``ros2 bag play``).
 
+Reliability of the inputs: camera drivers mostly publish with the
+sensor-data profile (best effort, volatile), which a reliable subscription
+does not match. The fitting node's ``reliability`` parameter chooses, per
+input topic (:func:`with_reliability`): ``auto`` (the default) subscribes
+best effort where a publisher offers only that, reliable where every one
+offers reliable; ``best_effort`` matches any publisher but gets no repair of
+a lost message from a reliable one either; ``reliable`` (what ``dytact
+replay`` uses) loses nothing and matches only reliable publishers.
+
 ``depth`` of the volatile profiles is a buffer, not part of the contract:
 nodes that replay or fit a bag use a deep queue so that bursts of images
 are not overwritten before the executor takes them.
@@ -76,9 +85,35 @@ def subscription_qos(node: Any, topic: str, depth: int = STREAM_DEPTH) -> QoSPro
     match such a publisher at all, and since those repeat the message
     with every frame a volatile one loses nothing.
     """
-    offered = [info.qos_profile.durability for info in node.get_publishers_info_by_topic(topic)]
+    offered = [info.qos_profile.durability for info in node.get_publishers_info_by_topic(node.resolved(topic))]
     if offered and all(d == DurabilityPolicy.TRANSIENT_LOCAL for d in offered):
         return topic_qos(topic, depth) if latched_on_wire(topic) else latched_qos(depth)
     if offered or not latched_on_wire(topic):
         return stream_qos(depth)
     return topic_qos(topic, depth)
+
+
+RELIABILITY_MODES = ("auto", "reliable", "best_effort")
+
+
+def with_reliability(node: Any, topic: str, profile: QoSProfile, mode: str) -> QoSProfile:
+    """`profile` with the reliability `mode` (:data:`RELIABILITY_MODES`) gives for `topic`'s publishers now.
+
+    ``auto``: best effort when some publisher of `topic` offers only best
+    effort (a camera driver's sensor-data profile), so that it matches;
+    reliable otherwise, so nothing a reliable publisher sends is lost. A
+    best-effort subscription matches a reliable publisher too, but a
+    message lost on the way is then not sent again."""
+    if mode == "auto":
+        offered = [i.qos_profile.reliability for i in node.get_publishers_info_by_topic(node.resolved(topic))]
+        best = any(r == ReliabilityPolicy.BEST_EFFORT for r in offered)
+    else:
+        best = mode == "best_effort"
+    if not best:
+        return profile
+    return QoSProfile(history=profile.history, depth=profile.depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                      durability=profile.durability)
+
+
+def reliability_name(profile: QoSProfile) -> str:
+    return "best effort" if profile.reliability == ReliabilityPolicy.BEST_EFFORT else "reliable"

@@ -93,12 +93,14 @@ class ReadyAnnouncer:
             if now - self._last_log >= self.log_period:
                 self._last_log = now
                 self.node.get_logger().info(
-                    f"not ready after {now - self._since:.0f} s: no matching publisher on {', '.join(short)} "
+                    f"not ready after {now - self._since:.0f} s: no matching publisher on "
+                    f"{', '.join(self.node.resolved(t) for t in short)} "
                     "(a publisher there with incompatible QoS does not count)")
             return False
         self._pub.publish(ready_message(self.node.get_name(), self.topics))
         self.done = True
-        self.node.get_logger().info(f"ready: {len(self.required)} input topic(s) matched, said so on {READY}")
+        self.node.get_logger().info(f"ready: {len(self.required)} input topic(s) matched, said so on "
+                                   f"{self.node.resolved(READY)}")
         return True
 
 
@@ -117,7 +119,8 @@ class ReadyWatcher:
     def _on_ready(self, msg: Any) -> None:
         parsed = parse_ready(msg.data)
         if parsed is None:
-            self.node.get_logger().warning(f"ignoring a malformed message on {READY}: {msg.data[:200]!r}")
+            self.node.get_logger().warning(f"ignoring a malformed message on {self.node.resolved(READY)}: "
+                                           f"{msg.data[:200]!r}")
             return
         with self._lock:
             self.nodes[parsed[0]] = parsed[1]
@@ -137,7 +140,7 @@ class ReadyWatcher:
             need = sum(topic in topics for topics in ready)
             have = pub.get_subscription_count()
             if have < need:
-                out.append(f"{topic} ({have} of {need} subscriptions)")
+                out.append(f"{self.node.resolved(topic)} ({have} of {need} subscriptions)")
         return out
 
     def wait_for_readers(self, publishers: Mapping[str, Any], timeout: float, stop: threading.Event | None = None

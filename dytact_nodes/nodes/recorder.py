@@ -152,7 +152,7 @@ class RecorderNode(DytactNode):
     def _subscribe_known(self) -> None:
         graph = {}
         if any(t not in self.types for t in self._pending):
-            graph = {name: kinds[0] for name, kinds in self.get_topic_names_and_types() if kinds}
+            graph = {name: kinds[0] for name, kinds in self.graph_topics().items() if kinds}
         for topic in list(self._pending):
             type_name = self.types.get(topic) or graph.get(topic)
             if type_name is None:
@@ -162,7 +162,7 @@ class RecorderNode(DytactNode):
             self._recorded[topic] = self.create_subscription(
                 cls, topic, lambda data, t=topic, c=cls: self._on_message(t, c, data), topic_qos(topic), raw=True)
             self._pending.remove(topic)
-            self.get_logger().info(f"recording {topic} ({type_name})")
+            self.get_logger().info(f"recording {self.resolved(topic)} ({type_name})")
         if not self._pending and self.announcer is None:
             self.announce_ready(self._recorded,
                                 listed=[CONTACT_END_OF_STREAM] if self.param("stop_on_end") else [])
@@ -177,7 +177,7 @@ class RecorderNode(DytactNode):
         if INIT_CLOUD not in self._frame_subs:
             self._frame_subs[INIT_CLOUD] = self.create_subscription(
                 PointCloud2, INIT_CLOUD, self._on_init_cloud, subscription_qos(self, INIT_CLOUD))
-        for topic, _ in self.get_topic_names_and_types():
+        for topic in self.graph_topics():
             m = _EXTRINSICS.match(topic)
             if m and topic not in self._frame_subs:
                 self._frame_subs[topic] = self.create_subscription(

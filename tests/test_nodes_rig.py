@@ -1,0 +1,247 @@
+"""The nodes on a live rig: best-effort cameras, namespaces, parameter typos (docs/live_rig.md)."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dytact_nodes.bag.mcap import BagReader
+from dytact_nodes.cli.demo import synthetic_bag
+from dytact_nodes.msg.outputs import CONTACT_ACCUMULATED, CONTACT_INSTANT, SURFELS_HAND
+from dytact_nodes.nodes.replay import node_command
+from ros_isolation import ros_domain  # noqa: F401  (a ROS domain no other test run holds)
+
+pytestmark = pytest.mark.ros
+ROOT = Path(__file__).resolve().parent.parent
+TIMEOUT = 240.0  # seconds: a pipeline that has not ended by then has hung
+FIT = {"preset": "tiny", "iterations": 2, "window": 3, "stride": 2, "threads": 1}
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    """Two tiny captures that differ in length and content: 5 and 6 frames."""
+    d = tmp_path_factory.mktemp("bags")
+    return (synthetic_bag(d / "a.mcap", views=2, heldout_views=0, frames=5, width=32, height=32, seed=3),
+            synthetic_bag(d / "b.mcap", views=2, heldout_views=0, frames=6, width=32, height=32, seed=7))
+
+
+def frame_stamps(bag: Path) -> list[int]:
+    with BagReader(bag) as r:
+        return sorted({m.log_time_ns for m in r.messages(["/capture/cam0/image_raw"])})
+
+
+def run_pipelines(rigs: list[tuple[str, dict[str, dict]]], timeout: float = TIMEOUT, inspect=None) -> list[dict]:
+    """Run each rig's nodes (namespace, role -> parameters as wiring.node_parameters gives them) in one
+    process and one executor until every rig's recorder has the end of stream; role -> node per rig.
+    `inspect(rigs)` runs then, while the nodes are still up."""
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from dytact_nodes.nodes.base import shut_down, to_parameter
+    from dytact_nodes.nodes.contact import ContactNode
+    from dytact_nodes.nodes.fit import FitNode
+    from dytact_nodes.nodes.player import PlayerNode
+    from dytact_nodes.nodes.recorder import RecorderNode
+
+    classes = {"record": RecorderNode, "contact": ContactNode, "fit": FitNode, "play": PlayerNode}
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    made: list[dict] = []
+    everything = []
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    try:
+        for namespace, params in rigs:
+            # As `--ros-args -r __ns:=/rig1` on the command line does it.
+            cli = ["--ros-args", "-r", f"__ns:={namespace}"] if namespace else []
+            nodes = {}
+            for role, values in params.items():
+                extra = {"on_window": lambda text: None} if role == "fit" else {}
+                nodes[role] = classes[role](context=context, cli_args=cli, **extra,
+                                            parameter_overrides=[to_parameter(k, v) for k, v in values.items()])
+                everything.append(nodes[role])
+                executor.add_node(nodes[role])
+            made.append(nodes)
+        deadline = time.monotonic() + timeout
+        while not all(n["record"].done.is_set() for n in made):
+            assert time.monotonic() < deadline, "no end of stream: " + "; ".join(
+                f"{n.get_fully_qualified_name()}: {n.failure or n.error}" for n in everything if n.failure or n.error)
+            failed = [n for n in everything if n.error]
+            assert not failed, f"{failed[0].get_fully_qualified_name()} failed: {failed[0].error}"
+            executor.spin_once(timeout_sec=0.1)
+        if inspect is not None:
+            inspect(made)
+        return made
+    finally:
+        shut_down(everything, executor)
+        if context.ok():
+            rclpy.shutdown(context=context)
+
+
+def rig_params(bag: Path, out: Path, **changes: dict) -> dict[str, dict]:
+    from dytact_nodes.nodes.wiring import node_parameters
+
+    params = node_parameters({"bag": str(bag), "out": str(out), **FIT})
+    for role, values in changes.items():
+        params[role].update(values)
+    return params
+
+
+def outputs(out: Path) -> dict[str, list[int]]:
+    """Topic -> the stamps recorded on it."""
+    with BagReader(out, strict=True) as r:
+        return {t: [m.log_time_ns for m in r.messages([t])] for t in r.topics}
+
+
+# -- 1. best-effort cameras ------------------------------------------------------------------
+def test_auto_reliability_follows_the_publishers(ros_domain):
+    """auto: best effort for a sensor-data publisher, reliable for a reliable one; the fixed modes as named."""
+    import rclpy
+    from rclpy.qos import ReliabilityPolicy, qos_profile_sensor_data
+    from sensor_msgs.msg import Image
+
+    from dytact_nodes.nodes.fit import FitNode
+    from dytact_nodes.nodes.qos import stream_qos, with_reliability
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    driver = rclpy.create_node("driver", context=ctx)
+    node = FitNode(context=ctx)
+    try:
+        driver.create_publisher(Image, "/capture/cam0/image_raw", qos_profile_sensor_data)
+        driver.create_publisher(Image, "/capture/cam1/image_raw", stream_qos())
+        deadline = time.monotonic() + 30
+        while node.count_publishers("/capture/cam1/image_raw") < 1 or node.count_publishers(
+                "/capture/cam0/image_raw") < 1:
+            assert time.monotonic() < deadline, "the publishers never showed up in the graph"
+            time.sleep(0.1)
+        got = {(t, mode): with_reliability(node, t, stream_qos(), mode).reliability
+               for t in ("/capture/cam0/image_raw", "/capture/cam1/image_raw")
+               for mode in ("auto", "reliable", "best_effort")}
+    finally:
+        node.close()
+        node.destroy_node()
+        driver.destroy_node()
+        rclpy.shutdown(context=ctx)
+    best, rel = ReliabilityPolicy.BEST_EFFORT, ReliabilityPolicy.RELIABLE
+    assert got == {("/capture/cam0/image_raw", "auto"): best, ("/capture/cam1/image_raw", "auto"): rel,
+                   ("/capture/cam0/image_raw", "reliable"): rel, ("/capture/cam1/image_raw", "reliable"): rel,
+                   ("/capture/cam0/image_raw", "best_effort"): best, ("/capture/cam1/image_raw", "best_effort"): best}
+
+
+def test_best_effort_and_reliable_cameras_are_both_fitted(tmp_path, bags, ros_domain):
+    """cam0 published as a camera driver with the sensor-data profile does (best effort), cam1 reliable:
+    the fitting node (reliability auto) matches both and fits every frame."""
+    bag = bags[0]
+    out = tmp_path / "out.mcap"
+    sensor = ["/capture/cam0/image_raw", "/capture/cam0/camera_info"]
+    subs = {}
+
+    def inspect(rigs):
+        for t in ("/capture/cam0/image_raw", "/capture/cam1/image_raw"):
+            subs[t] = [i for i in rigs[0]["fit"].get_subscriptions_info_by_topic(t) if i.node_name == "dytact_fit"]
+
+    (rig,) = run_pipelines([("", rig_params(bag, out, play={"best_effort": sensor}))], inspect=inspect)
+    assert rig["fit"].failure is None and rig["contact"].failure is None
+    assert rig["fit"].stage.frames_published == 5
+    from rclpy.qos import ReliabilityPolicy
+
+    assert [i.qos_profile.reliability for i in subs["/capture/cam0/image_raw"]] == [ReliabilityPolicy.BEST_EFFORT]
+    assert [i.qos_profile.reliability for i in subs["/capture/cam1/image_raw"]] == [ReliabilityPolicy.RELIABLE]
+    got = outputs(out)
+    assert got[SURFELS_HAND] == got[CONTACT_INSTANT] == frame_stamps(bag)
+
+
+# -- 2. namespaces ---------------------------------------------------------------------------
+def test_two_rigs_in_two_namespaces_on_one_domain(tmp_path, bags, ros_domain):
+    """Two complete pipelines (player, fitting, contact, recorder), /rig1 and /rig2, side by side: each
+    output has exactly its own capture's frames, and every topic is under its rig's namespace."""
+    outs = tmp_path / "rig1.mcap", tmp_path / "rig2.mcap"
+    seen = {}
+
+    def inspect(rigs):
+        for nodes in rigs:
+            fit = nodes["fit"]
+            seen[fit.get_namespace()] = ({n.get_fully_qualified_name() for n in nodes.values()},
+                                         fit.resolved(SURFELS_HAND),
+                                         {n for n, _ in fit.get_topic_names_and_types() if "/dytact/" in n})
+
+    rigs = run_pipelines([("/rig1", rig_params(bags[0], outs[0])), ("/rig2", rig_params(bags[1], outs[1]))],
+                         inspect=inspect)
+    for nodes, bag, out, ns in zip(rigs, bags, outs, ("/rig1", "/rig2")):
+        names, surfels, graph = seen[ns]
+        assert names == {f"{ns}/dytact_{r}" for r in ("recorder", "contact", "fit", "player")}
+        assert surfels == f"{ns}/dytact/surfels/hand"
+        assert not [n for n in nodes.values() if n.failure], [n.failure for n in nodes.values()]
+        got = outputs(out)
+        want = frame_stamps(bag)
+        assert got[SURFELS_HAND] == got[CONTACT_INSTANT] == want, out
+        assert len(got[CONTACT_ACCUMULATED]) == len(want)
+        assert nodes["fit"].stage.frames_published == len(want)
+    # Nothing of either rig outside the namespaces: no /dytact/... topic at the root.
+    graph = seen["/rig1"][2]
+    assert graph and all(n.startswith(("/rig1/", "/rig2/")) for n in graph), sorted(graph)
+    assert "/rig2/dytact/surfels/hand" in graph
+
+
+def test_namespaced_fit_node_logs_the_resolved_names(tmp_path, ros_domain):
+    log = tmp_path / "fit.log"
+    cmd = node_command("fit", {"cameras": ["cam0"], "hands": ["right"], "wait_log_period": 0.2})
+    proc = subprocess.Popen(cmd + ["-r", "__ns:=/rig1", "-r", "hand/right/mano:=/tracker/right"],
+                            stdout=open(log, "wb"), stderr=subprocess.STDOUT, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 90
+        while b"waiting for:" not in log.read_bytes():
+            assert time.monotonic() < deadline and proc.poll() is None, log.read_text()
+            time.sleep(0.2)
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=30) == 0
+    line = next(x for x in log.read_text().splitlines() if "waiting for:" in x)
+    assert "[rig1.dytact_fit]" in line
+    for topic in ("/rig1/capture/cam0/camera_info", "/rig1/capture/cam0/image_raw", "/rig1/object/init_cloud",
+                  "/tracker/right"):
+        assert topic in line, line
+    assert "/hand/right/mano" not in line and " /capture/" not in line, line
+
+
+# -- 3. parameters ---------------------------------------------------------------------------
+@pytest.mark.parametrize("args, message", [
+    (["fit", "--ros-args", "-p", "presset:=tiny"], "unknown parameter 'presset' (did you mean 'preset'?)"),
+    (["contact", "--ros-args", "-p", "nosuch:=1"], "unknown parameter 'nosuch'; declared: "),
+    (["fit", "--ros-args", "-p", "masks:=maybe"], "parameter 'masks' must be one of ['auto', 'on', 'off']"),
+])
+def test_undeclared_or_bad_parameter_exits_2_with_one_line(args, message, ros_domain):
+    res = subprocess.run([sys.executable, "-m", "dytact_nodes.cli", "node", *args], capture_output=True, text=True,
+                         timeout=120, cwd=ROOT)
+    assert res.returncode == 2, res.stderr
+    errors = [x for x in res.stderr.splitlines() if x.startswith("dytact node ")]
+    assert len(errors) == 1 and "error: " in errors[0] and message in errors[0], res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+
+
+def test_on_off_parameters_take_what_yaml_makes_of_on_and_off(ros_domain):
+    """`-p masks:=off` arrives as a boolean (YAML); it means "off", at start-up and at run time."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from dytact_nodes.nodes.fit import FitNode
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    node = FitNode(context=ctx, cli_args=["--ros-args", "-p", "masks:=off", "-p", "backgrounds:=on",
+                                          "-p", "use_sim_time:=false"])
+    try:
+        assert node.param("masks") == "off" and node.param("backgrounds") == "on"
+        assert node.set_parameters([Parameter("masks", value=True)])[0].successful and node.param("masks") == "on"
+        bad = node.set_parameters([Parameter("masks", value=3)])[0]
+        assert not bad.successful and "'masks' must be a string, got 3" in bad.reason
+        assert node.param("masks") == "on"
+        bad = node.set_parameters([Parameter("preset", value=True)])[0]  # no on/off choice: still refused
+        assert not bad.successful and node.param("preset") == "cpu"
+    finally:
+        node.close()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
