@@ -28,6 +28,8 @@ dytact_recorder:
 
 dytact_contact:
   ros__parameters:
+    # exit after the first sequence (what `dytact replay` runs); false: one sequence after another, each ended by the fitting node's end of stream, its accumulated map started afresh
+    one_shot: false
     # contact threshold in metres (> 0)
     tau: 0.004
     # hand template the surfels are bound to
@@ -53,6 +55,8 @@ dytact_contact:
 
 dytact_fit:
   ros__parameters:
+    # exit after the first sequence (what `dytact replay` runs); false: fit one sequence after another, each ended by the end of stream or idle_timeout
+    one_shot: false
     # fitting preset: paper | cpu | tiny
     preset: cpu
     # steps per window (0: the preset's)

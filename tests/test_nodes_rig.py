@@ -6,6 +6,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dytact_nodes.bag.mcap import BagReader
@@ -245,3 +246,95 @@ def test_on_off_parameters_take_what_yaml_makes_of_on_and_off(ros_domain):
         node.close()
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+# -- 4. one service, many sequences ----------------------------------------------------------
+def test_fit_and_contact_nodes_run_two_sequences_in_a_row(tmp_path, bags, ros_domain):
+    """One fitting and one contact node (not one-shot) stay up while two players play one capture each, one
+    after the other: each sequence's outputs carry its id (the accumulated map's `sequence` field, the
+    diagnostics), each has its own end of stream, and each accumulated map starts afresh: the last map of a
+    sequence is the one `dytact process` makes of that capture alone."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.executors import MultiThreadedExecutor
+    from sensor_msgs.msg import PointCloud2
+    from std_msgs.msg import Header
+
+    from dytact_core.fit import preset
+    from dytact_nodes.msg.convert import stamp_to_ns
+    from dytact_nodes.msg.outputs import DIAGNOSTICS, accumulated_from_msg, accumulated_sequence, diagnostics_values
+    from dytact_nodes.nodes.base import shut_down, to_parameter
+    from dytact_nodes.nodes.contact import ContactNode
+    from dytact_nodes.nodes.fit import FitNode
+    from dytact_nodes.nodes.player import PlayerNode
+    from dytact_nodes.nodes.qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, SEQUENCE, topic_qos
+    from dytact_nodes.nodes.wiring import node_parameters
+    from dytact_nodes.stages.process import process
+
+    params = [node_parameters({"bag": str(b), "out": "unused.mcap", **FIT}) for b in bags]
+    fit_params = {**params[0]["fit"], "one_shot": False}
+    contact_params = {**params[0]["contact"], "one_shot": False}
+    assert params[0]["fit"]["one_shot"] and params[0]["contact"]["one_shot"]  # what replay runs
+    got: dict[str, list] = {"acc": [], "fit_end": [], "contact_end": [], "diag": [], "seq": []}
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    executor = MultiThreadedExecutor(num_threads=4, context=ctx)
+    listener = rclpy.create_node("listener", context=ctx)
+    nodes = []
+    try:
+        listener.create_subscription(PointCloud2, CONTACT_ACCUMULATED, got["acc"].append,
+                                     topic_qos(CONTACT_ACCUMULATED))
+        listener.create_subscription(Header, FIT_END_OF_STREAM, got["fit_end"].append, topic_qos(FIT_END_OF_STREAM))
+        listener.create_subscription(Header, CONTACT_END_OF_STREAM, got["contact_end"].append,
+                                     topic_qos(CONTACT_END_OF_STREAM))
+        listener.create_subscription(DiagnosticArray, DIAGNOSTICS, got["diag"].append, topic_qos(DIAGNOSTICS))
+        listener.create_subscription(Header, SEQUENCE, got["seq"].append, topic_qos(SEQUENCE))
+        executor.add_node(listener)
+        fit = FitNode(context=ctx, on_window=lambda text: None,
+                      parameter_overrides=[to_parameter(k, v) for k, v in fit_params.items()])
+        contact = ContactNode(context=ctx, parameter_overrides=[to_parameter(k, v) for k, v in contact_params.items()])
+        nodes += [contact, fit]
+        for node in nodes:
+            executor.add_node(node)
+        deadline = time.monotonic() + TIMEOUT
+        for k, p in enumerate(params):
+            play = {**p["play"], "wait_for_nodes": ["dytact_contact", "dytact_fit"]}
+            player = PlayerNode(context=ctx, parameter_overrides=[to_parameter(k2, v) for k2, v in play.items()])
+            executor.add_node(player)
+            nodes.append(player)
+            while len(got["contact_end"]) < k + 1:
+                assert time.monotonic() < deadline, f"sequence {k}: no end of stream from the contact node"
+                assert not fit.error and not contact.error and not player.failure, (fit.error, contact.error,
+                                                                                    player.failure)
+                executor.spin_once(timeout_sec=0.1)
+            assert player.finished.is_set()
+        assert not fit.finished.is_set() and not contact.finished.is_set()  # still serving
+        assert fit.sequence == 2 and contact.stage.frames == 0  # waiting for a third
+    finally:
+        shut_down(nodes, executor)
+        listener.destroy_node()
+        if ctx.ok():
+            rclpy.shutdown(context=ctx)
+    cfg = preset("tiny", iterations=2, window=3, stride=2, threads=1)
+    assert [m.frame_id for m in got["seq"]] == ["0", "1", "2"]
+    assert [m.frame_id for m in got["fit_end"]] == ["fit", "fit"]
+    maps = [(accumulated_sequence(m), stamp_to_ns(m.header.stamp), m) for m in got["acc"]]
+    windows = [v for m in got["diag"] for v in diagnostics_values(m)]
+    for k, bag in enumerate(bags):
+        stamps = frame_stamps(bag)
+        mine = [(s, m) for seq, s, m in maps if seq == k]
+        assert [s for s, _ in mine] == stamps, k
+        assert stamp_to_ns(got["fit_end"][k].stamp) == stamps[-1] == stamp_to_ns(got["contact_end"][k].stamp)
+        process(bag, tmp_path / f"process{k}.mcap", cfg, log=lambda s: None)
+        with BagReader(tmp_path / f"process{k}.mcap") as r:
+            offline = [m.msg for m in r.decoded([CONTACT_ACCUMULATED])]
+            offline_windows = [v for m in r.decoded([DIAGNOSTICS]) for v in diagnostics_values(m.msg)]
+        assert "sequence" not in offline_windows[0]
+        assert [w["sequence"] for w in windows].count(str(k)) == len(offline_windows)
+        assert accumulated_sequence(offline[-1]) is None  # process and replay keep the map as it was
+        want, have = accumulated_from_msg(offline[-1]), accumulated_from_msg(mine[-1][1])
+        assert set(want) == set(have)
+        for side in want:
+            assert have[side]["frames_in_contact"].max() <= len(stamps)
+            np.testing.assert_allclose(have[side]["value"], want[side]["value"], rtol=0, atol=1e-5)
+            np.testing.assert_array_equal(have[side]["frames_in_contact"], want[side]["frames_in_contact"])

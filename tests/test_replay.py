@@ -175,7 +175,7 @@ def test_fit_node_counts_a_frame_later_than_its_reorder_buffer_and_exits_1(tmp_p
     bag = reorder_bag(tiny_bag, tmp_path / "shuffled.mcap", [0, 3, 1, 4, 2])
     with BagReader(bag) as r:
         inputs = bag_inputs(r)
-    fit_params = {"preset": "tiny", "iterations": 2, "window": 2, "threads": 1, "reorder_frames": 1,
+    fit_params = {"one_shot": True, "preset": "tiny", "iterations": 2, "window": 2, "threads": 1, "reorder_frames": 1,
                   "cameras": list(inputs.cameras), "hands": list(inputs.sides),
                   "masks": "on" if inputs.masks else "off"}
     fit = subprocess.Popen(node_command("fit", fit_params), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,

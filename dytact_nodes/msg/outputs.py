@@ -315,10 +315,35 @@ def accumulated_cloud(
     return np.concatenate(parts) if parts else np.zeros(0, ACCUMULATED_DTYPE)
 
 
+# A contact node that runs over many sequences adds the sequence id to every point of its accumulated map.
+SEQUENCE_FIELD = "sequence"
+ACCUMULATED_SEQUENCE_DTYPE = np.dtype([(n, ACCUMULATED_DTYPE.fields[n][0]) for n in ACCUMULATED_DTYPE.names]
+                                      + [(SEQUENCE_FIELD, "<u4")], align=True)
+
+
 def accumulated_msg(accumulated: Mapping[str, AccumulatedContact], canonical: Mapping[str, np.ndarray],
-                    stamp_ns: int) -> Any:
-    """``/dytact/contact/accumulated`` (frame ``hand_canonical``)."""
-    return pointcloud_to_msg(accumulated_cloud(accumulated, canonical), stamp_ns, CANONICAL)
+                    stamp_ns: int, sequence: int | None = None) -> Any:
+    """``/dytact/contact/accumulated`` (frame ``hand_canonical``); with `sequence`, its id in an added
+    ``sequence`` (uint32) field, the other fields as they are."""
+    cloud = accumulated_cloud(accumulated, canonical)
+    if sequence is not None:
+        keyed = np.zeros(len(cloud), ACCUMULATED_SEQUENCE_DTYPE)
+        for name in ACCUMULATED_DTYPE.names:
+            keyed[name] = cloud[name]
+        keyed[SEQUENCE_FIELD] = sequence
+        cloud = keyed
+    return pointcloud_to_msg(cloud, stamp_ns, CANONICAL)
+
+
+def accumulated_sequence(msg: Any, where: str = CONTACT_ACCUMULATED) -> int | None:
+    """The sequence id an accumulated map carries (None: a one-shot run's map, which has no such field)."""
+    cloud = pointcloud_from_msg(msg, where)
+    if SEQUENCE_FIELD not in (cloud.dtype.names or ()) or not len(cloud):
+        return None
+    ids = np.unique(cloud[SEQUENCE_FIELD])
+    if len(ids) != 1:
+        raise BagError(f"{where}: one map holds several sequence ids {ids.tolist()}")
+    return int(ids[0])
 
 
 def accumulated_from_msg(msg: Any, where: str = CONTACT_ACCUMULATED) -> dict[str, dict[str, np.ndarray]]:

@@ -37,9 +37,11 @@ from typing import Any, Sequence
 from ..msg.outputs import (CONTACT_ACCUMULATED, CONTACT_CONFIG, CONTACT_INSTANT, CONTACT_MARKERS, HAND_MESH,
                            SURFELS_HAND, SURFELS_OBJECT, config_msg)
 from .base import DytactNode, Param, at_least, one_of, positive, run_node
-from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
+from .qos import CONTACT_END_OF_STREAM, FIT_END_OF_STREAM, SEQUENCE, topic_qos
 
 PARAMS = (
+    Param("one_shot", False, "exit after the first sequence (what `dytact replay` runs); false: one sequence after "
+          "another, each ended by the fitting node's end of stream, its accumulated map started afresh"),
     Param("tau", 0.004, "contact threshold in metres (> 0)", positive),
     Param("hand_model", "procedural", "hand template the surfels are bound to", one_of("procedural", "mano")),
     Param("mano_dir", "", "folder with MANO_*.pkl for hand_model mano"),
@@ -89,6 +91,8 @@ class ContactNode(DytactNode):
         # The readout settings (tau first of all), latched, for recorders and export.
         self.config_pub = self.create_publisher(String, CONTACT_CONFIG, topic_qos(CONTACT_CONFIG))
         self.config_pub.publish(config_msg(self.stage.settings()))
+        # Before the surfels: the executor takes what is ready in the order it was created.
+        self.create_subscription(Header, SEQUENCE, self._on_sequence, topic_qos(SEQUENCE))
         subs = {topic: self.create_subscription(PointCloud2, topic, lambda msg, t=topic: self._on_surfels(t, msg),
                                                 topic_qos(topic))
                 for topic in self.stage.inputs}
@@ -99,6 +103,8 @@ class ContactNode(DytactNode):
         self.announce_ready(subs, listed=[FIT_END_OF_STREAM])
         self.end_stamp: int | None = None
         self.end_since = 0.0
+        self._ending = False  # an "end" is queued for the worker
+        self._following: int | None = None  # the id of the sequence after this one, once the fitting node said it
         self.done_stamp = -1
         self.skipped = 0  # frames whose clouds could not be read
         self.last_input = time.monotonic()
@@ -119,6 +125,17 @@ class ContactNode(DytactNode):
             mesh = s.messages[HAND_MESH].payload if HAND_MESH in s.messages else None
             self._work.put((s.messages[SURFELS_HAND].payload, s.messages[SURFELS_OBJECT].payload, s.stamp_ns, mesh))
 
+    def _on_sequence(self, msg: Any) -> None:
+        """The fitting node starts sequence ``msg.frame_id``; its outputs follow."""
+        if self.param("one_shot"):
+            return
+        try:
+            sequence = int(msg.frame_id)
+        except ValueError:
+            self.get_logger().warning(f"ignoring {self.resolved(SEQUENCE)} {msg.frame_id!r}: not a sequence id")
+            return
+        self._work.put(("sequence", sequence))
+
     def _on_end(self, msg: Any) -> None:
         from ..msg.convert import stamp_to_ns
 
@@ -126,10 +143,11 @@ class ContactNode(DytactNode):
         self.end_since = time.monotonic()
 
     def _tick(self) -> None:
-        if self.end_stamp is None or self.finished.is_set():
+        if self.end_stamp is None or self.finished.is_set() or self._ending:
             return
         if self.done_stamp >= self.end_stamp or \
                 time.monotonic() - max(self.end_since, self.last_input) > self.param("end_grace"):
+            self._ending = True
             self._work.put("end")
 
     def _run(self) -> None:
@@ -143,8 +161,11 @@ class ContactNode(DytactNode):
             if item is None:
                 return
             if item == "end":
-                if not self.finished.is_set():
+                if not self.finished.is_set() and self.end_stamp is not None:
                     self._finish()
+                continue
+            if item[0] == "sequence":
+                self._next_sequence(item[1])
                 continue
             hand, obj, stamp, mesh = item
             try:
@@ -169,11 +190,40 @@ class ContactNode(DytactNode):
             lost.append(f"{self.skipped} frame(s) that could not be read")
         if self.stage.frames and self.done_stamp < self.end_stamp:
             lost.append(f"the last frame ({self.end_stamp} ns) never came within end_grace")
+        if not self.param("one_shot"):
+            done = f"sequence {self.stage.sequence} {done}"
         if self.stage.frames and not lost:
             self.get_logger().info(done)
-            self.finished.set()
-        else:
+            if self.param("one_shot"):
+                self.finished.set()
+        elif self.param("one_shot"):
             self.fail(done + (f", lost {'; '.join(lost)}" if lost else ""))
+        else:  # a service goes on with the next sequence; the log says what this one lost
+            self.get_logger().error(done + (f", lost {'; '.join(lost)}" if lost else ""))
+        if not self.param("one_shot"):
+            following, self._following = self._following, None
+            self._reset(self.stage.sequence if following is None else following)
+
+    def _next_sequence(self, sequence: int) -> None:
+        """The fitting node started `sequence` (worker thread). The frames of the one before may still be on
+        their way (the id and the surfels come on different topics): with frames and no end of it done, the
+        id waits for :meth:`_finish`."""
+        if self.stage.frames:
+            self._following = sequence
+        else:
+            self._reset(sequence)
+
+    def _reset(self, sequence: int) -> None:
+        """Start `sequence` afresh: its map, pairing and end of stream its own."""
+        from ..msg.sync import Synchronizer
+
+        with self._lock:
+            self.sync = Synchronizer(list(self.stage.inputs), queue_size=64)
+        self.stage.reset(sequence)
+        self.end_stamp = None
+        self.done_stamp = -1
+        self.skipped = 0
+        self._ending = False
 
     def close(self) -> None:
         self._work.put(None)

@@ -69,9 +69,11 @@ from ..msg.outputs import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SUR
                            config_msg, progress_msg, progress_text)
 from ..stages.frames import QUEUE_FRAMES, REORDER_FRAMES
 from .base import DytactNode, Param, at_least, one_of, run_node
-from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, topic_qos
+from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, SEQUENCE, topic_qos
 
 PARAMS = (
+    Param("one_shot", False, "exit after the first sequence (what `dytact replay` runs); false: fit one sequence "
+          "after another, each ended by the end of stream or idle_timeout"),
     Param("preset", "cpu", "fitting preset: paper | cpu | tiny", one_of("paper", "cpu", "tiny")),
     Param("iterations", 0, "steps per window (0: the preset's)", at_least(0)),
     Param("window", 8, "frames per window", at_least(1)),
@@ -132,6 +134,12 @@ class FitNode(DytactNode):
         # The settings the outputs are made with, latched, for recorders and export.
         self.config_pub = self.create_publisher(String, FIT_CONFIG, topic_qos(FIT_CONFIG))
         self.config_pub.publish(config_msg(self.config().to_dict()))
+        self.sequence_pub = self.create_publisher(Header, SEQUENCE, topic_qos(SEQUENCE))
+        self.sequence = 0
+        self.inputs = None
+        self._held: list[tuple[str, bytes]] = []  # the next sequence's inputs, while this one finishes
+        self._held_end: int | None = None  # and its end of stream
+        self._next_sequence = threading.Event()  # the worker finished a sequence: _tick starts the next
         self.end_sub = self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
                                                 callback_group=self.inputs_group)
         self.tf_pub = self._tf_static_publisher()
@@ -257,12 +265,8 @@ class FitNode(DytactNode):
         from .qos import reliability_name, subscription_qos, with_reliability
 
         cfg = self.config()
-        self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
-                                        buffer_frames=self.param("buffer_frames"),
-                                        reorder_frames=self.param("reorder_frames"), warn=self.get_logger().error)
-        self.stage = FitStage(cfg, on_window=self._window_done,
-                              on_progress=self._progress if self.param("progress_period") > 0 else None,
-                              on_warning=self.get_logger().warning)
+        self.inputs = inputs
+        self._start_sequence()
         subs = {}
         frame_topics = set(inputs.frame_topics())
         best_effort = []
@@ -282,6 +286,31 @@ class FitNode(DytactNode):
             f"under {self.resolved('/capture')}, {self.resolved('/hand')}, {self.resolved('/object')}"
             + (f"; best effort on {', '.join(best_effort)}" if best_effort else ""))
 
+    def _start_sequence(self) -> None:
+        """A fresh frame assembler and fit for sequence :attr:`sequence`, announced latched on /dytact/sequence."""
+        from ..msg.outputs import end_of_stream_msg
+        from ..stages.fit import FitStage
+        from ..stages.frames import FrameAssembler
+
+        self.assembler = FrameAssembler(self.inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
+                                        buffer_frames=self.param("buffer_frames"),
+                                        reorder_frames=self.param("reorder_frames"), warn=self.get_logger().error)
+        self.stage = FitStage(self.config(), on_window=self._window_done,
+                              on_progress=self._progress if self.param("progress_period") > 0 else None,
+                              on_warning=self.get_logger().warning)
+        if not self.param("one_shot"):
+            self.stage.sequence = self.sequence
+        self.end_stamp = None
+        self._tf_sent = False
+        self.sequence_pub.publish(end_of_stream_msg(0, str(self.sequence)))
+        # Before its first output the contact node must know the id: the wait is short, a window takes longer.
+        late = self.wait_acked({SEQUENCE: self.sequence_pub}, 5.0)
+        if late and self.ready.nodes:
+            self.get_logger().warning(f"sequence {self.sequence} starts before every reader acknowledged "
+                                      f"{self.resolved(SEQUENCE)}")
+        if not self.param("one_shot"):
+            self.get_logger().info(f"sequence {self.sequence}: waiting for its frames")
+
     def _log_wait(self, topics: Sequence[str]) -> None:
         topics = [t for t in topics if t]
         now = time.monotonic()
@@ -295,6 +324,8 @@ class FitNode(DytactNode):
 
         self.last_input = time.monotonic()
         if self._flushing:
+            if not self.param("one_shot"):  # the next sequence's: held until this one is done
+                self._held.append((topic, data))
             return
         try:
             frames = self.assembler.add(topic, data)
@@ -309,6 +340,9 @@ class FitNode(DytactNode):
     def _on_end(self, msg: Any) -> None:
         from ..msg.convert import stamp_to_ns
 
+        if self._flushing and not self.param("one_shot"):  # the next sequence's end, already
+            self._held_end = stamp_to_ns(msg.stamp)
+            return
         self.end_stamp = stamp_to_ns(msg.stamp)
         self.end_since = time.monotonic()
         self.get_logger().info(f"end of stream at {self.end_stamp} ns")
@@ -318,6 +352,17 @@ class FitNode(DytactNode):
             inputs = self._discover()
             if inputs is not None:
                 self._subscribe(inputs)
+            return
+        if self._next_sequence.is_set():
+            self._next_sequence.clear()
+            self.sequence += 1
+            self._start_sequence()
+            held, self._held = self._held, []
+            self._flushing = False
+            for topic, data in held:
+                self._on_input(topic, data)
+            if self._held_end is not None:
+                self.end_stamp, self.end_since, self._held_end = self._held_end, time.monotonic(), None
             return
         if self._flushing:
             return
@@ -377,9 +422,11 @@ class FitNode(DytactNode):
                 self._send(self.stage.finish(self.assembler))
                 self.end_stream(self.pubs, self.end_pub, self.stage.last_stamp, "fit")
                 done = f"done: {self.stage.frames_published} frames, {self.assembler.dropped_frames} dropped"
+                if not self.param("one_shot"):
+                    done = f"sequence {self.sequence} {done}"
                 if self.stage.frames_published and not self.assembler.dropped_frames:
                     self.get_logger().info(done)
-                    self.finished.set()
+                    self._sequence_done()
                     continue
                 why = []
                 if held:
@@ -393,7 +440,11 @@ class FitNode(DytactNode):
                 if self.assembler.dropped_messages:
                     why.append(f"{self.assembler.dropped_messages} message(s) could not be synchronized "
                                f"({dict(self.assembler.sync.drops)})")
-                self.fail(done + (f": {'; '.join(why)}" if why else ""))
+                if self.param("one_shot"):
+                    self.fail(done + (f": {'; '.join(why)}" if why else ""))
+                else:  # a service goes on with the next sequence; the log says what this one lost
+                    self.get_logger().error(done + (f": {'; '.join(why)}" if why else ""))
+                    self._sequence_done()
             except DytactError as exc:
                 if self._closing:
                     return
@@ -401,6 +452,13 @@ class FitNode(DytactNode):
                 self.get_logger().error(f"fitting failed: {exc}")
                 self.finished.set()
                 return
+
+    def _sequence_done(self) -> None:
+        """One-shot: the node is done. Otherwise the executor starts the next sequence (:meth:`_tick`)."""
+        if self.param("one_shot"):
+            self.finished.set()
+        else:
+            self._next_sequence.set()
 
     def close(self) -> None:
         self._closing = True

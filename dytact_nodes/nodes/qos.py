@@ -38,6 +38,7 @@ END_OF_STREAM = "/dytact/end_of_stream"
 FIT_END_OF_STREAM = "/dytact/fit/end_of_stream"
 CONTACT_END_OF_STREAM = "/dytact/contact/end_of_stream"
 END_TOPICS = (END_OF_STREAM, FIT_END_OF_STREAM, CONTACT_END_OF_STREAM)
+SEQUENCE = "/dytact/sequence"  # std_msgs/Header, latched: frame_id the id of the sequence being fitted
 READY = "/dytact/ready"  # std_msgs/String, one latched message per node (dytact_nodes.nodes.ready)
 CALIBRATION_SUFFIX = "/camera_info"  # per-sequence on the wire, per frame in a bag
 
@@ -57,7 +58,7 @@ def latched_qos(depth: int = 1) -> QoSProfile:
 def latched_on_wire(topic: str) -> bool:
     """Whether DyTact nodes publish `topic` transient_local (the bag's latched topics, calibration,
     the end-of-stream signals and readiness)."""
-    return is_latched(topic) or topic.endswith(CALIBRATION_SUFFIX) or topic in END_TOPICS or topic == READY
+    return is_latched(topic) or topic.endswith(CALIBRATION_SUFFIX) or topic in END_TOPICS or topic in (READY, SEQUENCE)
 
 
 def topic_qos(topic: str, depth: int = STREAM_DEPTH) -> QoSProfile:

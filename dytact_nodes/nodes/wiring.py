@@ -13,8 +13,10 @@ from the command line, or typed values) into each node's parameters.
 With a bag, the inputs are read from it: the fitting node gets the camera
 names, hand sides, masks on/off and background plates on/off (nothing left
 to discover), the player plays exactly those topics (the plates among them), the recorder also records the tracked hand
-poses. Without a bag there is no player, and the fitting node discovers its
-inputs from the graph (a live rig).
+poses, and the fitting and contact nodes are ``one_shot`` (they exit after the
+bag). Without a bag there is no player, and the fitting node discovers its
+inputs from the graph (a live rig); the fitting and contact nodes then run one
+sequence after another (docs/live_rig.md).
 
 The player waits, before its first message, for every other node that runs
 to say it is ready (:mod:`dytact_nodes.nodes.ready`), for at most
@@ -140,7 +142,8 @@ def node_parameters(arguments: Mapping[str, Any] | None = None) -> dict[str, dic
             inputs = bag_inputs(reader)
     params: dict[str, dict[str, Any]] = {}
     if a["record"]:
-        record = {"out": a["out"], "stop_on_end": True}
+        # A live rig's recorder records sequence after sequence, until stopped.
+        record = {"out": a["out"], "stop_on_end": inputs is not None}
         if inputs is not None:
             # The tracked hand poses too: the output bag is then self-contained (dytact export).
             record["topics"] = list(OUTPUT_TOPICS) + [mano_topic(side) for side in inputs.sides]
@@ -148,9 +151,11 @@ def node_parameters(arguments: Mapping[str, Any] | None = None) -> dict[str, dic
     params["contact"] = {"tau": a["tau"], "hand_model": "mano" if a["mano_dir"] else "procedural",
                          "mano_dir": a["mano_dir"], "readout": a["readout"], "readout_extent": a["readout_extent"],
                          "readout_min_opacity": a["readout_min_opacity"], "hand_readout": a["hand_readout"],
-                         "vertex_values": a["vertex_values"], "readout_offset": a["readout_offset"]}
+                         "vertex_values": a["vertex_values"], "readout_offset": a["readout_offset"],
+                         "one_shot": inputs is not None}
     fit = {k: a[k] for k in ("preset", "iterations", "window", "stride", "device", "mano_dir", "seed", "threads",
                              "overrides")}
+    fit["one_shot"] = inputs is not None
     if inputs is not None:
         fit.update(cameras=list(inputs.cameras), hands=list(inputs.sides), masks="on" if inputs.masks else "off",
                    backgrounds="on" if inputs.backgrounds else "off")

@@ -64,6 +64,14 @@ class ContactStage:
         self.canonical: dict[str, np.ndarray] = {}
         self.frames = 0
         self.last_stamp = 0
+        self.sequence: int | None = None  # a live rig's sequence id, into the accumulated map when set
+
+    def reset(self, sequence: int | None) -> None:
+        """Start sequence `sequence`: an empty accumulated map (the templates stay loaded)."""
+        self.accumulators = {}
+        self.frames = 0
+        self.last_stamp = 0
+        self.sequence = sequence
 
     def settings(self) -> dict[str, Any]:
         """What the contacts depend on, for ``/dytact/contact/config``."""
@@ -127,7 +135,7 @@ class ContactStage:
         self.last_stamp = int(stamp_ns)
         out = Published()
         out.add(CONTACT_INSTANT, instant_msg(contacts, stamp_ns), stamp_ns)
-        out.add(CONTACT_ACCUMULATED, accumulated_msg(self.accumulated, self.canonical, stamp_ns), stamp_ns)
+        out.add(CONTACT_ACCUMULATED, accumulated_msg(self.accumulated, self.canonical, stamp_ns, self.sequence), stamp_ns)
         points = np.concatenate([c.positions for c in contacts.values()] or [np.zeros((0, 3))])
         values = np.concatenate([c.value for c in contacts.values()] or [np.zeros(0)])
         out.add(CONTACT_MARKERS, contact_markers(points, values, stamp_ns), stamp_ns)

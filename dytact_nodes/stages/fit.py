@@ -55,6 +55,7 @@ class FitStage:
         self.reported = 0
         self.frames_published = 0
         self.last_stamp = 0
+        self.sequence: int | None = None  # the live rig's sequence id, into the diagnostics when set
 
     def add(self, frame: Any, mano: dict, assembler: FrameAssembler) -> Published:
         from dytact_core.stream import StreamingFitter
@@ -88,6 +89,8 @@ class FitStage:
             self.reported += 1
             values = window_values(report, self.reported, len(self.stamps), assembler.dropped_frames,
                                    assembler.dropped_messages)
+            if self.sequence is not None:
+                values["sequence"] = self.sequence
             text = (f"window {self.reported}: frames {report.start}-{report.stop - 1}, "
                     f"{report.seconds:.1f} s, loss {values['loss']}, psnr {values['psnr']}, "
                     f"training psnr {values['training_psnr']}, {report.surfels} surfels, "

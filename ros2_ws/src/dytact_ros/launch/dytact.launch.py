@@ -11,8 +11,9 @@ defaults, described), then the values the arguments give. With a bag, the fittin
 given the bag's cameras, hands and masks, and the player waits until the
 recorder, contact and fitting nodes say they are ready (`/dytact/ready`) or
 `ready_timeout` runs out. Leave `bag` empty to fit a live graph (cameras and
-hands are discovered from the topic names); the recorder stops after the
-end-of-stream signal.
+hands are discovered from the topic names): the fitting and contact nodes then
+fit one sequence after another and the recorder records until stopped
+(docs/live_rig.md); with a bag they exit after it.
 """
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
