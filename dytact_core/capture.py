@@ -929,3 +929,32 @@ def _load_gt(root: Path, T: int) -> GroundTruth:
         heldout_masks=heldout_masks,
         tau=float(arrays["tau"]),
     )
+
+
+@dataclass
+class Tracking:
+    """What a hand tracker and an object source give a live rig, from a capture folder: per-frame stamps, the
+    tracked MANO hands and the object initialization (no images read)."""
+
+    stamps_ns: np.ndarray  # (T,) int64
+    hands: dict[str, ManoSequence]
+    object_points: np.ndarray  # (M, 3) float64
+    object_colors: np.ndarray | None
+    source: str
+
+
+def load_tracking(directory: str | Path) -> Tracking:
+    """The header, ``mano.npz`` and ``object_init.ply`` of capture folder `directory` (what ``dytact import``
+    writes), checked as :func:`load_capture` checks them; CaptureError naming the file and field otherwise."""
+    root = Path(directory)
+    if not root.is_dir():
+        raise CaptureError(f"{root}: capture folder does not exist")
+    header = _read_header(root)
+    mano_path = root / "mano.npz"
+    arrays = read_npz(mano_path)
+    hands = {side: _mano_from(arrays, side, "", mano_path) for side in header["hands"]}
+    for side, seq in hands.items():
+        seq.validate(header["num_frames"], f"{mano_path}: hand {side!r}")
+    points, colors = read_ply(root / "object_init.ply")
+    _check_points(points, colors, str(root / "object_init.ply"))
+    return Tracking(np.asarray(header["stamps_ns"], dtype=np.int64), hands, points, colors, str(root))

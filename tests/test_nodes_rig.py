@@ -42,12 +42,14 @@ def run_pipelines(rigs: list[tuple[str, dict[str, dict]]], timeout: float = TIME
     from rclpy.executors import MultiThreadedExecutor
 
     from dytact_nodes.nodes.base import shut_down, to_parameter
+    from dytact_nodes.nodes.bridge import BridgeNode
     from dytact_nodes.nodes.contact import ContactNode
     from dytact_nodes.nodes.fit import FitNode
     from dytact_nodes.nodes.player import PlayerNode
     from dytact_nodes.nodes.recorder import RecorderNode
 
-    classes = {"record": RecorderNode, "contact": ContactNode, "fit": FitNode, "play": PlayerNode}
+    classes = {"record": RecorderNode, "contact": ContactNode, "fit": FitNode, "play": PlayerNode,
+               "bridge": BridgeNode}
     context = rclpy.Context()
     rclpy.init(context=context)
     made: list[dict] = []
@@ -338,3 +340,59 @@ def test_fit_and_contact_nodes_run_two_sequences_in_a_row(tmp_path, bags, ros_do
             assert have[side]["frames_in_contact"].max() <= len(stamps)
             np.testing.assert_allclose(have[side]["value"], want[side]["value"], rtol=0, atol=1e-5)
             np.testing.assert_array_equal(have[side]["frames_in_contact"], want[side]["frames_in_contact"])
+
+
+# -- 5. the tracker bridge -------------------------------------------------------------------
+def cameras_only(src: Path, dst: Path) -> Path:
+    """A copy of bag `src` without the tracker's and the object source's topics: what a rig's cameras give."""
+    from dytact_nodes.bag.mcap import BagWriter
+
+    with BagReader(src) as r, BagWriter(dst) as w:
+        keep = [t for t in r.topics if t.startswith("/capture/")]
+        for t in keep:
+            w.add_topic(t, r.topics[t].type_name, qos=r.topics[t].qos)
+        for m in r.messages(keep):
+            w.write_raw(m.topic, bytes(m.data), m.log_time_ns)
+    return dst
+
+
+def test_bridge_example_feeds_the_pipeline_end_to_end(tmp_path, bags, ros_domain):
+    """The cameras from a bag that has no hands and no object cloud; the bridge publishes those from the
+    capture folder (the format `dytact import` writes) for each cam0 image: the pipeline fits every frame,
+    and the contacts are those `dytact process` gets from the complete bag."""
+    from dytact_core.fit import preset
+    from dytact_nodes.bag.capture import bag_to_capture_dir
+    from dytact_nodes.msg.outputs import accumulated_from_msg
+    from dytact_nodes.stages.process import process
+
+    bag = bags[0]
+    folder = tmp_path / "capture"
+    bag_to_capture_dir(bag, folder)
+    cams = cameras_only(bag, tmp_path / "cameras.mcap")
+    with BagReader(cams) as r:
+        assert not [t for t in r.topics if t.startswith(("/hand/", "/object/"))]
+    out = tmp_path / "out.mcap"
+    params = rig_params(bag, out)  # the full bag names the inputs; the player plays the cameras only
+    params["play"].update(bag=str(cams), topics=[t for t in params["play"]["topics"] if t.startswith("/capture/")],
+                          wait_for_nodes=params["play"]["wait_for_nodes"] + ["dytact_bridge"])
+    params = {"bridge": {"capture": str(folder), "camera": "cam1"}, **params}
+    (rig,) = run_pipelines([("", params)])
+    assert rig["fit"].failure is None and rig["contact"].failure is None
+    assert rig["bridge"].published == 5 and rig["bridge"].images == 5
+    got = outputs(out)
+    assert got[SURFELS_HAND] == got[CONTACT_INSTANT] == frame_stamps(bag)
+    cfg = preset("tiny", iterations=2, window=3, stride=2, threads=1)
+    process(bag, tmp_path / "process.mcap", cfg, log=lambda s: None)
+    with BagReader(tmp_path / "process.mcap") as a, BagReader(out) as b:
+        want = accumulated_from_msg(list(a.decoded([CONTACT_ACCUMULATED]))[-1].msg)
+        have = accumulated_from_msg(list(b.decoded([CONTACT_ACCUMULATED]))[-1].msg)
+    assert set(want) == set(have) == {"right"}
+    np.testing.assert_allclose(have["right"]["value"], want["right"]["value"], rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(have["right"]["frames_in_contact"], want["right"]["frames_in_contact"])
+
+
+def test_bridge_refuses_a_missing_capture_with_one_line(tmp_path, ros_domain):
+    res = subprocess.run([sys.executable, "-m", "dytact_nodes.cli", "node", "bridge", str(tmp_path / "nope")],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert res.returncode == 2, res.stderr
+    assert f"{tmp_path / 'nope'}: capture folder does not exist" in res.stderr and "Traceback" not in res.stderr

@@ -209,7 +209,7 @@ def test_player_names_the_node_that_never_got_ready(tmp_path, tiny_bag, ros_doma
 
 def test_masks_auto_with_named_cameras_waits_for_the_mask_topics(tmp_path, tiny_bag, ros_domain):
     """The fitting node, cameras and hands named, starts before the player: it uses the masks, nothing hangs."""
-    fit = {"cameras": ["cam0", "cam1"], "hands": ["right"], "masks": "auto", "window": 5, **QUICK}
+    fit = {"one_shot": True, "cameras": ["cam0", "cam1"], "hands": ["right"], "masks": "auto", "window": 5, **QUICK}
     play = {"bag": str(tiny_bag), "wait_for_nodes": ["dytact_fit"], "ready_timeout": 120.0}
     results = _run_nodes({"fit": fit, "play": play}, ["fit", "play"], tmp_path / "logs")
     for role, (code, log) in results.items():
@@ -231,7 +231,7 @@ def _without(src, dst, topic):
 
 def test_fit_node_without_a_frame_logs_an_error_and_exits_1(tmp_path, tiny_bag, ros_domain):
     bag = _without(tiny_bag, tmp_path / "no_cam1.mcap", camera_topics("cam1")["image_raw"])
-    fit = {"cameras": ["cam0", "cam1"], "hands": ["right"], "masks": "on", "window": 5, **QUICK}
+    fit = {"one_shot": True, "cameras": ["cam0", "cam1"], "hands": ["right"], "masks": "on", "window": 5, **QUICK}
     play = {"bag": str(bag), "wait_for_nodes": ["dytact_fit"]}
     results = _run_nodes({"fit": fit, "play": play}, ["fit", "play"], tmp_path / "logs")
     code, log = results["fit"]

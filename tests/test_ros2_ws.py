@@ -86,7 +86,7 @@ def test_entry_point_imports(spec):
 
 def test_entry_points_cover_every_node():
     scripts = {s.split("=")[0].strip() for s in _setup_kwargs()["entry_points"]["console_scripts"]}
-    assert scripts == {"player", "fit", "contact", "recorder"}
+    assert scripts == {"player", "fit", "contact", "recorder", "bridge"}
 
 
 def test_launch_file_parses_and_starts_every_node():

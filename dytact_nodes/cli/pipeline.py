@@ -2,7 +2,7 @@
 
     dytact replay BAG --out OUT.mcap [--processes]   # player, fitting, contact, recorder nodes over DDS
     dytact process BAG --out OUT.mcap                # the same stages reading the bag directly (no DDS)
-    dytact node play|fit|contact|record [ARGS] [--ros-args -p NAME:=VALUE ...]
+    dytact node play|fit|contact|record|bridge [ARGS] [--ros-args -p NAME:=VALUE ...]
     dytact export OUT.mcap --format npz|hdf5 [--out FILE]
     dytact demo                                      # the sample bag through the nodes, F1, heatmap
 
@@ -19,6 +19,7 @@ NODES = {
     "fit": "dytact_nodes.nodes.fit",
     "contact": "dytact_nodes.nodes.contact",
     "record": "dytact_nodes.nodes.recorder",
+    "bridge": "dytact_nodes.nodes.bridge",
 }
 
 
@@ -55,7 +56,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=run_process, window_default=8)
 
     p = subparsers.add_parser(
-        "node", help="run one DyTact ROS node (play, fit, contact, record)",
+        "node", help="run one DyTact ROS node (play, fit, contact, record, bridge)",
         description="Run one node in your own ROS graph. Everything after the node name goes to it: "
                     "its own options (see `dytact node NAME --help`) and --ros-args -p NAME:=VALUE.")
     p.add_argument("name", choices=sorted(NODES))

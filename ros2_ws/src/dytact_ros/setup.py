@@ -25,7 +25,7 @@ setup(
     zip_safe=True,
     maintainer="DyTact maintainers",
     maintainer_email="dytact@example.com",
-    description="DyTact ROS 2 nodes: player, fitting, contact, recorder",
+    description="DyTact ROS 2 nodes: player, fitting, contact, recorder, tracker bridge",
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
@@ -33,6 +33,7 @@ setup(
             "fit = dytact_nodes.nodes.fit:main",
             "contact = dytact_nodes.nodes.contact:main",
             "recorder = dytact_nodes.nodes.recorder:main",
+            "bridge = dytact_nodes.nodes.bridge:main",
         ],
     },
 )
