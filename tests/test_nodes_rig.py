@@ -251,11 +251,13 @@ def test_on_off_parameters_take_what_yaml_makes_of_on_and_off(ros_domain):
 
 
 # -- 4. one service, many sequences ----------------------------------------------------------
-def test_fit_and_contact_nodes_run_two_sequences_in_a_row(tmp_path, bags, ros_domain):
+@pytest.mark.parametrize("carried", [False, True], ids=["two-captures", "inputs-carried-over"])
+def test_fit_and_contact_nodes_run_sequences_in_a_row(tmp_path, bags, ros_domain, carried):
     """One fitting and one contact node (not one-shot) stay up while two players play one capture each, one
-    after the other: each sequence's outputs carry its id (the accumulated map's `sequence` field, the
-    diagnostics), each has its own end of stream, and each accumulated map starts afresh: the last map of a
-    sequence is the one `dytact process` makes of that capture alone."""
+    after the other: A then B, or A then A again without its extrinsics and object cloud (stamps going
+    back; the second sequence takes the first one's). Each sequence's outputs carry its id (the accumulated
+    map's `sequence` field, the diagnostics), each has its own end of stream, and each accumulated map starts
+    afresh: the last map of a sequence is the one `dytact process` makes of that capture alone."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import MultiThreadedExecutor
@@ -273,7 +275,11 @@ def test_fit_and_contact_nodes_run_two_sequences_in_a_row(tmp_path, bags, ros_do
     from dytact_nodes.nodes.wiring import node_parameters
     from dytact_nodes.stages.process import process
 
-    params = [node_parameters({"bag": str(b), "out": "unused.mcap", **FIT}) for b in bags]
+    captures = [bags[0], bags[0]] if carried else list(bags)
+    params = [node_parameters({"bag": str(b), "out": "unused.mcap", **FIT}) for b in captures]
+    if carried:
+        params[1]["play"]["topics"] = [t for t in params[1]["play"]["topics"]
+                                       if not t.endswith("/extrinsics") and t != "/object/init_cloud"]
     fit_params = {**params[0]["fit"], "one_shot": False}
     contact_params = {**params[0]["contact"], "one_shot": False}
     assert params[0]["fit"]["one_shot"] and params[0]["contact"]["one_shot"]  # what replay runs
@@ -319,10 +325,10 @@ def test_fit_and_contact_nodes_run_two_sequences_in_a_row(tmp_path, bags, ros_do
             rclpy.shutdown(context=ctx)
     cfg = preset("tiny", iterations=2, window=3, stride=2, threads=1)
     assert [m.frame_id for m in got["seq"]] == ["0", "1", "2"]
-    assert [m.frame_id for m in got["fit_end"]] == ["fit", "fit"]
+    assert [m.frame_id for m in got["fit_end"]] == ["fit"] * 2
     maps = [(accumulated_sequence(m), stamp_to_ns(m.header.stamp), m) for m in got["acc"]]
     windows = [v for m in got["diag"] for v in diagnostics_values(m)]
-    for k, bag in enumerate(bags):
+    for k, bag in enumerate(captures):
         stamps = frame_stamps(bag)
         mine = [(s, m) for seq, s, m in maps if seq == k]
         assert [s for s, _ in mine] == stamps, k

@@ -207,8 +207,9 @@ class ContactNode(DytactNode):
     def _next_sequence(self, sequence: int) -> None:
         """The fitting node started `sequence` (worker thread). The frames of the one before may still be on
         their way (the id and the surfels come on different topics): with frames and no end of it done, the
-        id waits for :meth:`_finish`."""
-        if self.stage.frames:
+        id waits for :meth:`_finish`; so it does when this sequence's end has come but is not done (an empty
+        sequence ends after end_grace)."""
+        if self.stage.frames or self.end_stamp is not None:
             self._following = sequence
         else:
             self._reset(sequence)

@@ -71,6 +71,8 @@ from ..stages.frames import QUEUE_FRAMES, REORDER_FRAMES
 from .base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, SEQUENCE, topic_qos
 
+CARRY_WAIT_S = 1.0  # seconds a complete frame of a new sequence waits for a per-sequence input before the last one's
+
 PARAMS = (
     Param("one_shot", False, "exit after the first sequence (what `dytact replay` runs); false: fit one sequence "
           "after another, each ended by the end of stream or idle_timeout"),
@@ -139,6 +141,11 @@ class FitNode(DytactNode):
         self.inputs = None
         self._held: list[tuple[str, bytes]] = []  # the next sequence's inputs, while this one finishes
         self._held_end: int | None = None  # and its end of stream
+        # Per-sequence inputs (topic -> CDR) this sequence took, and those of the one before, for a sequence
+        # that gets none of one (a latched publisher that stays up sends once).
+        self._sequence_inputs: dict[str, bytes] = {}
+        self._carried: dict[str, bytes] = {}
+        self._held_since: float | None = None
         self._next_sequence = threading.Event()  # the worker finished a sequence: _tick starts the next
         self.end_sub = self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
                                                 callback_group=self.inputs_group)
@@ -266,6 +273,7 @@ class FitNode(DytactNode):
 
         cfg = self.config()
         self.inputs = inputs
+        self._sequence_topics = frozenset(inputs.sequence_topics())
         self._start_sequence()
         subs = {}
         frame_topics = set(inputs.frame_topics())
@@ -332,6 +340,11 @@ class FitNode(DytactNode):
         except DytactError as exc:
             self.get_logger().error(f"dropping a message: {exc}")
             return
+        if topic in self._sequence_topics and topic not in self._sequence_inputs:
+            self._sequence_inputs[topic] = bytes(data)
+        self._queue(frames)
+
+    def _queue(self, frames: list) -> None:
         if self.tf_pub is not None and not self._tf_sent:
             self._publish_tf_static()
         for frame, mano in frames:
@@ -357,6 +370,7 @@ class FitNode(DytactNode):
             self._next_sequence.clear()
             self.sequence += 1
             self._start_sequence()
+            self._carried, self._sequence_inputs, self._held_since = self._sequence_inputs, {}, None
             held, self._held = self._held, []
             self._flushing = False
             for topic, data in held:
@@ -377,9 +391,36 @@ class FitNode(DytactNode):
                                                 > self.param("end_grace"))
         idle = self.param("idle_timeout") and self.assembler.sync.received and \
             now - self.last_input > self.param("idle_timeout")
+        if self._carried and self.assembler.held_frames:
+            self._use_carried(at_end=bool(ended or idle))
         if ended or idle:
             self._flushing = True
             self._work.put(("finish",))
+
+    def _use_carried(self, at_end: bool) -> None:
+        """Complete frames have waited CARRY_WAIT_S (or the sequence ends) for a per-sequence input that has
+        not come: the previous sequence's message of it goes to the assembler in its place."""
+        from dytact_core.errors import DytactError
+
+        now = time.monotonic()
+        if self._held_since is None:
+            self._held_since = now
+        if now - self._held_since < CARRY_WAIT_S and not at_end:
+            return
+        missing = [t for t in self.assembler.missing_sequence_inputs() if t in self._carried]
+        if missing:
+            self.get_logger().info(f"sequence {self.sequence}: no {', '.join(self.resolved(t) for t in missing)} "
+                                   f"came for it: using sequence {self.sequence - 1}'s")
+        frames = []
+        for topic in missing:
+            data = self._carried.pop(topic)
+            self._sequence_inputs[topic] = data
+            try:
+                frames += self.assembler.add(topic, data)
+            except DytactError as exc:  # it was read once: cannot happen, but say so rather than stop
+                self.get_logger().error(f"dropping a message: {exc}")
+        self._carried = {}
+        self._queue(frames)
 
     # -- worker thread -------------------------------------------------------------
     def _window_done(self, text: str) -> None:
