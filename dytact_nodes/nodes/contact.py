@@ -21,6 +21,11 @@ its publishers have matched the readers that said they are ready. A node
 that finishes with no frame, or lost any (unpaired surfel clouds, frames it
 could not read, the last frame missing), says so in an ERROR and exits 1.
 
+That is with ``one_shot`` (what ``dytact replay`` runs). Otherwise the node
+goes on after each end of stream with an empty accumulated map for the
+fitting node's next sequence (``/dytact/sequence``), whose id every point of
+the map then carries in an added ``sequence`` field (docs/live_rig.md).
+
 Parameters: ``tau`` (metres, > 0), ``hand_model`` (procedural|mano),
 ``mano_dir``, ``readout`` (disks|centres), ``readout_extent``,
 ``readout_min_opacity``, ``hand_readout`` (mesh|surfels), ``vertex_values`` (faces|corners),

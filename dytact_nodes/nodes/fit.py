@@ -41,7 +41,15 @@ that got no frame, or dropped any (incomplete, too late for the reorder
 buffer, pushed out of a full ``buffer_frames``), says so in an ERROR and
 exits 1.
 
-Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
+That is one sequence. With ``one_shot`` (what ``dytact replay`` runs) the
+node then exits; otherwise (a live rig's service) it starts the next
+sequence, with sequence id + 1 announced latched on ``/dytact/sequence``
+(std_msgs/Header, ``frame_id`` the id) before its outputs, and in each
+window's diagnostics; what arrives meanwhile goes to the next sequence, and a
+sequence that gets no per-sequence input of its own takes the last one's
+(docs/live_rig.md).
+
+Parameters: ``one_shot``, ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``window`` (>= 1), ``stride`` (0: = window), ``device``, ``mano_dir`` (''
 : the built-in hand), ``seed``, ``threads`` (0: torch's default),
 ``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
@@ -266,8 +274,6 @@ class FitNode(DytactNode):
 
     def _subscribe(self, inputs: Any) -> None:
         from ..msg.definitions import message_class
-        from ..stages.fit import FitStage
-        from ..stages.frames import FrameAssembler
         from ..stages.inputs import input_type
         from .qos import reliability_name, subscription_qos, with_reliability
 
