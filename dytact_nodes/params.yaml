@@ -28,6 +28,8 @@ dytact_recorder:
 
 dytact_contact:
   ros__parameters:
+    # exit after the first sequence (what `dytact replay` runs); false: one sequence after another, each ended by the fitting node's end of stream, its accumulated map started afresh
+    one_shot: false
     # contact threshold in metres (> 0)
     tau: 0.004
     # hand template the surfels are bound to
@@ -53,6 +55,8 @@ dytact_contact:
 
 dytact_fit:
   ros__parameters:
+    # exit after the first sequence (what `dytact replay` runs); false: fit one sequence after another, each ended by the end of stream or idle_timeout
+    one_shot: false
     # fitting preset: paper | cpu | tiny
     preset: cpu
     # steps per window (0: the preset's)
@@ -79,6 +83,8 @@ dytact_fit:
     masks: auto
     # use the latched background plates /capture/<cam>/background: auto | on | off
     backgrounds: auto
+    # input subscriptions: auto (best effort where a publisher offers only that, e.g. a camera driver's sensor-data profile; reliable elsewhere) | reliable | best_effort
+    reliability: auto
     # match stamps within this many ms (0: exact)
     epsilon_ms: 0.0
     # seconds to wait for the last frame after the end-of-stream signal and the last input
@@ -110,6 +116,8 @@ dytact_player:
     start_offset: 0.0
     # topics to play (empty: all)
     # topics: [a, b]  (string[], empty by default)
+    # topics to publish best effort, as a camera driver with the sensor-data profile does
+    # best_effort: [a, b]  (string[], empty by default)
     # publish /clock
     clock: false
     # wait until every per-frame topic has this many subscribers

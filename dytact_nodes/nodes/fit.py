@@ -41,13 +41,22 @@ that got no frame, or dropped any (incomplete, too late for the reorder
 buffer, pushed out of a full ``buffer_frames``), says so in an ERROR and
 exits 1.
 
-Parameters: ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
+That is one sequence. With ``one_shot`` (what ``dytact replay`` runs) the
+node then exits; otherwise (a live rig's service) it starts the next
+sequence, with sequence id + 1 announced latched on ``/dytact/sequence``
+(std_msgs/Header, ``frame_id`` the id) before its outputs, and in each
+window's diagnostics; what arrives meanwhile goes to the next sequence, and a
+sequence that gets no per-sequence input of its own takes the last one's
+(docs/live_rig.md).
+
+Parameters: ``one_shot``, ``preset`` (paper|cpu|tiny), ``iterations`` (0: the preset's),
 ``window`` (>= 1), ``stride`` (0: = window), ``device``, ``mano_dir`` (''
 : the built-in hand), ``seed``, ``threads`` (0: torch's default),
 ``overrides`` (JSON object of further FitConfig fields), ``cameras`` and
 ``hands`` (empty: discovered from the topic names), ``masks`` (auto|on|off;
 auto: on when every camera has a mask topic), ``backgrounds`` (auto|on|off;
-the same for ``/capture/<cam>/background``), ``epsilon_ms`` (0: exact
+the same for ``/capture/<cam>/background``), ``reliability`` (auto|reliable|best_effort, of the input
+subscriptions: :func:`dytact_nodes.nodes.qos.with_reliability`), ``epsilon_ms`` (0: exact
 stamps), ``end_grace``, ``idle_timeout``, ``discovery_settle``,
 ``buffer_frames``, ``reorder_frames``, ``output_wait``. They are read when the inputs are
 subscribed.
@@ -68,9 +77,13 @@ from ..msg.outputs import (DIAGNOSTICS, FIT_CONFIG, HAND_MESH, OBJECT_POSES, SUR
                            config_msg, progress_msg, progress_text)
 from ..stages.frames import QUEUE_FRAMES, REORDER_FRAMES
 from .base import DytactNode, Param, at_least, one_of, run_node
-from .qos import END_OF_STREAM, FIT_END_OF_STREAM, topic_qos
+from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, SEQUENCE, topic_qos
+
+CARRY_WAIT_S = 1.0  # seconds a complete frame of a new sequence waits for a per-sequence input before the last one's
 
 PARAMS = (
+    Param("one_shot", False, "exit after the first sequence (what `dytact replay` runs); false: fit one sequence "
+          "after another, each ended by the end of stream or idle_timeout"),
     Param("preset", "cpu", "fitting preset: paper | cpu | tiny", one_of("paper", "cpu", "tiny")),
     Param("iterations", 0, "steps per window (0: the preset's)", at_least(0)),
     Param("window", 8, "frames per window", at_least(1)),
@@ -85,6 +98,9 @@ PARAMS = (
     Param("masks", "auto", "use /capture/<cam>/mask: auto | on | off", one_of("auto", "on", "off")),
     Param("backgrounds", "auto", "use the latched background plates /capture/<cam>/background: auto | on | off",
           one_of("auto", "on", "off")),
+    Param("reliability", "auto", "input subscriptions: auto (best effort where a publisher offers only that, "
+          "e.g. a camera driver's sensor-data profile; reliable elsewhere) | reliable | best_effort",
+          one_of(*RELIABILITY_MODES)),
     Param("epsilon_ms", 0.0, "match stamps within this many ms (0: exact)", at_least(0.0)),
     Param("end_grace", 2.0, "seconds to wait for the last frame after the end-of-stream signal and the last input",
           at_least(0.0)),
@@ -128,6 +144,17 @@ class FitNode(DytactNode):
         # The settings the outputs are made with, latched, for recorders and export.
         self.config_pub = self.create_publisher(String, FIT_CONFIG, topic_qos(FIT_CONFIG))
         self.config_pub.publish(config_msg(self.config().to_dict()))
+        self.sequence_pub = self.create_publisher(Header, SEQUENCE, topic_qos(SEQUENCE))
+        self.sequence = 0
+        self.inputs = None
+        self._held: list[tuple[str, bytes]] = []  # the next sequence's inputs, while this one finishes
+        self._held_end: int | None = None  # and its end of stream
+        # Per-sequence inputs (topic -> CDR) this sequence took, and those of the one before, for a sequence
+        # that gets none of one (a latched publisher that stays up sends once).
+        self._sequence_inputs: dict[str, bytes] = {}
+        self._carried: dict[str, bytes] = {}
+        self._held_since: float | None = None
+        self._next_sequence = threading.Event()  # the worker finished a sequence: _tick starts the next
         self.end_sub = self.create_subscription(Header, END_OF_STREAM, self._on_end, topic_qos(END_OF_STREAM),
                                                 callback_group=self.inputs_group)
         self.tf_pub = self._tf_static_publisher()
@@ -220,20 +247,20 @@ class FitNode(DytactNode):
         """
         from ..stages.inputs import Inputs, uses
 
-        names = {n for n, _ in self.get_topic_names_and_types()}
+        names = set(self.graph_topics())
         found = Inputs.from_topics(names, self.param("masks"), self.param("backgrounds"))
         cameras = tuple(self.param("cameras")) or found.cameras
         sides = tuple(self.param("hands")) or found.sides
         if not cameras or not sides:
-            self._log_wait(["/capture/<cam>/image_raw" if not cameras else "", "/hand/<side>/mano" if not sides
-                            else ""])
+            self._log_wait([f"{self.resolved('/capture')}/<cam>/image_raw" if not cameras else "",
+                            f"{self.resolved('/hand')}/<side>/mano" if not sides else ""])
             return None
         inputs = Inputs(cameras, sides, uses(self.param("masks"), "mask", cameras, names, "masks"),
                         uses(self.param("backgrounds"), "background", cameras, names, "backgrounds"))
-        unpublished = [t for t in inputs.all_topics() if not self.count_publishers(t)]
+        unpublished = [t for t in inputs.all_topics() if not self.count_publishers(self.resolved(t))]
         if unpublished:
             self._discovered = None
-            self._log_wait(unpublished)
+            self._log_wait([self.resolved(t) for t in unpublished])
             return None
         discovered = not (self.param("cameras") and self.param("hands") and self.param("masks") != "auto"
                           and self.param("backgrounds") != "auto")
@@ -247,22 +274,21 @@ class FitNode(DytactNode):
 
     def _subscribe(self, inputs: Any) -> None:
         from ..msg.definitions import message_class
-        from ..stages.fit import FitStage
-        from ..stages.frames import FrameAssembler
         from ..stages.inputs import input_type
-        from .qos import subscription_qos
+        from .qos import reliability_name, subscription_qos, with_reliability
 
         cfg = self.config()
-        self.assembler = FrameAssembler(inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
-                                        buffer_frames=self.param("buffer_frames"),
-                                        reorder_frames=self.param("reorder_frames"), warn=self.get_logger().error)
-        self.stage = FitStage(cfg, on_window=self._window_done,
-                              on_progress=self._progress if self.param("progress_period") > 0 else None,
-                              on_warning=self.get_logger().warning)
+        self.inputs = inputs
+        self._sequence_topics = frozenset(inputs.sequence_topics())
+        self._start_sequence()
         subs = {}
         frame_topics = set(inputs.frame_topics())
+        best_effort = []
         for topic in inputs.all_topics():
             qos = topic_qos(topic) if topic in frame_topics else subscription_qos(self, topic)
+            qos = with_reliability(self, topic, qos, self.param("reliability"))
+            if reliability_name(qos) == "best effort":
+                best_effort.append(self.resolved(topic))
             subs[topic] = self.create_subscription(message_class(input_type(topic)), topic,
                                                    lambda data, t=topic: self._on_input(t, data), qos, raw=True,
                                                    callback_group=self.inputs_group)
@@ -270,7 +296,34 @@ class FitNode(DytactNode):
         self.get_logger().info(
             f"fitting {len(inputs.cameras)} cameras {list(inputs.cameras)}, hands {list(inputs.sides)}, masks "
             f"{'on' if inputs.masks else 'off'}, background plates {'on' if inputs.backgrounds else 'off'}; preset "
-            f"{cfg.preset}, {cfg.iterations} steps, window {cfg.window}, stride {cfg.stride or cfg.window}")
+            f"{cfg.preset}, {cfg.iterations} steps, window {cfg.window}, stride {cfg.stride or cfg.window}; inputs "
+            f"under {self.resolved('/capture')}, {self.resolved('/hand')}, {self.resolved('/object')}"
+            + (f"; best effort on {', '.join(best_effort)}" if best_effort else ""))
+
+    def _start_sequence(self) -> None:
+        """A fresh frame assembler and fit for sequence :attr:`sequence`, announced latched on /dytact/sequence."""
+        from ..msg.outputs import end_of_stream_msg
+        from ..stages.fit import FitStage
+        from ..stages.frames import FrameAssembler
+
+        self.assembler = FrameAssembler(self.inputs, epsilon_ns=int(self.param("epsilon_ms") * 1e6),
+                                        buffer_frames=self.param("buffer_frames"),
+                                        reorder_frames=self.param("reorder_frames"), warn=self.get_logger().error)
+        self.stage = FitStage(self.config(), on_window=self._window_done,
+                              on_progress=self._progress if self.param("progress_period") > 0 else None,
+                              on_warning=self.get_logger().warning)
+        if not self.param("one_shot"):
+            self.stage.sequence = self.sequence
+        self.end_stamp = None
+        self._tf_sent = False
+        self.sequence_pub.publish(end_of_stream_msg(0, str(self.sequence)))
+        # Before its first output the contact node must know the id: the wait is short, a window takes longer.
+        late = self.wait_acked({SEQUENCE: self.sequence_pub}, 5.0)
+        if late and self.ready.nodes:
+            self.get_logger().warning(f"sequence {self.sequence} starts before every reader acknowledged "
+                                      f"{self.resolved(SEQUENCE)}")
+        if not self.param("one_shot"):
+            self.get_logger().info(f"sequence {self.sequence}: waiting for its frames")
 
     def _log_wait(self, topics: Sequence[str]) -> None:
         topics = [t for t in topics if t]
@@ -285,12 +338,19 @@ class FitNode(DytactNode):
 
         self.last_input = time.monotonic()
         if self._flushing:
+            if not self.param("one_shot"):  # the next sequence's: held until this one is done
+                self._held.append((topic, data))
             return
         try:
             frames = self.assembler.add(topic, data)
         except DytactError as exc:
             self.get_logger().error(f"dropping a message: {exc}")
             return
+        if topic in self._sequence_topics and topic not in self._sequence_inputs:
+            self._sequence_inputs[topic] = bytes(data)
+        self._queue(frames)
+
+    def _queue(self, frames: list) -> None:
         if self.tf_pub is not None and not self._tf_sent:
             self._publish_tf_static()
         for frame, mano in frames:
@@ -299,6 +359,9 @@ class FitNode(DytactNode):
     def _on_end(self, msg: Any) -> None:
         from ..msg.convert import stamp_to_ns
 
+        if self._flushing and not self.param("one_shot"):  # the next sequence's end, already
+            self._held_end = stamp_to_ns(msg.stamp)
+            return
         self.end_stamp = stamp_to_ns(msg.stamp)
         self.end_since = time.monotonic()
         self.get_logger().info(f"end of stream at {self.end_stamp} ns")
@@ -308,6 +371,18 @@ class FitNode(DytactNode):
             inputs = self._discover()
             if inputs is not None:
                 self._subscribe(inputs)
+            return
+        if self._next_sequence.is_set():
+            self._next_sequence.clear()
+            self.sequence += 1
+            self._start_sequence()
+            self._carried, self._sequence_inputs, self._held_since = self._sequence_inputs, {}, None
+            held, self._held = self._held, []
+            self._flushing = False
+            for topic, data in held:
+                self._on_input(topic, data)
+            if self._held_end is not None:
+                self.end_stamp, self.end_since, self._held_end = self._held_end, time.monotonic(), None
             return
         if self._flushing:
             return
@@ -322,9 +397,36 @@ class FitNode(DytactNode):
                                                 > self.param("end_grace"))
         idle = self.param("idle_timeout") and self.assembler.sync.received and \
             now - self.last_input > self.param("idle_timeout")
+        if self._carried and self.assembler.held_frames:
+            self._use_carried(at_end=bool(ended or idle))
         if ended or idle:
             self._flushing = True
             self._work.put(("finish",))
+
+    def _use_carried(self, at_end: bool) -> None:
+        """Complete frames have waited CARRY_WAIT_S (or the sequence ends) for a per-sequence input that has
+        not come: the previous sequence's message of it goes to the assembler in its place."""
+        from dytact_core.errors import DytactError
+
+        now = time.monotonic()
+        if self._held_since is None:
+            self._held_since = now
+        if now - self._held_since < CARRY_WAIT_S and not at_end:
+            return
+        missing = [t for t in self.assembler.missing_sequence_inputs() if t in self._carried]
+        if missing:
+            self.get_logger().info(f"sequence {self.sequence}: no {', '.join(self.resolved(t) for t in missing)} "
+                                   f"came for it: using sequence {self.sequence - 1}'s")
+        frames = []
+        for topic in missing:
+            data = self._carried.pop(topic)
+            self._sequence_inputs[topic] = data
+            try:
+                frames += self.assembler.add(topic, data)
+            except DytactError as exc:  # it was read once: cannot happen, but say so rather than stop
+                self.get_logger().error(f"dropping a message: {exc}")
+        self._carried = {}
+        self._queue(frames)
 
     # -- worker thread -------------------------------------------------------------
     def _window_done(self, text: str) -> None:
@@ -367,9 +469,11 @@ class FitNode(DytactNode):
                 self._send(self.stage.finish(self.assembler))
                 self.end_stream(self.pubs, self.end_pub, self.stage.last_stamp, "fit")
                 done = f"done: {self.stage.frames_published} frames, {self.assembler.dropped_frames} dropped"
+                if not self.param("one_shot"):
+                    done = f"sequence {self.sequence} {done}"
                 if self.stage.frames_published and not self.assembler.dropped_frames:
                     self.get_logger().info(done)
-                    self.finished.set()
+                    self._sequence_done()
                     continue
                 why = []
                 if held:
@@ -383,7 +487,11 @@ class FitNode(DytactNode):
                 if self.assembler.dropped_messages:
                     why.append(f"{self.assembler.dropped_messages} message(s) could not be synchronized "
                                f"({dict(self.assembler.sync.drops)})")
-                self.fail(done + (f": {'; '.join(why)}" if why else ""))
+                if self.param("one_shot"):
+                    self.fail(done + (f": {'; '.join(why)}" if why else ""))
+                else:  # a service goes on with the next sequence; the log says what this one lost
+                    self.get_logger().error(done + (f": {'; '.join(why)}" if why else ""))
+                    self._sequence_done()
             except DytactError as exc:
                 if self._closing:
                     return
@@ -391,6 +499,13 @@ class FitNode(DytactNode):
                 self.get_logger().error(f"fitting failed: {exc}")
                 self.finished.set()
                 return
+
+    def _sequence_done(self) -> None:
+        """One-shot: the node is done. Otherwise the executor starts the next sequence (:meth:`_tick`)."""
+        if self.param("one_shot"):
+            self.finished.set()
+        else:
+            self._next_sequence.set()
 
     def close(self) -> None:
         self._closing = True
