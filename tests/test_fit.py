@@ -1,7 +1,6 @@
 """Window fitter: configuration, resume-exactness, warm start and the fast end-to-end case."""
 from __future__ import annotations
 
-import math
 import os
 import pickle
 
@@ -375,49 +374,6 @@ def test_retracking_keeps_a_good_pose_and_replaces_a_bad_one(tiny_capture, truth
             obj.pose_trans[1] += torch.tensor([0.03, 0.0, 0.0])
     retrack_objects(state, data, 1, 2)
     torch.testing.assert_close(obj.pose_matrix(1), expected, atol=1e-6, rtol=0)
-
-
-@pytest.mark.parametrize("history", [True, False])
-def test_retracking_finds_an_object_put_back_where_it_stood(tiny_capture, monkeypatch, history):
-    """Frame 2 shows the object back at frame 0's pose, while frames 1 and 2 hold it
-    3 cm up (lifted): no pose carried from frame 1 is right, frame 0's is. Without
-    the earlier frames' poses as candidates, re-tracking leaves it up."""
-    from dytact_core.fit import window
-    from dytact_core.fit.window import render_views, retrack_objects
-
-    assert tiny_capture.num_frames >= 3
-    cfg = preset("tiny", hand_pose_refine=False)
-    state = init_state(tiny_capture, cfg)
-    model, obj = state.model, state.model.objects[0]
-    data = FitData.from_capture(tiny_capture, cfg)
-    if not history:
-        monkeypatch.setattr(window, "_earlier_poses", lambda obj, before, taken: [])
-    with torch.no_grad():
-        model.vertices_right[:] += 1.0  # hands a metre away: no pose follows a hand
-        obj.pose_quats[1:3] = obj.pose_quats[0]
-        obj.pose_trans[1:3] = obj.pose_trans[0]
-        expected = obj.pose_matrix(0).detach().clone()
-        data.images[2] = render_views(model, 2, data.viewmats, data.Ks, data.width, data.height)
-        obj.pose_trans[1:3] += torch.tensor([0.0, 0.0, 0.03])
-        data.images[1] = render_views(model, 1, data.viewmats, data.Ks, data.width, data.height)
-        lifted = obj.pose_matrix(2).detach().clone()
-    retrack_objects(state, data, 1, 3)
-    torch.testing.assert_close(obj.pose_matrix(2), expected if history else lifted, atol=1e-6, rtol=0)
-
-
-def test_same_pose_tolerances():
-    from dytact_core.fit.window import SAME_POSE_DEG, SAME_POSE_MM, _same_pose
-    from dytact_core.surfels import matrix_to_quat
-
-    q = torch.tensor([1.0, 0.0, 0.0, 0.0])
-    t = torch.zeros(3)
-    assert _same_pose(q, t, q, t + torch.tensor([0.0, SAME_POSE_MM * 0.9e-3, 0.0]))
-    assert not _same_pose(q, t, q, t + torch.tensor([0.0, SAME_POSE_MM * 1.1e-3, 0.0]))
-    for deg, same in ((SAME_POSE_DEG * 0.9, True), (SAME_POSE_DEG * 1.1, False)):
-        a = math.radians(deg)
-        R = torch.tensor([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
-        assert _same_pose(q, t, matrix_to_quat(R), t) is same
-        assert _same_pose(q, t, -matrix_to_quat(R), t) is same  # q and -q are one turn
 
 
 def test_silhouette_term_needs_masks(tiny_capture):

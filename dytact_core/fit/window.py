@@ -582,12 +582,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     residual below `follow_distance` / 3). follow_distance = 0 always copies.
     With `keep_current` (and `score`), the frame's current pose is a candidate
     too: re-tracking a frame that has been fitted keeps its pose unless a
-    pose carried from the previous frame renders closer. So are the distinct
-    poses of the earlier frames (:func:`_earlier_poses`), where one renders
-    clearly better (EARLIER_POSE_GAIN): an object put back
-    down usually rests where it stood before, and once a frame's pose has
-    gone astray, every pose carried on from it is astray too (a mug lifted
-    and put back at frame 11 stayed 28 mm up for the rest of the capture).
+    pose carried from the previous frame renders closer.
     `track` (4 x 4, the capture's own pose of the object at `frame` relative
     to frame 0, from a dataset's annotation) is taken as it is when a frame's
     pose is first chosen: an untrained model's renders cannot judge it (on a
@@ -642,43 +637,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
             obj.pose_quats[frame], obj.pose_trans[frame] = q, t
             errors.append(score())
         best = options[int(np.argmin(errors))]
-        if keep_current:
-            earlier = _earlier_poses(obj, frame - 1, options)
-            for q, t in earlier:
-                obj.pose_quats[frame], obj.pose_trans[frame] = q, t
-                err = score()
-                if err < EARLIER_POSE_GAIN * min(errors):
-                    best = (q, t)
-                    errors.append(err)
     obj.pose_quats[frame], obj.pose_trans[frame] = best
-
-
-# Two poses closer than this (millimetres of translation, degrees of turn) are one candidate.
-SAME_POSE_MM, SAME_POSE_DEG = 2.0, 2.0
-# An earlier frame's pose replaces the poses carried from the previous frame only when
-# it renders clearly better (its image error below this fraction of theirs): a lost
-# pose renders far worse, while poses that render alike are left to the gradients.
-EARLIER_POSE_GAIN = 0.9
-
-
-def _earlier_poses(obj, before: int, taken: list[tuple[Tensor, Tensor]]) -> list[tuple[Tensor, Tensor]]:
-    """The poses of frames [0, before) of `obj` that differ from each other and from
-    `taken` (by SAME_POSE_MM or SAME_POSE_DEG), as (quat, trans) pairs."""
-    kept = list(taken)
-    out = []
-    for f in range(before):
-        q, t = obj.pose_quats[f].clone(), obj.pose_trans[f].clone()
-        if all(not _same_pose(q, t, q2, t2) for q2, t2 in kept):
-            kept.append((q, t))
-            out.append((q, t))
-    return out
-
-
-def _same_pose(q1: Tensor, t1: Tensor, q2: Tensor, t2: Tensor) -> bool:
-    if float((t1 - t2).norm()) * 1000.0 > SAME_POSE_MM:
-        return False
-    dot = abs(float((normalize_quat(q1) * normalize_quat(q2)).sum()))
-    return math.degrees(2.0 * math.acos(min(1.0, dot))) <= SAME_POSE_DEG
 
 
 def _kabsch(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
