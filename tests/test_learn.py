@@ -238,3 +238,14 @@ def test_collate_stacks_frames_and_concatenates_points_with_their_item_index(exp
             torch.testing.assert_close(batch["right/vertex_contact"][i], item["right/vertex_contact"])
         start += B
     assert start == len(frames)
+
+
+def test_metadata_is_strict_json_and_an_unknown_tau_comes_back_as_nan():
+    import json
+
+    from dytact_core.learn.parquet import _to_json
+
+    assert json.loads(_to_json("tau", np.array(np.nan))) is None
+    assert json.loads(_to_json("x", np.array([[1.0, np.inf], [np.nan, 2.0]]))) == [[1.0, None], [None, 2.0]]
+    back = np.array(json.loads(_to_json("x", np.array([1.0, np.nan]))), dtype="float64")
+    assert back[0] == 1.0 and np.isnan(back[1])

@@ -115,7 +115,16 @@ def _to_json(key: str, value: np.ndarray) -> bytes:
     value = np.asarray(value)
     if key == "config":
         return str(value).encode()  # the schema's config is JSON already
-    return json.dumps(value.tolist()).encode()
+    # Strict JSON: a NaN (tau unknown, say) is written as null, and read back as NaN.
+    return json.dumps(_finite_or_none(value.tolist()), allow_nan=False).encode()
+
+
+def _finite_or_none(x):
+    if isinstance(x, list):
+        return [_finite_or_none(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
 
 
 def write_parquet(path: str | Path, arrays: Mapping[str, np.ndarray]) -> Path:
