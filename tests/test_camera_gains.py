@@ -38,7 +38,7 @@ def _reference(model, frame, data, gains, background, backgrounds):
 
 @pytest.mark.parametrize("behind", ["solid", "images"])
 def test_render_views_scales_the_scene_and_not_the_background(capture, behind):
-    config = preset("tiny")
+    config = preset("tiny", camera_gains=True)
     model = init_state(capture, config).model
     data = FitData.from_capture(capture, config)
     gains = torch.tensor([[1.3, 1.0, 0.7], [0.8, 0.9, 1.1], [1.0, 1.2, 1.0]])
@@ -59,7 +59,7 @@ def test_render_views_scales_the_scene_and_not_the_background(capture, behind):
 
 
 def test_gains_have_a_geometric_mean_of_one(capture):
-    model = init_state(capture, preset("tiny")).model
+    model = init_state(capture, preset("tiny", camera_gains=True)).model
     assert model.log_gains.shape == (3, 3)
     with torch.no_grad():
         model.log_gains.copy_(torch.tensor([[0.3, -0.1, 0.0], [0.5, 0.2, 0.1], [-0.2, 0.4, 0.2]]))
@@ -69,7 +69,7 @@ def test_gains_have_a_geometric_mean_of_one(capture):
     with torch.no_grad():
         model.log_gains += 0.7
     torch.testing.assert_close(model.camera_gains(torch.arange(3)), g, atol=1e-6, rtol=0)
-    assert init_state(capture, preset("tiny", camera_gains=False)).model.camera_gains(torch.arange(3)) is None
+    assert init_state(capture, preset("tiny")).model.camera_gains(torch.arange(3)) is None  # off by default
 
 
 def test_a_fit_learns_which_camera_is_brighter(capture, tmp_path):
@@ -79,7 +79,7 @@ def test_a_fit_learns_which_camera_is_brighter(capture, tmp_path):
     for fr in bright.frames:
         fr.images[0] = np.clip(fr.images[0].astype(np.float32) * 0.8, 0, 255).astype(np.uint8)
         fr.images[1] = np.clip(fr.images[1].astype(np.float32) * 1.25, 0, 255).astype(np.uint8)
-    config = preset("tiny", iterations=60, cameras_per_step=0)
+    config = preset("tiny", iterations=60, cameras_per_step=0, camera_gains=True)
     state = fit_window(bright, (0, bright.num_frames), init_state(bright, config), progress=False)
     g = state.model.camera_gains(torch.arange(3)).detach()
     ratio = (g[1] / g[0]).mean()

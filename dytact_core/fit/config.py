@@ -101,11 +101,13 @@ class FitConfig:
         their world normals (dytact_core.surfels.shading; default True); False:
         one fixed colour per surfel, as in the paper
     camera_gains : learn one colour gain (red, green, blue) per training camera,
-        applied to its renders of the hands and the object (default True): a
-        rig's cameras differ in exposure and white balance, and one colour per
-        surfel cannot match them all. The gains' geometric mean over the
-        cameras is held at 1, so held-out views and exports see the average
-        camera
+        applied to its renders of the hands and the object: a rig's cameras
+        differ in exposure and white balance, and one colour per surfel cannot
+        match them all. The gains' geometric mean over the cameras is held at
+        1, so held-out views and exports see the average camera. Off by
+        default: on cameras that agree it lowered the benchmark mug's held-out
+        PSNR by 0.84 dB and its F1 by 0.04 (seed 0), while on cameras 15%
+        apart it raised the PSNR by 0.1-1.3 dB (docs/method.md)
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
         (axis-angle of every joint, translation), posed through LBS (default
         True); the paper keeps the tracked MANO fixed (False). The visible
@@ -210,7 +212,7 @@ class FitConfig:
     hand_pose_refine: bool = True
     hand_shape_refine: bool = True
     shading: bool = True
-    camera_gains: bool = True
+    camera_gains: bool = False
     refine: RefineConfig = field(default_factory=RefineConfig)
     object_surfels: int = 0
     object_follow_distance: float = 0.01
