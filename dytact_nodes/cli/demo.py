@@ -79,8 +79,10 @@ def run(bag: Path | None = None, out_dir: Path = Path("demo_out"), offline: bool
             print(f"{SAMPLE} is missing: synthesizing the same capture into {bag}")
             synthetic_bag(bag, **SAMPLE_SYNTH)
     out = out_dir / "contacts.mcap"
-    if out.exists():
-        out.unlink()
+    # The folder is the demo's own scratch space: a run replaces every output of the last
+    # one first, so a run stopped half way never leaves an old summary beside a new bag.
+    for old in (out, out_dir / "heatmap.png", out_dir / "summary.json"):
+        old.unlink(missing_ok=True)
     config = preset("cpu", **DEMO_CONFIG)
     run_fn = process if offline else replay
     summary = run_fn(bag, out, config)
