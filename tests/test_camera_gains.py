@@ -72,18 +72,44 @@ def test_gains_have_a_geometric_mean_of_one(capture):
     assert init_state(capture, preset("tiny")).model.camera_gains(torch.arange(3)) is None  # off by default
 
 
-def test_a_fit_learns_which_camera_is_brighter(capture, tmp_path):
-    """Camera 1's images 25% brighter, camera 0's 20% darker: the learnt gains say so,
-    and they survive a checkpoint."""
+def test_estimated_gains_recover_the_cameras_exposures(capture):
+    """Images made from the model's own renders times known per-camera gains: the
+    estimate gives those gains back, normalised to a geometric mean of 1."""
+    from dytact_core.fit.window import GAIN_MIN_ALPHA, estimate_camera_gains
+
+    config = preset("tiny", camera_gains=True)
+    state = init_state(capture, config)
+    data = FitData.from_capture(capture, config)
+    true = torch.tensor([[0.8, 0.9, 1.0], [1.25, 1.1, 0.95], [1.0, 1.0, 1.2]])
+    with torch.no_grad():
+        for j in range(capture.num_frames):
+            scene = state.model.scene(j)
+            out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
+                            data.viewmats, data.Ks, data.width, data.height, background=torch.zeros(3))
+            data.images[j] = out.colors * true[:, None, None, :]
+            assert (out.alphas >= GAIN_MIN_ALPHA).sum() > 50  # enough solid pixels to measure
+    estimate_camera_gains(state, data, capture.num_frames)
+    want = true / true.log().mean(0).exp()
+    torch.testing.assert_close(state.model.camera_gains(torch.arange(3)), want, atol=1e-4, rtol=0)
+    # Off: nothing to estimate, nothing changes.
+    off = init_state(capture, preset("tiny"))
+    estimate_camera_gains(off, data, capture.num_frames)
+    assert off.model.log_gains is None
+
+
+def test_a_fit_finds_which_camera_is_brighter(capture, tmp_path):
+    """Camera 1's images 25% brighter, camera 0's 20% darker: the fit's gains say so,
+    they are not trained by the optimiser, and they survive a checkpoint."""
     bright = copy.deepcopy(capture)
     for fr in bright.frames:
         fr.images[0] = np.clip(fr.images[0].astype(np.float32) * 0.8, 0, 255).astype(np.uint8)
         fr.images[1] = np.clip(fr.images[1].astype(np.float32) * 1.25, 0, 255).astype(np.uint8)
-    config = preset("tiny", iterations=60, cameras_per_step=0, camera_gains=True)
+    config = preset("tiny", iterations=30, camera_gains=True)
     state = fit_window(bright, (0, bright.num_frames), init_state(bright, config), progress=False)
+    assert not state.model.log_gains.requires_grad and "camera_gains" not in state.optimizers
     g = state.model.camera_gains(torch.arange(3)).detach()
     ratio = (g[1] / g[0]).mean()
-    assert float(ratio) > 1.15, g  # true ratio 1.25 / 0.8 = 1.56; 60 Adam steps move a log gain <= 0.3
+    assert float(ratio) > 1.3, g  # true ratio 1.25 / 0.8 = 1.56
     assert float(g[1].mean()) > 1.0 > float(g[0].mean())
     path = save_checkpoint(state, tmp_path / "ckpt.pt")
     back = load_checkpoint(path, bright)

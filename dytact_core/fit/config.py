@@ -54,7 +54,6 @@ class LearningRates:
     hand_transl: float = 2e-4
     hand_shape: float = 2e-3
     shading: float = 5e-3
-    camera_gains: float = 5e-3
     refine: float = 1e-4
 
 
@@ -100,14 +99,13 @@ class FitConfig:
     shading : surfel colours are albedos lit by a learnt static SH irradiance of
         their world normals (dytact_core.surfels.shading; default True); False:
         one fixed colour per surfel, as in the paper
-    camera_gains : learn one colour gain (red, green, blue) per training camera,
+    camera_gains : one colour gain (red, green, blue) per training camera,
         applied to its renders of the hands and the object: a rig's cameras
         differ in exposure and white balance, and one colour per surfel cannot
-        match them all. The gains' geometric mean over the cameras is held at
-        1, so held-out views and exports see the average camera. Off by
-        default: on cameras that agree it lowered the benchmark mug's held-out
-        PSNR by 0.84 dB and its F1 by 0.04 (seed 0), while on cameras 15%
-        apart it raised the PSNR by 0.1-1.3 dB (docs/method.md)
+        match them all. Estimated at each re-tracking step, in closed form,
+        from the frames fitted so far (fit.window.estimate_camera_gains); their
+        geometric mean over the cameras is 1, so held-out views and exports
+        see the average camera. Off by default (docs/method.md has the numbers)
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose
         (axis-angle of every joint, translation), posed through LBS (default
         True); the paper keeps the tracked MANO fixed (False). The visible
