@@ -90,10 +90,11 @@ STAGES = {
     "posing (LBS, binding, object poses)": [("dytact_core.fit.model", "DyTactModel.scene")],
     "projection": [("dytact_core.render", "project_surfels")],
     "raster fwd: numba kernels": [("dytact_core.render._cpu", "_bin_tiles"), ("dytact_core.render._cpu", "_sort_tiles"),
-                                  ("dytact_core.render._cpu", "_forward")],
+                                  ("dytact_core.render._cpu", "_pack"), ("dytact_core.render._cpu", "_forward")],
     "raster fwd: glue (checks, conversions, maps)": [("dytact_core.fit.window", "rasterize"),
                                                      ("dytact_core.render._cpu", "_RasterizeCPU.forward")],
-    "raster bwd: numba kernel": [("dytact_core.render._cpu", "_backward")],
+    "raster bwd: numba kernels": [("dytact_core.render._cpu", "_backward"),
+                                  ("dytact_core.render._cpu", "_reduce_grads")],
     "raster bwd: glue (conversions, gradient sums)": [("dytact_core.render._cpu", "_RasterizeCPU.backward")],
     "losses: photometric (L1 + SSIM), compositing": [
         ("dytact_core.fit.window", "photometric_loss"), ("dytact_core.fit.window", "FitData.composite")],

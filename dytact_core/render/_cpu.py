@@ -101,51 +101,106 @@ def _sort_tiles(offsets, ids, depths, n_tiles):
             ids[start + i] = seg[order[i]]
 
 
-@_jit()
-def _evaluate(px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max):
-    """One surfel at one pixel, exactly as ``_torch._composite`` does it.
+# Columns of the packed per-intersection inputs (colour channels follow). The
+# homogeneous ray-splat point p = h_u x h_v (h_u = px c - a, h_v = py c - b, with
+# a, b, c the x, y, z rows of K WH) is affine in the pixel: c x c = 0 leaves
+# p = a x b + px (b x c) + py (c x a), so each intersection stores P0 = a x b,
+# P1 = b x c, P2 = c x a and a pixel costs three multiply-adds per component.
+_P_P0, _P_P1, _P_P2, _P_F2, _P_Z, _P_CU, _P_CV, _P_O, _P_CUT, _P_N, _P_COL = 0, 3, 6, 9, 11, 12, 13, 14, 15, 16, 19
+# Columns of the per-intersection gradient buffer of the backward kernel: the
+# gradients of P0, P1, P2, the filter centre, z_c, the intersection depth's
+# coefficients (sum of g_zi u, g_zi v, g_zi), opacity, normal, colour.
+_B_P0, _B_P1, _B_P2, _B_F2, _B_Z, _B_CU, _B_CV, _B_ZI, _B_O, _B_N, _B_COL = 0, 3, 6, 9, 11, 12, 13, 14, 15, 16, 19
+# Conservative slack on the cutoff rho <= 2 ln(255 o) of alpha >= 1/255: a surfel
+# is skipped before exp() only where it is certainly below ALPHA_MIN; the exact
+# test follows for the rest.
+_CUT_SLACK = 1e-6
+
+
+@_jit(parallel=True)
+def _pack(Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, n_tiles, packed, pbox):
+    """Gather each intersection's surfel data into one row (``_P_*`` columns), in
+    tile-list order, so the pixel loops read memory sequentially."""
+    D = colors.shape[1]
+    for job in numba.prange(offsets.shape[0] - 1):
+        c = job // n_tiles
+        for k in range(offsets[job], offsets[job + 1]):
+            n = ids[k]
+            z = depths[c, n]
+            ax, ay, az = Mu[c, n, 0], Mv[c, n, 0], m2[c, n, 0] * z
+            bx, by, bz = Mu[c, n, 1], Mv[c, n, 1], m2[c, n, 1] * z
+            cx, cy, cz = Mu[c, n, 2], Mv[c, n, 2], z
+            row = packed[k]
+            row[_P_P0 + 0] = ay * bz - az * by
+            row[_P_P0 + 1] = az * bx - ax * bz
+            row[_P_P0 + 2] = ax * by - ay * bx
+            row[_P_P1 + 0] = by * cz - bz * cy
+            row[_P_P1 + 1] = bz * cx - bx * cz
+            row[_P_P1 + 2] = bx * cy - by * cx
+            row[_P_P2 + 0] = cy * az - cz * ay
+            row[_P_P2 + 1] = cz * ax - cx * az
+            row[_P_P2 + 2] = cx * ay - cy * ax
+            row[_P_F2 + 0] = f2[c, n, 0]
+            row[_P_F2 + 1] = f2[c, n, 1]
+            row[_P_Z] = z
+            row[_P_CU] = cx
+            row[_P_CV] = cy
+            o = opac[n]
+            row[_P_O] = o
+            row[_P_CUT] = 2.0 * math.log(255.0 * o) + _CUT_SLACK if o > 0.0 else -1.0
+            for j in range(3):
+                row[_P_N + j] = normals[c, n, j]
+            for d in range(D):
+                row[_P_COL + d] = colors[n, d]
+            for j in range(4):
+                pbox[k, j] = bbox[c, n, j]
+
+
+@_jit(inline="always")
+def _evaluate(row, px, py, near, gsplat, alpha_max):
+    """One surfel (its packed row) at one pixel, exactly as ``_torch._composite`` does it.
 
     ``gsplat`` selects that convention (centre depth, skip where p_z = 0).
-    Returns (valid, alpha, unclamped alpha, depth, use3d, u, v, p_z, h_u, h_v).
+    Returns (valid, alpha, unclamped alpha, depth, use3d, u, v, p_z); valid is
+    False, and the rest unset, where rho is past the surfel's cutoff.
     """
-    zc = depths[c, n]
-    # h_u = px c - a, h_v = py c - b with a, b, c the x, y, z rows of K WH.
-    cu, cv = Mu[c, n, 2], Mv[c, n, 2]
-    hux, huy, huz = px * cu - Mu[c, n, 0], px * cv - Mv[c, n, 0], px * zc - m2[c, n, 0] * zc
-    hvx, hvy, hvz = py * cu - Mu[c, n, 1], py * cv - Mv[c, n, 1], py * zc - m2[c, n, 1] * zc
-    p_x = huy * hvz - huz * hvy
-    p_y = huz * hvx - hux * hvz
-    p_z = hux * hvy - huy * hvx
-    dx, dy = f2[c, n, 0] - px, f2[c, n, 1] - py
+    p_x = row[_P_P0 + 0] + px * row[_P_P1 + 0] + py * row[_P_P2 + 0]
+    p_y = row[_P_P0 + 1] + px * row[_P_P1 + 1] + py * row[_P_P2 + 1]
+    p_z = row[_P_P0 + 2] + px * row[_P_P1 + 2] + py * row[_P_P2 + 2]
+    dx, dy = row[_P_F2 + 0] - px, row[_P_F2 + 1] - py
     rho2d = 2.0 * (dx * dx + dy * dy)
     u = 0.0
     v = 0.0
     use3d = False
+    rho = rho2d
     if p_z != 0.0:
         u, v = p_x / p_z, p_y / p_z
-        use3d = u * u + v * v <= rho2d
-    rho = u * u + v * v if use3d else rho2d
-    depth = u * Mu[c, n, 2] + v * Mv[c, n, 2] + zc if use3d and not gsplat else zc
-    raw = opac[n] * math.exp(-0.5 * rho)
+        rho3d = u * u + v * v
+        if rho3d <= rho2d:
+            use3d = True
+            rho = rho3d
+    zc = row[_P_Z]
+    if rho > row[_P_CUT]:
+        return False, 0.0, 0.0, zc, use3d, u, v, p_z
+    depth = u * row[_P_CU] + v * row[_P_CV] + zc if use3d and not gsplat else zc
+    raw = row[_P_O] * math.exp(-0.5 * rho)
     alpha = min(raw, alpha_max)
     valid = alpha >= ALPHA_MIN and depth > near and (p_z != 0.0 or not gsplat)
-    return valid, alpha, raw, depth, use3d, u, v, p_z, (hux, huy, huz), (hvx, hvy, hvz)
+    return valid, alpha, raw, depth, use3d, u, v, p_z
 
 
 @_jit(parallel=True)
 def _forward(
-    Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
+    packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D,
     near, far, gsplat, alpha_max, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
 ):
-    C = depths.shape[0]
-    D = colors.shape[1]
     n_jobs = offsets.shape[0] - 1
-    n_tiles = n_jobs // C
     scale = far / (far - near)
     for job in numba.prange(n_jobs):
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start, end = offsets[job], offsets[job + 1]
+        feat = np.empty(D + 4)
         for y in range(ty * tile, min(ty * tile + tile, height)):
             for x in range(tx * tile, min(tx * tile + tile, width)):
                 px, py = x + 0.5, y + 0.5
@@ -156,13 +211,13 @@ def _forward(
                 med = 0.0
                 med_k = -1
                 stop = start
+                for i in range(D + 4):
+                    feat[i] = 0.0
                 for k in range(start, end):
-                    n = ids[k]
-                    if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
+                    if x < pbox[k, 0] or x >= pbox[k, 1] or y < pbox[k, 2] or y >= pbox[k, 3]:
                         continue
-                    valid, alpha, _, depth, _, _, _, _, _, _ = _evaluate(
-                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
-                    )
+                    row = packed[k]
+                    valid, alpha, _, depth, _, _, _, _ = _evaluate(row, px, py, near, gsplat, alpha_max)
                     if not valid:
                         continue
                     T_next = T * (1.0 - alpha)
@@ -170,10 +225,10 @@ def _forward(
                         break
                     w = alpha * T
                     for d in range(D):
-                        features[c, y, x, d] += w * colors[n, d]
-                    features[c, y, x, D] += w * depth
+                        feat[d] += w * row[_P_COL + d]
+                    feat[D] += w * depth
                     for j in range(3):
-                        features[c, y, x, D + 1 + j] += w * normals[c, n, j]
+                        feat[D + 1 + j] += w * row[_P_N + j]
                     if gsplat:
                         m = depth
                         dist += 2.0 * w * (m * (1.0 - T) - d1)
@@ -187,6 +242,8 @@ def _forward(
                         med_k = k
                     T = T_next
                     stop = k + 1
+                for i in range(D + 4):
+                    features[c, y, x, i] = feat[i]
                 trans[c, y, x] = T
                 median[c, y, x] = med
                 distortion[c, y, x] = dist
@@ -198,21 +255,21 @@ def _forward(
 
 @_jit(parallel=True)
 def _backward(
-    Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile,
+    packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D,
     near, far, gsplat, alpha_max, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
 ):
-    C = depths.shape[0]
-    D = colors.shape[1]
     n_jobs = offsets.shape[0] - 1
-    n_tiles = n_jobs // C
     scale = far / (far - near)
     for job in numba.prange(n_jobs):
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start = offsets[job]
+        gf = np.empty(D + 4)
         for y in range(ty * tile, min(ty * tile + tile, height)):
             for x in range(tx * tile, min(tx * tile + tile, width)):
+                if last[c, y, x] <= start:
+                    continue
                 px, py = x + 0.5, y + 0.5
                 T_final = trans[c, y, x]
                 T = T_final
@@ -222,17 +279,18 @@ def _backward(
                 d1, d2 = sum_wm[c, y, x], sum_wm2[c, y, x]
                 behind_wm = 0.0  # sum of w m over the surfels behind (gsplat's distortion)
                 g_dist = g_distortion[c, y, x]
-                g_depth = g_features[c, y, x, D]
+                for i in range(D + 4):
+                    gf[i] = g_features[c, y, x, i]
+                g_depth = gf[D]
                 med_k = median_at[c, y, x]
                 for k in range(last[c, y, x] - 1, start - 1, -1):
-                    n = ids[k]
-                    if x < bbox[c, n, 0] or x >= bbox[c, n, 1] or y < bbox[c, n, 2] or y >= bbox[c, n, 3]:
+                    if x < pbox[k, 0] or x >= pbox[k, 1] or y < pbox[k, 2] or y >= pbox[k, 3]:
                         continue
-                    valid, alpha, raw, depth, use3d, u, v, p_z, hu, hv = _evaluate(
-                        px, py, Mu, Mv, m2, f2, depths, opac, c, n, near, gsplat, alpha_max
-                    )
+                    row = packed[k]
+                    valid, alpha, raw, depth, use3d, u, v, p_z = _evaluate(row, px, py, near, gsplat, alpha_max)
                     if not valid:
                         continue
+                    g = g_isect[k]
                     T_before = T / (1.0 - alpha)
                     w = alpha * T_before
                     # Distortion: dD/dw and dD/dm for this surfel's pairs, dm/ddepth.
@@ -256,11 +314,11 @@ def _backward(
                     # dL/dw for this surfel: its features and its distortion pairs.
                     g_w = depth * g_depth + g_dist * g_w_dist
                     for d in range(D):
-                        g_w += colors[n, d] * g_features[c, y, x, d]
-                        g_isect[k, _G_COL + d] += w * g_features[c, y, x, d]
+                        g_w += row[_P_COL + d] * gf[d]
+                        g[_B_COL + d] += w * gf[d]
                     for j in range(3):
-                        g_w += normals[c, n, j] * g_features[c, y, x, D + 1 + j]
-                        g_isect[k, _G_N + j] += w * g_features[c, y, x, D + 1 + j]
+                        g_w += row[_P_N + j] * gf[D + 1 + j]
+                        g[_B_N + j] += w * gf[D + 1 + j]
                     g_alpha = T_before * g_w - behind / (1.0 - alpha)
                     behind += w * g_w
                     g_z = w * g_depth + g_dist * g_m * dm_ddepth
@@ -268,45 +326,89 @@ def _backward(
                         g_z += g_median[c, y, x]
                     g_rho = 0.0
                     if raw <= alpha_max:
-                        g_isect[k, _G_O] += g_alpha * raw / opac[n]
+                        g[_B_O] += g_alpha * raw / row[_P_O]
                         g_rho = -0.5 * alpha * g_alpha
-                    zc = depths[c, n]
                     if use3d and not gsplat:
                         g_zi = g_z  # depth = c . (u, v, 1), the intersection
+                        g[_B_CU] += g_zi * u
+                        g[_B_CV] += g_zi * v
+                        g[_B_ZI] += g_zi
                     else:
                         g_zi = 0.0
-                        g_isect[k, _G_Z] += g_z  # depth = z_c
+                        g[_B_Z] += g_z  # depth = z_c
                     if use3d:
                         # rho3d = u^2 + v^2; g_zi carries the intersection depth.
-                        g_u = 2.0 * u * g_rho + g_zi * Mu[c, n, 2]
-                        g_v = 2.0 * v * g_rho + g_zi * Mv[c, n, 2]
+                        g_u = 2.0 * u * g_rho + g_zi * row[_P_CU]
+                        g_v = 2.0 * v * g_rho + g_zi * row[_P_CV]
                         gpx, gpy = g_u / p_z, g_v / p_z
                         gpz = -(g_u * u + g_v * v) / p_z
-                        # p = h_u x h_v: dL/dh_u = h_v x g_p, dL/dh_v = g_p x h_u.
-                        ghu0 = hv[1] * gpz - hv[2] * gpy
-                        ghu1 = hv[2] * gpx - hv[0] * gpz
-                        ghu2 = hv[0] * gpy - hv[1] * gpx
-                        ghv0 = gpy * hu[2] - gpz * hu[1]
-                        ghv1 = gpz * hu[0] - gpx * hu[2]
-                        ghv2 = gpx * hu[1] - gpy * hu[0]
-                        # Row a = (Mu_x, Mv_x, z m_x), b = (Mu_y, Mv_y, z m_y),
-                        # c = (Mu_z, Mv_z, z); h_u = px c - a, h_v = py c - b.
-                        g_isect[k, _G_MU + 0] -= ghu0
-                        g_isect[k, _G_MV + 0] -= ghu1
-                        g_isect[k, _G_MU + 1] -= ghv0
-                        g_isect[k, _G_MV + 1] -= ghv1
-                        g_isect[k, _G_MU + 2] += px * ghu0 + py * ghv0 + g_zi * u
-                        g_isect[k, _G_MV + 2] += px * ghu1 + py * ghv1 + g_zi * v
-                        g_isect[k, _G_M2 + 0] -= ghu2 * zc
-                        g_isect[k, _G_M2 + 1] -= ghv2 * zc
-                        g_isect[k, _G_Z] += (
-                            px * ghu2 + py * ghv2 + g_zi - ghu2 * m2[c, n, 0] - ghv2 * m2[c, n, 1]
-                        )
+                        # p = P0 + px P1 + py P2.
+                        g[_B_P0 + 0] += gpx
+                        g[_B_P0 + 1] += gpy
+                        g[_B_P0 + 2] += gpz
+                        g[_B_P1 + 0] += px * gpx
+                        g[_B_P1 + 1] += px * gpy
+                        g[_B_P1 + 2] += px * gpz
+                        g[_B_P2 + 0] += py * gpx
+                        g[_B_P2 + 1] += py * gpy
+                        g[_B_P2 + 2] += py * gpz
                     else:
                         # rho2d = 2 |(px, py) - f|^2.
-                        g_isect[k, _G_F2 + 0] += 4.0 * (f2[c, n, 0] - px) * g_rho
-                        g_isect[k, _G_F2 + 1] += 4.0 * (f2[c, n, 1] - py) * g_rho
+                        g[_B_F2 + 0] += 4.0 * (row[_P_F2 + 0] - px) * g_rho
+                        g[_B_F2 + 1] += 4.0 * (row[_P_F2 + 1] - py) * g_rho
                     T = T_before
+
+
+@_jit()
+def _reduce_grads(Mu, Mv, m2, depths, offsets, ids, n_tiles, g_isect, grads):
+    """Per-intersection gradients (``_B_*``) to per (camera, surfel) ones (``_G_*``),
+    through P0 = a x b, P1 = b x c, P2 = c x a back to a, b, c, i.e. to Mu, Mv,
+    m2 and z_c; summed in intersection order (serial: no races)."""
+    D = grads.shape[2] - _G_COL
+    for job in range(offsets.shape[0] - 1):
+        c = job // n_tiles
+        for k in range(offsets[job], offsets[job + 1]):
+            n = ids[k]
+            g = g_isect[k]
+            out = grads[c, n]
+            z = depths[c, n]
+            mx, my = m2[c, n, 0], m2[c, n, 1]
+            ax, ay, az = Mu[c, n, 0], Mv[c, n, 0], mx * z
+            bx, by, bz = Mu[c, n, 1], Mv[c, n, 1], my * z
+            cx, cy, cz = Mu[c, n, 2], Mv[c, n, 2], z
+            q0x, q0y, q0z = g[_B_P0], g[_B_P0 + 1], g[_B_P0 + 2]
+            q1x, q1y, q1z = g[_B_P1], g[_B_P1 + 1], g[_B_P1 + 2]
+            q2x, q2y, q2z = g[_B_P2], g[_B_P2 + 1], g[_B_P2 + 2]
+            # d(p x q) . g = dp . (q x g) + dq . (g x p).
+            # a: from P0 = a x b (b x q0) and P2 = c x a (q2 x c).
+            gax = (by * q0z - bz * q0y) + (q2y * cz - q2z * cy)
+            gay = (bz * q0x - bx * q0z) + (q2z * cx - q2x * cz)
+            gaz = (bx * q0y - by * q0x) + (q2x * cy - q2y * cx)
+            # b: from P0 (q0 x a) and P1 = b x c (c x q1).
+            gbx = (q0y * az - q0z * ay) + (cy * q1z - cz * q1y)
+            gby = (q0z * ax - q0x * az) + (cz * q1x - cx * q1z)
+            gbz = (q0x * ay - q0y * ax) + (cx * q1y - cy * q1x)
+            # c: from P1 (q1 x b) and P2 (a x q2).
+            gcx = (q1y * bz - q1z * by) + (ay * q2z - az * q2y)
+            gcy = (q1z * bx - q1x * bz) + (az * q2x - ax * q2z)
+            gcz = (q1x * by - q1y * bx) + (ax * q2y - ay * q2x)
+            # a = (Mu_x, Mv_x, z m_x), b = (Mu_y, Mv_y, z m_y), c = (Mu_z, Mv_z, z).
+            out[_G_MU + 0] += gax
+            out[_G_MV + 0] += gay
+            out[_G_MU + 1] += gbx
+            out[_G_MV + 1] += gby
+            out[_G_MU + 2] += gcx + g[_B_CU]
+            out[_G_MV + 2] += gcy + g[_B_CV]
+            out[_G_M2 + 0] += gaz * z
+            out[_G_M2 + 1] += gbz * z
+            out[_G_F2 + 0] += g[_B_F2]
+            out[_G_F2 + 1] += g[_B_F2 + 1]
+            out[_G_Z] += g[_B_Z] + g[_B_ZI] + gcz + gaz * mx + gbz * my
+            for j in range(3):
+                out[_G_N + j] += g[_B_N + j]
+            out[_G_O] += g[_B_O]
+            for d in range(D):
+                out[_G_COL + d] += g[_B_COL + d]
 
 
 def _numpy64(t: Tensor) -> np.ndarray:
@@ -325,9 +427,13 @@ class _RasterizeCPU(torch.autograd.Function):
         bbox_np = np.ascontiguousarray(bbox.detach().cpu().numpy().astype(np.int64))
         tile = TILE
         tiles_x, tiles_y = -(-width // tile), -(-height // tile)
+        n_tiles = tiles_x * tiles_y
         offsets, ids = _bin_tiles(bbox_np, tiles_x, tiles_y, tile)
-        _sort_tiles(offsets, ids, arrays[4], tiles_x * tiles_y)
-        features = np.zeros((C, height, width, D + 4))
+        _sort_tiles(offsets, ids, arrays[4], n_tiles)
+        packed = np.empty((ids.shape[0], _P_COL + D))
+        pbox = np.empty((ids.shape[0], 4), np.int64)
+        _pack(*arrays, bbox_np, offsets, ids, n_tiles, packed, pbox)
+        features = np.empty((C, height, width, D + 4))
         trans = np.empty((C, height, width))
         median = np.empty((C, height, width))
         distortion = np.empty((C, height, width))
@@ -337,10 +443,10 @@ class _RasterizeCPU(torch.autograd.Function):
         sum_wm2 = np.empty((C, height, width))
         alpha_max = ALPHA_MAX_GSPLAT if gsplat else ALPHA_MAX
         _forward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
+            packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D, near, far, gsplat, alpha_max,
             features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
         )
-        ctx.state = (arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
+        ctx.state = (arrays, packed, pbox, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
         ctx.config = (width, height, near, far, gsplat, alpha_max)
         # Copies: the outputs must not alias the arrays saved for backward.
         out = (features, trans, median, distortion)
@@ -348,24 +454,21 @@ class _RasterizeCPU(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, g_features, g_trans, g_median, g_distortion):
-        arrays, bbox_np, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
+        arrays, packed, pbox, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2 = ctx.state
         width, height, near, far, gsplat, alpha_max = ctx.config
         C, N = arrays[4].shape
         D = arrays[7].shape[1]
-        g_isect = np.zeros((ids.shape[0], _G_COL + D))
+        n_tiles = (offsets.shape[0] - 1) // C
+        g_isect = np.zeros((ids.shape[0], _B_COL + D))
         _backward(
-            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, near, far, gsplat, alpha_max,
+            packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D, near, far, gsplat, alpha_max,
             trans, last, median_at, sum_wm, sum_wm2,
             _numpy64(g_features), _numpy64(g_trans), _numpy64(g_median), _numpy64(g_distortion),
             g_isect,
         )
-        # Intersection k of job j belongs to camera j // tiles; reduce per (camera, surfel).
-        n_tiles = (offsets.shape[0] - 1) // C
-        per_camera = np.diff(offsets[::n_tiles])
-        keys = np.repeat(np.arange(C, dtype=np.int64) * N, per_camera) + ids
-        grads = torch.zeros((C * N, _G_COL + D), dtype=torch.float64)
-        grads.index_add_(0, torch.from_numpy(keys), torch.from_numpy(g_isect))
-        grads = grads.reshape(C, N, -1).to(g_features.dtype)
+        grads = np.zeros((C, N, _G_COL + D))
+        _reduce_grads(arrays[0], arrays[1], arrays[2], arrays[4], offsets, ids, n_tiles, g_isect, grads)
+        grads = torch.from_numpy(grads).to(g_features.dtype)
         return (
             grads[..., _G_MU:_G_MU + 3], grads[..., _G_MV:_G_MV + 3], grads[..., _G_M2:_G_M2 + 2],
             grads[..., _G_F2:_G_F2 + 2], grads[..., _G_Z], grads[..., _G_N:_G_N + 3],
