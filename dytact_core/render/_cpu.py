@@ -3,16 +3,19 @@
 Pipeline per call (all cameras at once):
 1. bin: every visible surfel is listed in each tile (TILE x TILE pixels, 8 x 8)
    its bounding box touches (one intersection per surfel and tile);
-2. sort: each tile's list by centre depth, stable, so ties keep index order
-   exactly like the reference's stable sort;
-3. forward: parallel over (camera, tile); each pixel composites its tile's
-   list front to back and stops early; it keeps only its final transmittance,
-   the end of its list, its median contributor and two distortion sums;
-4. backward: the same traversal back to front, recovering T before each
+2. forward: parallel over (camera, tile), one parallel region: each tile
+   sorts its list by centre depth (stable, so ties keep index order exactly
+   like the reference's stable sort), gathers its surfels' data into packed
+   rows in list order (``_P_*``), then each pixel composites the list front
+   to back and stops early; it keeps only its final transmittance, the end of
+   its list, its median contributor and two distortion sums;
+3. backward: the same traversal back to front, recovering T before each
    surfel as T_after / (1 - alpha) (3DGS/gsplat), so memory is linear in
    pixels plus intersections, never pixels times surfels. Gradients go to a
-   per-intersection buffer that only its tile's thread writes (no races),
-   then ``index_add_`` reduces them per surfel.
+   per-intersection buffer that only its tile's thread writes (no races);
+   ``_reduce_grads`` then sums them per (camera, surfel), once per
+   intersection mapping the packed coefficients' gradients back to the
+   projection's outputs.
 
 The ``gsplat`` flag selects that convention (filter centre, clamp, centre
 depth, gsplat's distortion; see ``_torch``) at run time, in the same kernels.
@@ -84,21 +87,18 @@ def _bin_tiles(bbox, tiles_x, tiles_y, tile):
     return offsets, ids
 
 
-@_jit(parallel=True)
-def _sort_tiles(offsets, ids, depths, n_tiles):
-    """Sort each tile's list by centre depth in place (stable merge sort)."""
-    for job in numba.prange(offsets.shape[0] - 1):
-        start, end = offsets[job], offsets[job + 1]
-        if end - start < 2:
-            continue
-        c = job // n_tiles
-        seg = ids[start:end].copy()
-        keys = np.empty(end - start, np.float64)
-        for i in range(end - start):
-            keys[i] = depths[c, seg[i]]
-        order = np.argsort(keys, kind="mergesort")
-        for i in range(end - start):
-            ids[start + i] = seg[order[i]]
+@_jit()
+def _sort_job(ids, depths, c, start, end):
+    """Sort one tile's list ids[start:end] by centre depth in place (stable merge sort)."""
+    if end - start < 2:
+        return
+    seg = ids[start:end].copy()
+    keys = np.empty(end - start, np.float64)
+    for i in range(end - start):
+        keys[i] = depths[c, seg[i]]
+    order = np.argsort(keys, kind="mergesort")
+    for i in range(end - start):
+        ids[start + i] = seg[order[i]]
 
 
 # Columns of the packed per-intersection inputs (colour channels follow). The
@@ -117,43 +117,41 @@ _B_P0, _B_P1, _B_P2, _B_F2, _B_Z, _B_CU, _B_CV, _B_ZI, _B_O, _B_N, _B_COL = 0, 3
 _CUT_SLACK = 1e-6
 
 
-@_jit(parallel=True)
-def _pack(Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, n_tiles, packed, pbox):
-    """Gather each intersection's surfel data into one row (``_P_*`` columns), in
-    tile-list order, so the pixel loops read memory sequentially."""
+@_jit()
+def _pack_job(Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, ids, c, start, end, packed, pbox):
+    """Gather the surfel data of one tile's intersections into one row each
+    (``_P_*`` columns), in list order, so the pixel loops read memory sequentially."""
     D = colors.shape[1]
-    for job in numba.prange(offsets.shape[0] - 1):
-        c = job // n_tiles
-        for k in range(offsets[job], offsets[job + 1]):
-            n = ids[k]
-            z = depths[c, n]
-            ax, ay, az = Mu[c, n, 0], Mv[c, n, 0], m2[c, n, 0] * z
-            bx, by, bz = Mu[c, n, 1], Mv[c, n, 1], m2[c, n, 1] * z
-            cx, cy, cz = Mu[c, n, 2], Mv[c, n, 2], z
-            row = packed[k]
-            row[_P_P0 + 0] = ay * bz - az * by
-            row[_P_P0 + 1] = az * bx - ax * bz
-            row[_P_P0 + 2] = ax * by - ay * bx
-            row[_P_P1 + 0] = by * cz - bz * cy
-            row[_P_P1 + 1] = bz * cx - bx * cz
-            row[_P_P1 + 2] = bx * cy - by * cx
-            row[_P_P2 + 0] = cy * az - cz * ay
-            row[_P_P2 + 1] = cz * ax - cx * az
-            row[_P_P2 + 2] = cx * ay - cy * ax
-            row[_P_F2 + 0] = f2[c, n, 0]
-            row[_P_F2 + 1] = f2[c, n, 1]
-            row[_P_Z] = z
-            row[_P_CU] = cx
-            row[_P_CV] = cy
-            o = opac[n]
-            row[_P_O] = o
-            row[_P_CUT] = 2.0 * math.log(255.0 * o) + _CUT_SLACK if o > 0.0 else -1.0
-            for j in range(3):
-                row[_P_N + j] = normals[c, n, j]
-            for d in range(D):
-                row[_P_COL + d] = colors[n, d]
-            for j in range(4):
-                pbox[k, j] = bbox[c, n, j]
+    for k in range(start, end):
+        n = ids[k]
+        z = depths[c, n]
+        ax, ay, az = Mu[c, n, 0], Mv[c, n, 0], m2[c, n, 0] * z
+        bx, by, bz = Mu[c, n, 1], Mv[c, n, 1], m2[c, n, 1] * z
+        cx, cy, cz = Mu[c, n, 2], Mv[c, n, 2], z
+        row = packed[k]
+        row[_P_P0 + 0] = ay * bz - az * by
+        row[_P_P0 + 1] = az * bx - ax * bz
+        row[_P_P0 + 2] = ax * by - ay * bx
+        row[_P_P1 + 0] = by * cz - bz * cy
+        row[_P_P1 + 1] = bz * cx - bx * cz
+        row[_P_P1 + 2] = bx * cy - by * cx
+        row[_P_P2 + 0] = cy * az - cz * ay
+        row[_P_P2 + 1] = cz * ax - cx * az
+        row[_P_P2 + 2] = cx * ay - cy * ax
+        row[_P_F2 + 0] = f2[c, n, 0]
+        row[_P_F2 + 1] = f2[c, n, 1]
+        row[_P_Z] = z
+        row[_P_CU] = cx
+        row[_P_CV] = cy
+        o = opac[n]
+        row[_P_O] = o
+        row[_P_CUT] = 2.0 * math.log(255.0 * o) + _CUT_SLACK if o > 0.0 else -1.0
+        for j in range(3):
+            row[_P_N + j] = normals[c, n, j]
+        for d in range(D):
+            row[_P_COL + d] = colors[n, d]
+        for j in range(4):
+            pbox[k, j] = bbox[c, n, j]
 
 
 @_jit(inline="always")
@@ -191,15 +189,20 @@ def _evaluate(row, px, py, near, gsplat, alpha_max):
 
 @_jit(parallel=True)
 def _forward(
-    packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D,
-    near, far, gsplat, alpha_max, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
+    Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, offsets, ids, width, height, tiles_x, tile, n_tiles,
+    near, far, gsplat, alpha_max, packed, pbox, features, trans, median, distortion, last, median_at, sum_wm,
+    sum_wm2,
 ):
+    """Per tile (one parallel region for all three): sort its list, pack it, composite its pixels."""
     n_jobs = offsets.shape[0] - 1
+    D = colors.shape[1]
     scale = far / (far - near)
     for job in numba.prange(n_jobs):
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start, end = offsets[job], offsets[job + 1]
+        _sort_job(ids, depths, c, start, end)
+        _pack_job(Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, ids, c, start, end, packed, pbox)
         feat = np.empty(D + 4)
         for y in range(ty * tile, min(ty * tile + tile, height)):
             for x in range(tx * tile, min(tx * tile + tile, width)):
@@ -429,10 +432,8 @@ class _RasterizeCPU(torch.autograd.Function):
         tiles_x, tiles_y = -(-width // tile), -(-height // tile)
         n_tiles = tiles_x * tiles_y
         offsets, ids = _bin_tiles(bbox_np, tiles_x, tiles_y, tile)
-        _sort_tiles(offsets, ids, arrays[4], n_tiles)
         packed = np.empty((ids.shape[0], _P_COL + D))
         pbox = np.empty((ids.shape[0], 4), np.int64)
-        _pack(*arrays, bbox_np, offsets, ids, n_tiles, packed, pbox)
         features = np.empty((C, height, width, D + 4))
         trans = np.empty((C, height, width))
         median = np.empty((C, height, width))
@@ -443,8 +444,8 @@ class _RasterizeCPU(torch.autograd.Function):
         sum_wm2 = np.empty((C, height, width))
         alpha_max = ALPHA_MAX_GSPLAT if gsplat else ALPHA_MAX
         _forward(
-            packed, pbox, offsets, width, height, tiles_x, tile, n_tiles, D, near, far, gsplat, alpha_max,
-            features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
+            *arrays, bbox_np, offsets, ids, width, height, tiles_x, tile, n_tiles, near, far, gsplat, alpha_max,
+            packed, pbox, features, trans, median, distortion, last, median_at, sum_wm, sum_wm2,
         )
         ctx.state = (arrays, packed, pbox, offsets, ids, tiles_x, tile, trans, last, median_at, sum_wm, sum_wm2)
         ctx.config = (width, height, near, far, gsplat, alpha_max)
