@@ -351,12 +351,17 @@ def penetration_loss(
     if points.shape[0] == 0 or vertices.shape[0] == 0:
         return points.sum() * 0.0 + vertices.sum() * 0.0
     with torch.no_grad():
-        d = torch.cdist(points.detach(), vertices.detach())
-        dist, idx = d.min(dim=1)
-        near = dist < radius
-    if not bool(near.any()):
+        # Only points inside the mesh's box grown by `radius` can be within
+        # `radius` of a vertex: the distances are taken for those alone.
+        pts, verts = points.detach(), vertices.detach()
+        lo, hi = verts.min(dim=0).values - radius, verts.max(dim=0).values + radius
+        candidates = torch.nonzero(((pts >= lo) & (pts <= hi)).all(dim=1))[:, 0]
+        dist, idx = torch.cdist(pts[candidates], verts).min(dim=1) if candidates.numel() else (pts[:0, 0], candidates)
+        close = dist < radius
+        near, i = candidates[close], idx[close]
+    if near.numel() == 0:
         return points.sum() * 0.0 + vertices.sum() * 0.0
-    p, i = points[near], idx[near]
+    p = points[near]
     signed = ((p - vertices[i]) * normals[i]).sum(-1)
     depth = F.relu(-signed - margin)
     if weights is not None:

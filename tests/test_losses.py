@@ -325,6 +325,37 @@ def test_penetration_loss_by_hand():
     assert not weighted.requires_grad  # the weights steer the points, they are not pushed themselves
 
 
+def _penetration_brute(points, vertices, normals, radius, scale, margin, weights):
+    """Every point against every vertex (no box prefilter): the slow twin."""
+    with torch.no_grad():
+        dist, idx = torch.cdist(points.detach(), vertices.detach()).min(dim=1)
+        near = dist < radius
+    signed = ((points[near] - vertices[idx[near]]) * normals[idx[near]]).sum(-1)
+    depth = torch.relu(-signed - margin)
+    if weights is not None:
+        depth = depth * weights.detach()[near]
+    return depth.mean() / scale
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_penetration_loss_matches_all_pairs_reference(weighted):
+    gen = torch.Generator().manual_seed(4)
+    verts = torch.rand((300, 3), generator=gen, dtype=torch.float64) * 0.05
+    normals = torch.nn.functional.normalize(torch.randn((300, 3), generator=gen, dtype=torch.float64), dim=1)
+    # Points around the mesh and far outside its box, some within the radius.
+    pts = torch.rand((2000, 3), generator=gen, dtype=torch.float64) * 0.2 - 0.075
+    weights = torch.rand(2000, generator=gen, dtype=torch.float64) if weighted else None
+    results = []
+    for fn in (penetration_loss, _penetration_brute):
+        p, v = pts.clone().requires_grad_(True), verts.clone().requires_grad_(True)
+        loss = fn(p, v, normals, 0.006, 0.004, 0.001, weights)
+        loss.backward()
+        results.append((loss.detach(), p.grad, v.grad))
+    assert float(results[1][0]) > 0  # some points are judged, so the check has teeth
+    for fast, ref in zip(*results):
+        torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-15)
+
+
 def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():
     v, f = _box_mesh()
     n = mesh_vertex_normals(v, f)
