@@ -193,7 +193,13 @@ def _forward(
     near, far, gsplat, alpha_max, packed, pbox, features, trans, median, distortion, last, median_at, sum_wm,
     sum_wm2,
 ):
-    """Per tile (one parallel region for all three): sort its list, pack it, composite its pixels."""
+    """Per tile (one parallel region for all three): sort its list, pack it, composite its pixels.
+
+    The list is the outer loop and the pixels its box covers the inner one, each
+    pixel keeping its own running state, so a surfel costs nothing at the
+    pixels it misses; every pixel still sees its surfels front to back, the
+    same operations in the same order as a per-pixel loop.
+    """
     n_jobs = offsets.shape[0] - 1
     D = colors.shape[1]
     scale = far / (far - near)
@@ -203,57 +209,67 @@ def _forward(
         start, end = offsets[job], offsets[job + 1]
         _sort_job(ids, depths, c, start, end)
         _pack_job(Mu, Mv, m2, f2, depths, normals, opac, colors, bbox, ids, c, start, end, packed, pbox)
-        feat = np.empty(D + 4)
-        for y in range(ty * tile, min(ty * tile + tile, height)):
-            for x in range(tx * tile, min(tx * tile + tile, width)):
-                px, py = x + 0.5, y + 0.5
-                T = 1.0
-                d1 = 0.0
-                d2 = 0.0
-                dist = 0.0
-                med = 0.0
-                med_k = -1
-                stop = start
-                for i in range(D + 4):
-                    feat[i] = 0.0
-                for k in range(start, end):
-                    if x < pbox[k, 0] or x >= pbox[k, 1] or y < pbox[k, 2] or y >= pbox[k, 3]:
+        x0, y0 = tx * tile, ty * tile
+        tw, th = min(tile, width - x0), min(tile, height - y0)
+        T = np.ones(tw * th)
+        d1 = np.zeros(tw * th)
+        d2 = np.zeros(tw * th)
+        dist = np.zeros(tw * th)
+        med = np.zeros(tw * th)
+        med_k = np.full(tw * th, -1, np.int64)
+        stop = np.full(tw * th, start, np.int64)
+        done = np.zeros(tw * th, np.bool_)
+        feat = np.zeros((tw * th, D + 4))
+        alive = tw * th
+        for k in range(start, end):
+            row = packed[k]
+            for y in range(max(pbox[k, 2], y0), min(pbox[k, 3], y0 + th)):
+                for x in range(max(pbox[k, 0], x0), min(pbox[k, 1], x0 + tw)):
+                    i = (y - y0) * tw + (x - x0)
+                    if done[i]:
                         continue
-                    row = packed[k]
-                    valid, alpha, _, depth, _, _, _, _ = _evaluate(row, px, py, near, gsplat, alpha_max)
+                    valid, alpha, _, depth, _, _, _, _ = _evaluate(row, x + 0.5, y + 0.5, near, gsplat, alpha_max)
                     if not valid:
                         continue
-                    T_next = T * (1.0 - alpha)
+                    Ti = T[i]
+                    T_next = Ti * (1.0 - alpha)
                     if T_next < T_MIN or (gsplat and T_next == T_MIN):
-                        break
-                    w = alpha * T
+                        done[i] = True
+                        alive -= 1
+                        continue
+                    w = alpha * Ti
                     for d in range(D):
-                        feat[d] += w * row[_P_COL + d]
-                    feat[D] += w * depth
+                        feat[i, d] += w * row[_P_COL + d]
+                    feat[i, D] += w * depth
                     for j in range(3):
-                        feat[D + 1 + j] += w * row[_P_N + j]
+                        feat[i, D + 1 + j] += w * row[_P_N + j]
                     if gsplat:
                         m = depth
-                        dist += 2.0 * w * (m * (1.0 - T) - d1)
+                        dist[i] += 2.0 * w * (m * (1.0 - Ti) - d1[i])
                     else:
                         m = scale * (1.0 - near / depth)
-                        dist += w * (m * m * (1.0 - T) + d2 - 2.0 * m * d1)
-                    d1 += w * m
-                    d2 += w * m * m
-                    if T > MEDIAN_T:
-                        med = depth
-                        med_k = k
-                    T = T_next
-                    stop = k + 1
-                for i in range(D + 4):
-                    features[c, y, x, i] = feat[i]
-                trans[c, y, x] = T
-                median[c, y, x] = med
-                distortion[c, y, x] = dist
-                last[c, y, x] = stop
-                median_at[c, y, x] = med_k
-                sum_wm[c, y, x] = d1
-                sum_wm2[c, y, x] = d2
+                        dist[i] += w * (m * m * (1.0 - Ti) + d2[i] - 2.0 * m * d1[i])
+                    d1[i] += w * m
+                    d2[i] += w * m * m
+                    if Ti > MEDIAN_T:
+                        med[i] = depth
+                        med_k[i] = k
+                    T[i] = T_next
+                    stop[i] = k + 1
+            if alive == 0:
+                break
+        for y in range(y0, y0 + th):
+            for x in range(x0, x0 + tw):
+                i = (y - y0) * tw + (x - x0)
+                for f in range(D + 4):
+                    features[c, y, x, f] = feat[i, f]
+                trans[c, y, x] = T[i]
+                median[c, y, x] = med[i]
+                distortion[c, y, x] = dist[i]
+                last[c, y, x] = stop[i]
+                median_at[c, y, x] = med_k[i]
+                sum_wm[c, y, x] = d1[i]
+                sum_wm2[c, y, x] = d2[i]
 
 
 @_jit(parallel=True)
@@ -262,39 +278,47 @@ def _backward(
     near, far, gsplat, alpha_max, trans, last, median_at, sum_wm, sum_wm2,
     g_features, g_trans, g_median, g_distortion, g_isect,
 ):
+    """The forward's traversal back to front, the list outside and the pixels inside
+    (each pixel sees its surfels in the same order as a per-pixel loop, and each
+    intersection's gradient sums its pixels in the same row-major order)."""
     n_jobs = offsets.shape[0] - 1
     scale = far / (far - near)
     for job in numba.prange(n_jobs):
         c = job // n_tiles
         ty, tx = (job % n_tiles) // tiles_x, (job % n_tiles) % tiles_x
         start = offsets[job]
-        gf = np.empty(D + 4)
-        for y in range(ty * tile, min(ty * tile + tile, height)):
-            for x in range(tx * tile, min(tx * tile + tile, width)):
-                if last[c, y, x] <= start:
-                    continue
-                px, py = x + 0.5, y + 0.5
-                T_final = trans[c, y, x]
-                T = T_final
-                # Suffix sum over surfels behind: sum_j w_j dL/dw_j + T_final dL/dT_final.
-                behind = T_final * g_trans[c, y, x]
-                A_final = 1.0 - T_final
-                d1, d2 = sum_wm[c, y, x], sum_wm2[c, y, x]
-                behind_wm = 0.0  # sum of w m over the surfels behind (gsplat's distortion)
-                g_dist = g_distortion[c, y, x]
-                for i in range(D + 4):
-                    gf[i] = g_features[c, y, x, i]
-                g_depth = gf[D]
-                med_k = median_at[c, y, x]
-                for k in range(last[c, y, x] - 1, start - 1, -1):
-                    if x < pbox[k, 0] or x >= pbox[k, 1] or y < pbox[k, 2] or y >= pbox[k, 3]:
+        x0, y0 = tx * tile, ty * tile
+        tw, th = min(tile, width - x0), min(tile, height - y0)
+        n_px = tw * th
+        T = np.empty(n_px)
+        behind = np.empty(n_px)  # suffix sum over surfels behind: sum_j w_j dL/dw_j + T_final dL/dT_final
+        behind_wm = np.zeros(n_px)  # sum of w m over the surfels behind (gsplat's distortion)
+        end_k = np.empty(n_px, np.int64)
+        top = start
+        for y in range(y0, y0 + th):
+            for x in range(x0, x0 + tw):
+                i = (y - y0) * tw + (x - x0)
+                T[i] = trans[c, y, x]
+                behind[i] = trans[c, y, x] * g_trans[c, y, x]
+                end_k[i] = last[c, y, x]
+                top = max(top, end_k[i])
+        for k in range(top - 1, start - 1, -1):
+            row = packed[k]
+            g = g_isect[k]
+            for y in range(max(pbox[k, 2], y0), min(pbox[k, 3], y0 + th)):
+                for x in range(max(pbox[k, 0], x0), min(pbox[k, 1], x0 + tw)):
+                    i = (y - y0) * tw + (x - x0)
+                    if k >= end_k[i]:
                         continue
-                    row = packed[k]
+                    px, py = x + 0.5, y + 0.5
                     valid, alpha, raw, depth, use3d, u, v, p_z = _evaluate(row, px, py, near, gsplat, alpha_max)
                     if not valid:
                         continue
-                    g = g_isect[k]
-                    T_before = T / (1.0 - alpha)
+                    A_final = 1.0 - trans[c, y, x]
+                    d1, d2 = sum_wm[c, y, x], sum_wm2[c, y, x]
+                    g_dist = g_distortion[c, y, x]
+                    g_depth = g_features[c, y, x, D]
+                    T_before = T[i] / (1.0 - alpha)
                     w = alpha * T_before
                     # Distortion: dD/dw and dD/dm for this surfel's pairs, dm/ddepth.
                     if gsplat:
@@ -303,8 +327,8 @@ def _backward(
                         m = depth
                         A = 1.0 - T_before
                         w_behind = A_final - A - w
-                        d1_front = d1 - behind_wm - w * m
-                        g_w_dist = 2.0 * (m * A - d1_front + behind_wm - m * w_behind)
+                        d1_front = d1 - behind_wm[i] - w * m
+                        g_w_dist = 2.0 * (m * A - d1_front + behind_wm[i] - m * w_behind)
                         g_m = 2.0 * w * (A - w_behind)
                         dm_ddepth = 1.0
                     else:
@@ -313,19 +337,21 @@ def _backward(
                         g_w_dist = m * m * A_final - 2.0 * m * d1 + d2
                         g_m = 2.0 * w * (m * A_final - d1)
                         dm_ddepth = scale * near / (depth * depth)
-                    behind_wm += w * m
+                    behind_wm[i] += w * m
                     # dL/dw for this surfel: its features and its distortion pairs.
                     g_w = depth * g_depth + g_dist * g_w_dist
                     for d in range(D):
-                        g_w += row[_P_COL + d] * gf[d]
-                        g[_B_COL + d] += w * gf[d]
+                        gf = g_features[c, y, x, d]
+                        g_w += row[_P_COL + d] * gf
+                        g[_B_COL + d] += w * gf
                     for j in range(3):
-                        g_w += row[_P_N + j] * gf[D + 1 + j]
-                        g[_B_N + j] += w * gf[D + 1 + j]
-                    g_alpha = T_before * g_w - behind / (1.0 - alpha)
-                    behind += w * g_w
+                        gf = g_features[c, y, x, D + 1 + j]
+                        g_w += row[_P_N + j] * gf
+                        g[_B_N + j] += w * gf
+                    g_alpha = T_before * g_w - behind[i] / (1.0 - alpha)
+                    behind[i] += w * g_w
                     g_z = w * g_depth + g_dist * g_m * dm_ddepth
-                    if k == med_k:
+                    if k == median_at[c, y, x]:
                         g_z += g_median[c, y, x]
                     g_rho = 0.0
                     if raw <= alpha_max:
@@ -359,7 +385,7 @@ def _backward(
                         # rho2d = 2 |(px, py) - f|^2.
                         g[_B_F2 + 0] += 4.0 * (row[_P_F2 + 0] - px) * g_rho
                         g[_B_F2 + 1] += 4.0 * (row[_P_F2 + 1] - py) * g_rho
-                    T = T_before
+                    T[i] = T_before
 
 
 @_jit()
