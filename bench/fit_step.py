@@ -88,12 +88,14 @@ def _time_steps(capture, threads: int, cameras: int, warmup: int, steps: int,
 # Stage -> (module path, attribute path) of the functions it covers.
 STAGES = {
     "posing (LBS, binding, object poses)": [("dytact_core.fit.model", "DyTactModel.scene")],
-    "projection": [("dytact_core.render", "project_surfels")],
+    "projection": [("dytact_core.render", "project_surfels"), ("dytact_core.render", "projected_with_footprint"),
+                   ("dytact_core.render._cpu", "_ProjectCPU.forward")],
     "raster fwd: numba kernels": [("dytact_core.render._cpu", "_bin_tiles"), ("dytact_core.render._cpu", "_forward")],
     "raster fwd: glue (checks, conversions, maps)": [("dytact_core.fit.window", "rasterize"),
                                                      ("dytact_core.render._cpu", "_RasterizeCPU.forward")],
     "raster bwd: numba kernels": [("dytact_core.render._cpu", "_backward"),
                                   ("dytact_core.render._cpu", "_reduce_grads")],
+    "projection bwd (fused)": [("dytact_core.render._cpu", "_ProjectCPU.backward")],
     "raster bwd: glue (conversions, gradient sums)": [("dytact_core.render._cpu", "_RasterizeCPU.backward")],
     "losses: photometric (L1 + SSIM), compositing": [
         ("dytact_core.fit.window", "photometric_loss"), ("dytact_core.fit.window", "FitData.composite")],
@@ -146,7 +148,9 @@ class _StageClock:
                 *path, name = attr.split(".")
                 for part in path:
                     owner = getattr(owner, part)
-                fn = owner.__dict__[name] if isinstance(owner, type) else getattr(owner, name)
+                fn = (owner.__dict__ if isinstance(owner, type) else vars(owner)).get(name)
+                if fn is None:  # not in this version of the code (the table is for comparing trees)
+                    continue
                 if isinstance(fn, staticmethod):
                     setattr(owner, name, staticmethod(self.wrap(stage, fn.__func__)))
                 else:

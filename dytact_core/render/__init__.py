@@ -5,7 +5,9 @@ the surfels into every camera (``_project``, plain PyTorch), composites them
 per pixel with the chosen backend and assembles the maps:
 
 - ``"torch"``: ``_torch._rasterize_torch``, the readable dense reference;
-- ``"cpu"``: ``_cpu``, a tiled numba kernel with an explicit backward pass;
+- ``"cpu"``: ``_cpu``, a tiled numba kernel with an explicit backward pass
+  (with convention "projected" and cameras without gradient, the projection
+  too runs there, fused, ``_cpu.project_cpu``; ``_project`` is its reference);
 - ``"gsplat"``: ``gsplat.rasterization_2dgs`` on CUDA (``_gsplat``);
 - ``"auto"``: gsplat for CUDA tensors when it is installed, else the CPU kernel.
 
@@ -27,7 +29,7 @@ import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable, RenderError
-from dytact_core.render._project import CONVENTIONS, Projection, project_surfels
+from dytact_core.render._project import CONVENTIONS, Projection, project_surfels, projected_with_footprint
 from dytact_core.render._torch import RasterMaps, _rasterize_torch
 
 __all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS", "CONVENTIONS", "DEFAULT_CONVENTION"]
@@ -151,9 +153,18 @@ def rasterize(
             f"backend {backend!r} runs on CPU tensors; got device {means.device}"
         )
     convention = convention or DEFAULT_CONVENTION
-    proj = project_surfels(
-        means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention
-    )
+    if (backend == "cpu" and convention == "projected" and means.shape[0]
+            and not (viewmats.requires_grad or Ks.requires_grad)):
+        # The same projection on the numba kernels, forward and backward fused.
+        from dytact_core.render._cpu import project_cpu
+
+        proj = projected_with_footprint(
+            *project_cpu(means, quats, scales, viewmats, Ks, near), opacities, width, height, near, far
+        )
+    else:
+        proj = project_surfels(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention
+        )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     C, N = proj.depths.shape

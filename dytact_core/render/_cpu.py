@@ -17,6 +17,10 @@ Pipeline per call (all cameras at once):
    intersection mapping the packed coefficients' gradients back to the
    projection's outputs.
 
+``project_cpu`` is the projection of convention "projected" (``_project``'s
+``project_surfels``, its reference) as two kernels, forward and backward,
+per surfel over the cameras: no autograd graph of small tensor ops.
+
 The ``gsplat`` flag selects that convention (filter centre, clamp, centre
 depth, gsplat's distortion; see ``_torch``) at run time, in the same kernels.
 The kernels compute in float64 whatever the input dtype, so they compile
@@ -519,3 +523,148 @@ def rasterize_cpu(
         proj.bbox, width, height, float(near), float(far), convention == "gsplat",
     )
     return RasterMaps(*out)
+
+
+# -- projection (convention "projected"), fused forward and backward ---------------------
+@_jit(inline="always")
+def _rotmat(q):
+    """Rotation matrix of a wxyz quaternion, normalised here (as ``_project.quat_to_rotmat``)."""
+    norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    w, x, y, z = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
+    R = np.empty((3, 3))
+    R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    return R, norm, w, x, y, z
+
+
+@_jit(parallel=True)
+def _project_forward(means, quats, scales, viewmats, Ks, near, Mu, Mv, means2d, depths, normals):
+    """``_project.project_surfels`` with convention "projected" (everything but the
+    footprint), per surfel and camera in float64."""
+    C, N = viewmats.shape[0], means.shape[0]
+    for n in numba.prange(N):
+        R, _, _, _, _, _ = _rotmat(quats[n])
+        for c in range(C):
+            V, K = viewmats[c], Ks[c]
+            mc = np.empty(3)
+            Rc = np.empty((3, 3))
+            for i in range(3):
+                mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
+                for j in range(3):
+                    Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
+            for i in range(3):
+                Mu[c, n, i] = (K[i, 0] * Rc[0, 0] + K[i, 1] * Rc[1, 0] + K[i, 2] * Rc[2, 0]) * scales[n, 0]
+                Mv[c, n, i] = (K[i, 0] * Rc[0, 1] + K[i, 1] * Rc[1, 1] + K[i, 2] * Rc[2, 1]) * scales[n, 1]
+            z = mc[2]
+            safe_z = z if z > near else 1.0
+            for i in range(2):
+                means2d[c, n, i] = (K[i, 0] * mc[0] + K[i, 1] * mc[1] + K[i, 2] * mc[2]) / safe_z
+            depths[c, n] = z
+            # The normal faces the camera: it must point against the viewing ray.
+            towards = Rc[0, 2] * mc[0] + Rc[1, 2] * mc[1] + Rc[2, 2] * mc[2]
+            sign = -1.0 if towards > 0 else 1.0
+            for i in range(3):
+                normals[c, n, i] = sign * Rc[i, 2]
+
+
+@_jit(parallel=True)
+def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2, g_z, g_n,
+                      g_means, g_quats, g_scales):
+    """Gradients of ``_project_forward``'s outputs back to means, quats and scales
+    (summed over cameras; the cameras are constants)."""
+    C, N = viewmats.shape[0], means.shape[0]
+    for n in numba.prange(N):
+        R, norm, w, x, y, z = _rotmat(quats[n])
+        gR = np.zeros((3, 3))  # dL/dR (world rotation of the surfel)
+        gm = np.zeros(3)
+        gs0 = 0.0
+        gs1 = 0.0
+        for c in range(C):
+            V, K = viewmats[c], Ks[c]
+            mc = np.empty(3)
+            Rc = np.empty((3, 3))
+            for i in range(3):
+                mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
+                for j in range(3):
+                    Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
+            zc = mc[2]
+            safe_z = zc if zc > near else 1.0
+            # means2d = (K mc)[:2] / safe_z; depth = mc[2].
+            g_w = np.zeros(3)  # dL/d(K mc)
+            for i in range(2):
+                g_w[i] = g_m2[c, n, i] / safe_z
+            g_mc = np.zeros(3)
+            if zc > near:
+                for i in range(2):
+                    Mw_i = K[i, 0] * mc[0] + K[i, 1] * mc[1] + K[i, 2] * mc[2]
+                    g_mc[2] -= g_m2[c, n, i] * Mw_i / (safe_z * safe_z)
+            g_mc[2] += g_z[c, n]
+            for j in range(3):
+                g_mc[j] += K[0, j] * g_w[0] + K[1, j] * g_w[1] + K[2, j] * g_w[2]
+            # Mu = K Rc[:, 0] s_u, Mv = K Rc[:, 1] s_v; normals = sign Rc[:, 2].
+            towards = Rc[0, 2] * mc[0] + Rc[1, 2] * mc[1] + Rc[2, 2] * mc[2]
+            sign = -1.0 if towards > 0 else 1.0
+            gRc = np.empty((3, 3))
+            for j in range(3):
+                gtu = K[0, j] * g_Mu[c, n, 0] + K[1, j] * g_Mu[c, n, 1] + K[2, j] * g_Mu[c, n, 2]
+                gtv = K[0, j] * g_Mv[c, n, 0] + K[1, j] * g_Mv[c, n, 1] + K[2, j] * g_Mv[c, n, 2]
+                gRc[j, 0] = gtu * scales[n, 0]
+                gRc[j, 1] = gtv * scales[n, 1]
+                gRc[j, 2] = sign * g_n[c, n, j]
+                gs0 += gtu * Rc[j, 0]
+                gs1 += gtv * Rc[j, 1]
+            # mc = V[:3, :3] mean + t, Rc = V[:3, :3] R.
+            for j in range(3):
+                gm[j] += V[0, j] * g_mc[0] + V[1, j] * g_mc[1] + V[2, j] * g_mc[2]
+                for k in range(3):
+                    gR[j, k] += V[0, j] * gRc[0, k] + V[1, j] * gRc[1, k] + V[2, j] * gRc[2, k]
+        for j in range(3):
+            g_means[n, j] = gm[j]
+        g_scales[n, 0] = gs0
+        g_scales[n, 1] = gs1
+        # R(w, x, y, z) of the unit quaternion, then the normalisation q / |q|.
+        gw = 2 * (-z * gR[0, 1] + y * gR[0, 2] + z * gR[1, 0] - x * gR[1, 2] - y * gR[2, 0] + x * gR[2, 1])
+        gx = 2 * (y * gR[0, 1] + z * gR[0, 2] + y * gR[1, 0] - 2 * x * gR[1, 1] - w * gR[1, 2]
+                  + z * gR[2, 0] + w * gR[2, 1] - 2 * x * gR[2, 2])
+        gy = 2 * (-2 * y * gR[0, 0] + x * gR[0, 1] + w * gR[0, 2] + x * gR[1, 0] + z * gR[1, 2]
+                  - w * gR[2, 0] + z * gR[2, 1] - 2 * y * gR[2, 2])
+        gz = 2 * (-2 * z * gR[0, 0] - w * gR[0, 1] + x * gR[0, 2] + w * gR[1, 0] - 2 * z * gR[1, 1]
+                  + y * gR[1, 2] + x * gR[2, 0] + y * gR[2, 1])
+        dot = w * gw + x * gx + y * gy + z * gz
+        g_quats[n, 0] = (gw - w * dot) / norm
+        g_quats[n, 1] = (gx - x * dot) / norm
+        g_quats[n, 2] = (gy - y * dot) / norm
+        g_quats[n, 3] = (gz - z * dot) / norm
+
+
+class _ProjectCPU(torch.autograd.Function):
+    """The projection's differentiable outputs (convention "projected") on the numba
+    kernels: Mu, Mv, means2d, depths, normals."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, viewmats, Ks, near):
+        C, N = viewmats.shape[0], means.shape[0]
+        arrays = tuple(_numpy64(t) for t in (means, quats, scales, viewmats, Ks))
+        Mu, Mv = np.empty((C, N, 3)), np.empty((C, N, 3))
+        means2d, depths, normals = np.empty((C, N, 2)), np.empty((C, N)), np.empty((C, N, 3))
+        _project_forward(*arrays, near, Mu, Mv, means2d, depths, normals)
+        ctx.arrays, ctx.near = arrays, near
+        return tuple(torch.from_numpy(a).to(means.dtype) for a in (Mu, Mv, means2d, depths, normals))
+
+    @staticmethod
+    def backward(ctx, g_Mu, g_Mv, g_m2, g_z, g_n):
+        means = ctx.arrays[0]
+        N = means.shape[0]
+        grads = tuple(np.zeros((N, k)) for k in (3, 4, 2))
+        _project_backward(*ctx.arrays, ctx.near, *(_numpy64(g) for g in (g_Mu, g_Mv, g_m2, g_z, g_n)), *grads)
+        out = tuple(torch.from_numpy(g).to(g_Mu.dtype) for g in grads)
+        return out[0], out[1], out[2], None, None, None
+
+
+def project_cpu(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,
+                near: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Mu, Mv, means2d, depths, normals as ``_project.project_surfels`` computes them
+    with convention "projected" (its reference), on the numba kernels. The cameras
+    get no gradient: callers whose viewmats or Ks require one use the reference."""
+    return _ProjectCPU.apply(means, quats, scales, viewmats, Ks, float(near))
