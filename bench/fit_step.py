@@ -88,8 +88,7 @@ def _time_steps(capture, threads: int, cameras: int, warmup: int, steps: int,
 # Stage -> (module path, attribute path) of the functions it covers.
 STAGES = {
     "posing (LBS, binding, object poses)": [("dytact_core.fit.model", "DyTactModel.scene")],
-    "projection": [("dytact_core.render", "project_surfels"), ("dytact_core.render", "projected_with_footprint"),
-                   ("dytact_core.render._cpu", "_ProjectCPU.forward")],
+    "projection": [("dytact_core.render", "project_surfels"), ("dytact_core.render._cpu", "_ProjectCPU.forward")],
     "raster fwd: numba kernels": [("dytact_core.render._cpu", "_bin_tiles"), ("dytact_core.render._cpu", "_forward")],
     "raster fwd: glue (checks, conversions, maps)": [("dytact_core.fit.window", "rasterize"),
                                                      ("dytact_core.render._cpu", "_RasterizeCPU.forward")],
@@ -147,8 +146,8 @@ class _StageClock:
                 owner = importlib.import_module(module_name)
                 *path, name = attr.split(".")
                 for part in path:
-                    owner = getattr(owner, part)
-                fn = (owner.__dict__ if isinstance(owner, type) else vars(owner)).get(name)
+                    owner = getattr(owner, part, None)
+                fn = None if owner is None else (owner.__dict__ if isinstance(owner, type) else vars(owner)).get(name)
                 if fn is None:  # not in this version of the code (the table is for comparing trees)
                     continue
                 if isinstance(fn, staticmethod):

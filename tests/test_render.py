@@ -24,7 +24,7 @@ from dytact_core.cameras import intrinsics, look_at
 from dytact_core.errors import KernelUnavailable, RenderError
 from dytact_core.render import CONVENTIONS, RenderOutput, normals_to_world, rasterize
 from dytact_core.render._cpu import project_cpu, rasterize_cpu
-from dytact_core.render._project import Projection, project_surfels, projected_with_footprint
+from dytact_core.render._project import Projection, project_surfels
 from dytact_core.render._torch import _rasterize_torch
 
 MAPS = ("colors", "alphas", "depth_expected", "depth_median", "normals", "distortion")
@@ -416,9 +416,7 @@ def test_fused_projection_matches_reference(kind, dtype):
         leaves = {k: scene[k].to(dtype).to(dt).clone().requires_grad_(True) for k in ("means", "quats", "scales")}
         vm, K, opac = (scene[k].to(dtype).to(dt) for k in ("viewmats", "Ks", "opacities"))
         if fused:
-            proj = projected_with_footprint(
-                *project_cpu(leaves["means"], leaves["quats"], leaves["scales"], vm, K, 0.01), opac, W, H, 0.01, far
-            )
+            proj = project_cpu(leaves["means"], leaves["quats"], leaves["scales"], opac, vm, K, W, H, 0.01, far)
         else:
             proj = project_surfels(leaves["means"], leaves["quats"], leaves["scales"], opac, vm, K, W, H, 0.01, far)
         fields = [proj.Mu, proj.Mv, proj.means2d, proj.depths, proj.normals]

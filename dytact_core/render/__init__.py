@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable, RenderError
-from dytact_core.render._project import CONVENTIONS, Projection, project_surfels, projected_with_footprint
+from dytact_core.render._project import CONVENTIONS, Projection, project_surfels
 from dytact_core.render._torch import RasterMaps, _rasterize_torch
 
 __all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS", "CONVENTIONS", "DEFAULT_CONVENTION"]
@@ -158,9 +158,7 @@ def rasterize(
         # The same projection on the numba kernels, forward and backward fused.
         from dytact_core.render._cpu import project_cpu
 
-        proj = projected_with_footprint(
-            *project_cpu(means, quats, scales, viewmats, Ks, near), opacities, width, height, near, far
-        )
+        proj = project_cpu(means, quats, scales, opacities, viewmats, Ks, width, height, near, far)
     else:
         proj = project_surfels(
             means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention

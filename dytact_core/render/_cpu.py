@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from dytact_core.render._project import ALPHA_MIN, Projection
+from dytact_core.render._project import ALPHA_MIN, BBOX_PAD, Projection
 from dytact_core.render._torch import ALPHA_MAX, ALPHA_MAX_GSPLAT, MEDIAN_T, T_MIN, RasterMaps
 
 # Tile side in pixels, read at each call (bench/fit_step.py --tiles compares sizes).
@@ -538,10 +538,56 @@ def _rotmat(q):
     return R, norm, w, x, y, z
 
 
+@_jit(inline="always")
+def _cstar(p0, p1, p2, q0, q1, q2, r2):
+    """<p, q> under the dual conic diag(r2, r2, -1), summed as ``_project._footprint_bbox`` does."""
+    return p0 * r2 * q0 + p1 * r2 * q1 + p2 * -1.0 * q2
+
+
+@_jit(inline="always")
+def _footprint(Mu, Mv, m2, z, o, c, n, width, height, near, far, bbox, radii):
+    """``_project._footprint_bbox`` for one surfel in one camera (convention
+    "projected": the filter centre is the projected centre), same operations."""
+    r2 = 2.0 * math.log(max(255.0 * o, 1e-30))
+    ax, ay, az = Mu[c, n, 0], Mv[c, n, 0], m2[c, n, 0] * z
+    bx, by, bz = Mu[c, n, 1], Mv[c, n, 1], m2[c, n, 1] * z
+    cx_, cy_, cz_ = Mu[c, n, 2], Mv[c, n, 2], z
+    c22 = _cstar(cx_, cy_, cz_, cx_, cy_, cz_, r2)
+    bounded = False
+    cx = cy = hx = hy = 0.0
+    if c22 != 0.0:
+        cx = _cstar(ax, ay, az, cx_, cy_, cz_, r2) / c22
+        cy = _cstar(bx, by, bz, cx_, cy_, cz_, r2) / c22
+        hx = math.sqrt(max(cx * cx - _cstar(ax, ay, az, ax, ay, az, r2) / c22, 0.0))
+        hy = math.sqrt(max(cy * cy - _cstar(bx, by, bz, bx, by, bz, r2) / c22, 0.0))
+        bounded = c22 < 0 and math.isfinite(cx + cy + hx + hy)
+    x0, x1, y0, y1 = (cx - hx, cx + hx, cy - hy, cy + hy) if bounded else (0.0, float(width), 0.0, float(height))
+    rf = math.sqrt(max(r2 / 2.0, 0.0))
+    fx, fy = m2[c, n, 0], m2[c, n, 1]
+    x0 = min(x0, fx - rf) - BBOX_PAD
+    x1 = max(x1, fx + rf) + BBOX_PAD
+    y0 = min(y0, fy - rf) - BBOX_PAD
+    y1 = max(y1, fy + rf) + BBOX_PAD
+    big = float(max(width, height) + 1)
+    x_lo = min(max(np.ceil(min(max(x0 - 0.5, -1.0), big)), 0.0), float(width))
+    x_hi = min(max(np.floor(min(max(x1 - 0.5, -1.0), big)) + 1, 0.0), float(width))
+    y_lo = min(max(np.ceil(min(max(y0 - 0.5, -1.0), big)), 0.0), float(height))
+    y_hi = min(max(np.floor(min(max(y1 - 0.5, -1.0), big)) + 1, 0.0), float(height))
+    visible = near < z < far and r2 > 0 and x_lo < x_hi and y_lo < y_hi
+    if visible:
+        bbox[c, n, 0], bbox[c, n, 1], bbox[c, n, 2], bbox[c, n, 3] = x_lo, x_hi, y_lo, y_hi
+        reach = max(max(x1 - fx, fx - x0), max(y1 - fy, fy - y0))
+        radii[c, n] = np.ceil(min(max(reach, 0.0), math.hypot(width, height)))
+    else:
+        bbox[c, n, 0] = bbox[c, n, 1] = bbox[c, n, 2] = bbox[c, n, 3] = 0
+        radii[c, n] = 0
+
+
 @_jit(parallel=True)
-def _project_forward(means, quats, scales, viewmats, Ks, near, Mu, Mv, means2d, depths, normals):
-    """``_project.project_surfels`` with convention "projected" (everything but the
-    footprint), per surfel and camera in float64."""
+def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width, height,
+                     Mu, Mv, means2d, depths, normals, bbox, radii):
+    """``_project.project_surfels`` with convention "projected", per surfel and
+    camera in float64."""
     C, N = viewmats.shape[0], means.shape[0]
     for n in numba.prange(N):
         R, _, _, _, _, _ = _rotmat(quats[n])
@@ -566,6 +612,7 @@ def _project_forward(means, quats, scales, viewmats, Ks, near, Mu, Mv, means2d, 
             sign = -1.0 if towards > 0 else 1.0
             for i in range(3):
                 normals[c, n, i] = sign * Rc[i, 2]
+            _footprint(Mu, Mv, means2d, z, opac[n], c, n, width, height, near, far, bbox, radii)
 
 
 @_jit(parallel=True)
@@ -643,28 +690,36 @@ class _ProjectCPU(torch.autograd.Function):
     kernels: Mu, Mv, means2d, depths, normals."""
 
     @staticmethod
-    def forward(ctx, means, quats, scales, viewmats, Ks, near):
+    def forward(ctx, means, quats, scales, opacities, viewmats, Ks, width, height, near, far):
         C, N = viewmats.shape[0], means.shape[0]
         arrays = tuple(_numpy64(t) for t in (means, quats, scales, viewmats, Ks))
         Mu, Mv = np.empty((C, N, 3)), np.empty((C, N, 3))
         means2d, depths, normals = np.empty((C, N, 2)), np.empty((C, N)), np.empty((C, N, 3))
-        _project_forward(*arrays, near, Mu, Mv, means2d, depths, normals)
+        bbox, radii = np.empty((C, N, 4), np.int32), np.empty((C, N), np.int32)
+        _project_forward(*arrays, near, far, _numpy64(opacities), width, height,
+                         Mu, Mv, means2d, depths, normals, bbox, radii)
         ctx.arrays, ctx.near = arrays, near
-        return tuple(torch.from_numpy(a).to(means.dtype) for a in (Mu, Mv, means2d, depths, normals))
+        out = tuple(torch.from_numpy(a).to(means.dtype) for a in (Mu, Mv, means2d, depths, normals))
+        fixed = (torch.from_numpy(bbox), torch.from_numpy(radii))
+        ctx.mark_non_differentiable(*fixed)
+        return out + fixed
 
     @staticmethod
-    def backward(ctx, g_Mu, g_Mv, g_m2, g_z, g_n):
+    def backward(ctx, g_Mu, g_Mv, g_m2, g_z, g_n, _g_bbox, _g_radii):
         means = ctx.arrays[0]
         N = means.shape[0]
         grads = tuple(np.zeros((N, k)) for k in (3, 4, 2))
         _project_backward(*ctx.arrays, ctx.near, *(_numpy64(g) for g in (g_Mu, g_Mv, g_m2, g_z, g_n)), *grads)
         out = tuple(torch.from_numpy(g).to(g_Mu.dtype) for g in grads)
-        return out[0], out[1], out[2], None, None, None
+        return out[0], out[1], out[2], None, None, None, None, None, None, None
 
 
-def project_cpu(means: Tensor, quats: Tensor, scales: Tensor, viewmats: Tensor, Ks: Tensor,
-                near: float) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """Mu, Mv, means2d, depths, normals as ``_project.project_surfels`` computes them
-    with convention "projected" (its reference), on the numba kernels. The cameras
-    get no gradient: callers whose viewmats or Ks require one use the reference."""
-    return _ProjectCPU.apply(means, quats, scales, viewmats, Ks, float(near))
+def project_cpu(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, viewmats: Tensor, Ks: Tensor,
+                width: int, height: int, near: float, far: float) -> Projection:
+    """``_project.project_surfels`` with convention "projected" (its reference), on
+    the numba kernels, footprint included. The cameras get no gradient (callers
+    whose viewmats or Ks require one use the reference), nor do the opacities
+    (they only set the footprint)."""
+    Mu, Mv, means2d, depths, normals, bbox, radii = _ProjectCPU.apply(
+        means, quats, scales, opacities, viewmats, Ks, width, height, float(near), float(far))
+    return Projection(Mu, Mv, means2d, means2d, depths, normals, bbox, radii)

@@ -145,29 +145,6 @@ def project_surfels(
     return Projection(Mu, Mv, means2d, centres2d, depths, normals, bbox, radii)
 
 
-def projected_with_footprint(
-    Mu: Tensor,  # [C, N, 3]
-    Mv: Tensor,  # [C, N, 3]
-    means2d: Tensor,  # [C, N, 2]
-    depths: Tensor,  # [C, N]
-    normals: Tensor,  # [C, N, 3]
-    opacities: Tensor,  # [N]
-    width: int,
-    height: int,
-    near: float,
-    far: float,
-) -> Projection:
-    """The Projection of convention "projected" from its differentiable fields
-    (computed elsewhere, e.g. by the CPU kernel's fused projection): the filter
-    centre is the projected centre, and the footprint is ``project_surfels``'s."""
-    with torch.no_grad():
-        bbox, radii = _footprint_bbox(
-            Mu, Mv, means2d, means2d, depths, opacities, width, height, near, far,
-            torch.ones_like(depths, dtype=torch.bool),
-        )
-    return Projection(Mu, Mv, means2d, means2d, depths, normals, bbox, radii)
-
-
 def _footprint_bbox(
     Mu: Tensor,  # [C, N, 3]
     Mv: Tensor,  # [C, N, 3]
