@@ -178,7 +178,8 @@ def _profiled(stages: dict[str, float]) -> None:
 
         setattr(module, name, wrapper)
 
-    for module, name, key in ((render, "project_surfels", "projection"), (_cpu, "_bin_tiles", "binning"),
+    for module, name, key in ((render, "project_surfels", "projection"), (_cpu, "project_cpu", "projection (fused)"),
+                              (_cpu, "_bin_tiles", "binning"),
                               (_cpu, "_forward", "forward kernel (sort, pack, composite)"),
                               (_cpu, "_backward", "backward kernel"), (_cpu, "_reduce_grads", "gradient sum")):
         timed(module, name, key)
