@@ -527,15 +527,15 @@ def rasterize_cpu(
 
 # -- projection (convention "projected"), fused forward and backward ---------------------
 @_jit(inline="always")
-def _rotmat(q):
-    """Rotation matrix of a wxyz quaternion, normalised here (as ``_project.quat_to_rotmat``)."""
+def _rotmat(q, R):
+    """Rotation matrix (into R) of a wxyz quaternion, normalised here (as
+    ``_project.quat_to_rotmat``); returns |q| and the unit quaternion."""
     norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     w, x, y, z = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
-    R = np.empty((3, 3))
     R[0, 0], R[0, 1], R[0, 2] = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
     R[1, 0], R[1, 1], R[1, 2] = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
     R[2, 0], R[2, 1], R[2, 2] = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
-    return R, norm, w, x, y, z
+    return norm, w, x, y, z
 
 
 @_jit(inline="always")
@@ -589,12 +589,13 @@ def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width,
     """``_project.project_surfels`` with convention "projected", per surfel and
     camera in float64."""
     C, N = viewmats.shape[0], means.shape[0]
+    # Scratch rows, one per surfel (no allocation inside the parallel loop).
+    R_ws, Rc_ws, mc_ws = np.empty((N, 3, 3)), np.empty((N, 3, 3)), np.empty((N, 3))
     for n in numba.prange(N):
-        R, _, _, _, _, _ = _rotmat(quats[n])
+        R, Rc, mc = R_ws[n], Rc_ws[n], mc_ws[n]
+        _rotmat(quats[n], R)
         for c in range(C):
             V, K = viewmats[c], Ks[c]
-            mc = np.empty(3)
-            Rc = np.empty((3, 3))
             for i in range(3):
                 mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
                 for j in range(3):
@@ -621,27 +622,28 @@ def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2
     """Gradients of ``_project_forward``'s outputs back to means, quats and scales
     (summed over cameras; the cameras are constants)."""
     C, N = viewmats.shape[0], means.shape[0]
+    # Scratch rows, one per surfel (no allocation inside the parallel loop).
+    R_ws, Rc_ws, gR_ws, gRc_ws = np.empty((N, 3, 3)), np.empty((N, 3, 3)), np.zeros((N, 3, 3)), np.empty((N, 3, 3))
+    mc_ws, gm_ws, gw_ws, gmc_ws = np.empty((N, 3)), np.zeros((N, 3)), np.empty((N, 3)), np.empty((N, 3))
     for n in numba.prange(N):
-        R, norm, w, x, y, z = _rotmat(quats[n])
-        gR = np.zeros((3, 3))  # dL/dR (world rotation of the surfel)
-        gm = np.zeros(3)
+        R, Rc, gR, gRc = R_ws[n], Rc_ws[n], gR_ws[n], gRc_ws[n]  # gR: dL/dR, the surfel's world rotation
+        mc, gm, g_w, g_mc = mc_ws[n], gm_ws[n], gw_ws[n], gmc_ws[n]
+        norm, w, x, y, z = _rotmat(quats[n], R)
         gs0 = 0.0
         gs1 = 0.0
         for c in range(C):
             V, K = viewmats[c], Ks[c]
-            mc = np.empty(3)
-            Rc = np.empty((3, 3))
             for i in range(3):
                 mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
                 for j in range(3):
                     Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
             zc = mc[2]
             safe_z = zc if zc > near else 1.0
-            # means2d = (K mc)[:2] / safe_z; depth = mc[2].
-            g_w = np.zeros(3)  # dL/d(K mc)
+            # means2d = (K mc)[:2] / safe_z; depth = mc[2]. g_w = dL/d(K mc).
+            g_w[2] = 0.0
             for i in range(2):
                 g_w[i] = g_m2[c, n, i] / safe_z
-            g_mc = np.zeros(3)
+            g_mc[0] = g_mc[1] = g_mc[2] = 0.0
             if zc > near:
                 for i in range(2):
                     Mw_i = K[i, 0] * mc[0] + K[i, 1] * mc[1] + K[i, 2] * mc[2]
@@ -652,7 +654,6 @@ def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2
             # Mu = K Rc[:, 0] s_u, Mv = K Rc[:, 1] s_v; normals = sign Rc[:, 2].
             towards = Rc[0, 2] * mc[0] + Rc[1, 2] * mc[1] + Rc[2, 2] * mc[2]
             sign = -1.0 if towards > 0 else 1.0
-            gRc = np.empty((3, 3))
             for j in range(3):
                 gtu = K[0, j] * g_Mu[c, n, 0] + K[1, j] * g_Mu[c, n, 1] + K[2, j] * g_Mu[c, n, 2]
                 gtv = K[0, j] * g_Mv[c, n, 0] + K[1, j] * g_Mv[c, n, 1] + K[2, j] * g_Mv[c, n, 2]
