@@ -19,7 +19,10 @@ Pipeline per call (all cameras at once):
 
 ``project_cpu`` is the projection of convention "projected" (``_project``'s
 ``project_surfels``, its reference) as two kernels, forward and backward,
-per surfel over the cameras: no autograd graph of small tensor ops.
+per surfel over the cameras: no autograd graph of small tensor ops. They
+run serially: they take under a millisecond for 9k surfels, less than a
+parallel region costs to wake its threads on a busy machine (there a
+parallel projection backward measured 24 ms a step against 0.6 ms serial).
 
 The ``gsplat`` flag selects that convention (filter centre, clamp, centre
 depth, gsplat's distortion; see ``_torch``) at run time, in the same kernels.
@@ -583,7 +586,7 @@ def _footprint(Mu, Mv, m2, z, o, c, n, width, height, near, far, bbox, radii):
         radii[c, n] = 0
 
 
-@_jit(parallel=True)
+@_jit()
 def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width, height,
                      Mu, Mv, means2d, depths, normals, bbox, radii):
     """``_project.project_surfels`` with convention "projected", per surfel and
@@ -591,7 +594,7 @@ def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width,
     C, N = viewmats.shape[0], means.shape[0]
     # Scratch rows, one per surfel (no allocation inside the parallel loop).
     R_ws, Rc_ws, mc_ws = np.empty((N, 3, 3)), np.empty((N, 3, 3)), np.empty((N, 3))
-    for n in numba.prange(N):
+    for n in range(N):
         R, Rc, mc = R_ws[n], Rc_ws[n], mc_ws[n]
         _rotmat(quats[n], R)
         for c in range(C):
@@ -616,7 +619,7 @@ def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width,
             _footprint(Mu, Mv, means2d, z, opac[n], c, n, width, height, near, far, bbox, radii)
 
 
-@_jit(parallel=True)
+@_jit()
 def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2, g_z, g_n,
                       g_means, g_quats, g_scales):
     """Gradients of ``_project_forward``'s outputs back to means, quats and scales
@@ -625,7 +628,7 @@ def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2
     # Scratch rows, one per surfel (no allocation inside the parallel loop).
     R_ws, Rc_ws, gR_ws, gRc_ws = np.empty((N, 3, 3)), np.empty((N, 3, 3)), np.zeros((N, 3, 3)), np.empty((N, 3, 3))
     mc_ws, gm_ws, gw_ws, gmc_ws = np.empty((N, 3)), np.zeros((N, 3)), np.empty((N, 3)), np.empty((N, 3))
-    for n in numba.prange(N):
+    for n in range(N):
         R, Rc, gR, gRc = R_ws[n], Rc_ws[n], gR_ws[n], gRc_ws[n]  # gR: dL/dR, the surfel's world rotation
         mc, gm, g_w, g_mc = mc_ws[n], gm_ws[n], gw_ws[n], gmc_ws[n]
         norm, w, x, y, z = _rotmat(quats[n], R)
