@@ -285,10 +285,15 @@ class DytactNode(Node):
     def run_worker(self, loop: Any, what: str) -> None:
         """Run a worker thread's `loop`; an exception there is a bug, not bad input: log it
         with its traceback, set :attr:`error` and finish (``main`` exits 2) rather than hang
-        with a dead worker."""
+        with a dead worker. Once the context is shut down (SIGTERM, Ctrl-C), a worker's next
+        publish fails; that is the stop, not a crash, and it finishes quietly (logging it would
+        only add "Failed to publish log message to rosout")."""
         try:
             loop()
         except Exception as exc:
+            if not self.context.ok():
+                self.finished.set()
+                return
             import traceback
 
             self.error = f"the {what} worker crashed: {type(exc).__name__}: {exc}"
