@@ -15,7 +15,10 @@ even if it dies before the next look. When the pipe closes (the driver
 closed it after ``ray.shutdown()``, or it died, whatever the way) the
 watchdog sends SIGTERM to each that is left, then SIGKILL after
 :data:`GRACE_S` seconds. A process is known by its pid and start time, so
-a reused pid is never signalled.
+a reused pid is never signalled. The one gap: a process the cluster
+started less than :data:`PERIOD_S` before the driver died, before the
+driver wrote it into the pipe, may be missed (its parent is gone by the
+next look, and nothing in /proc ties it to the driver any more).
 
 Linux only (it reads ``/proc``); elsewhere :func:`start` returns None.
 """
@@ -31,7 +34,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-PERIOD_S = 0.5  # seconds between refreshes of the list of the cluster's processes
+PERIOD_S = 0.2  # seconds between refreshes of the list of the cluster's processes
 GRACE_S = 2.0  # seconds between SIGTERM and SIGKILL
 
 Proc = tuple[int, int]  # (pid, start time in clock ticks since boot)

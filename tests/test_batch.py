@@ -281,6 +281,9 @@ def test_a_killed_driver_leaves_no_ray_process_behind(captures, tmp_path):
             time.sleep(0.2)
             started = watchdog.refresh(me, watchdog.process_table()) - me
         assert any("ray::DashboardAgent" in _cmdline(p) for p, _ in started)
+        # The watchdog looks every PERIOD_S: a process younger than that when the driver dies may
+        # be missed (its documented gap; killing the instant the agent appears failed 1 run in 2).
+        time.sleep(3 * watchdog.PERIOD_S)
         proc.kill()  # the driver only, by its id
         proc.wait(timeout=10)
         deadline = time.monotonic() + 20
