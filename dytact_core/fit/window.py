@@ -365,6 +365,16 @@ def fit_window(
     return state
 
 
+def _render_training_views(state: FitState, data: FitData, frame: int):
+    """The model at `frame` from every training camera, over black (colours before any gain)."""
+    cfg = state.config
+    scene = state.model.scene(frame)
+    return rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
+                     data.viewmats.to(scene.means), data.Ks.to(scene.means), data.width, data.height,
+                     background=torch.zeros(3, dtype=scene.means.dtype), backend=cfg.backend,
+                     convention=cfg.convention)
+
+
 @torch.no_grad()
 def refresh_backgrounds(state: FitState, data: FitData, stop: int) -> None:
     """Estimate the backgrounds again outside the model's footprint in frames [0, stop)
@@ -374,14 +384,7 @@ def refresh_backgrounds(state: FitState, data: FitData, stop: int) -> None:
     cfg = state.config
     if data.masks is not None or data.background_source != "frames" or cfg.background_margin <= 0:
         return
-    feet = []
-    for j in range(stop):
-        scene = state.model.scene(j)
-        out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                        data.viewmats.to(scene.means), data.Ks.to(scene.means), data.width, data.height,
-                        background=torch.zeros(3, dtype=scene.means.dtype), backend=cfg.backend,
-                        convention=cfg.convention)
-        feet.append(out.alphas[..., 0].cpu().numpy() > 0.5)
+    feet = [_render_training_views(state, data, j).alphas[..., 0].cpu().numpy() > 0.5 for j in range(stop)]
     est = footprint_backgrounds(data.images[:stop].numpy(), np.stack(feet), cfg.background_margin,
                                 data.backgrounds.numpy())
     data.backgrounds = torch.from_numpy(est.images)
@@ -408,16 +411,11 @@ def estimate_camera_gains(state: FitState, data: FitData, stop: int) -> None:
     model = state.model
     if model.log_gains is None:
         return
-    cfg = state.config
     C = data.viewmats.shape[0]
     num = torch.zeros(C, 3, dtype=torch.float64)
     den = torch.zeros(C, 3, dtype=torch.float64)
     for j in range(stop):
-        scene = model.scene(j)
-        out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
-                        data.viewmats.to(scene.means), data.Ks.to(scene.means), data.width, data.height,
-                        background=torch.zeros(3, dtype=scene.means.dtype), backend=cfg.backend,
-                        convention=cfg.convention)
+        out = _render_training_views(state, data, j)
         solid = (out.alphas >= GAIN_MIN_ALPHA).double()  # [C, H, W, 1]
         render = out.colors.double() * solid
         num += (render * data.images[j].double()).sum(dim=(1, 2))
