@@ -719,13 +719,7 @@ def _train_step(state: FitState, data: FitData, start: int, stop: int) -> dict:
                     viewmats, Ks, data.width, data.height,
                     background=torch.tensor(solid, dtype=torch.float32, device=cfg.device), backend=cfg.backend,
                     convention=cfg.convention)
-    colors = out.colors
-    if gains is not None:  # scale the scene's colours only, then put the background behind
-        colors = colors * gains[:, None, None, :]
-        if data.backgrounds is None:
-            colors = colors + (1.0 - out.alphas) * torch.tensor(cfg.background, dtype=colors.dtype,
-                                                                device=colors.device)
-    colors = data.composite(colors, out.alphas, cams)
+    colors = data.composite(_apply_gains(out, gains, cfg.background, data.backgrounds is not None), out.alphas, cams)
     target = data.images[frame, cams].to(cfg.device)
 
     # -- losses -----------------------------------------------------------------------
@@ -883,14 +877,23 @@ def render_views(
     out = rasterize(scene.means, scene.quats, scene.scales, scene.opacities, scene.colors,
                     viewmats.to(scene.means), Ks.to(scene.means), width, height,
                     background=torch.tensor(solid, dtype=scene.means.dtype), backend=backend, convention=convention)
-    colors = out.colors
-    if gains is not None:  # scale the scene's colours only, then put the background behind
-        colors = colors * gains[:, None, None, :].to(colors)
-        if backgrounds is None:
-            backgrounds = torch.tensor(background, dtype=colors.dtype).expand(colors.shape[0], 1, 1, 3)
+    colors = _apply_gains(out, gains, background, backgrounds is not None)
     if backgrounds is not None:
         colors = colors + (1.0 - out.alphas) * backgrounds.to(colors)
     return colors.clamp(0, 1)
+
+
+def _apply_gains(out, gains: Tensor | None, background: Sequence[float], has_backgrounds: bool) -> Tensor:
+    """A render's colours ([K, H, W, 3], made over black wherever `gains` or per-camera
+    backgrounds are in play, else over the solid `background`) with the scene scaled
+    by `gains` ([K, 3], or None) and, without per-camera backgrounds, the solid colour
+    put back behind it, unscaled: the background is not the camera's to scale."""
+    if gains is None:
+        return out.colors
+    colors = out.colors * gains[:, None, None, :].to(out.colors)
+    if has_backgrounds:
+        return colors
+    return colors + (1.0 - out.alphas) * torch.tensor(background, dtype=colors.dtype, device=colors.device)
 
 
 # -- checkpoints -----------------------------------------------------------------------
