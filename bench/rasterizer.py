@@ -22,8 +22,8 @@ Implementations:
              checkpointed so memory holds one tile's graph;
   reference  the dense reference (every surfel at every pixel).
 ``--profile`` also splits the kernel's time into projection, binning,
-sorting, the forward and backward kernels and the rest (the gradient sum,
-conversions, autograd).
+the forward kernel (sorting, packing, compositing), the backward kernel,
+the gradient sum and the rest (conversions, autograd).
 
 Each (scene, implementation) runs in a fresh process: one untimed warm-up
 for the kernel and the anchor (numba loads or compiles its kernels there;
@@ -178,9 +178,10 @@ def _profiled(stages: dict[str, float]) -> None:
 
         setattr(module, name, wrapper)
 
-    for module, name, key in ((render, "project_surfels", "projection"), (_cpu, "_bin_tiles", "binning"),
-                              (_cpu, "_sort_tiles", "sort"), (_cpu, "_forward", "forward kernel"),
-                              (_cpu, "_backward", "backward kernel")):
+    for module, name, key in ((render, "project_surfels", "projection"), (_cpu, "project_cpu", "projection (fused)"),
+                              (_cpu, "_bin_tiles", "binning"),
+                              (_cpu, "_forward", "forward kernel (sort, pack, composite)"),
+                              (_cpu, "_backward", "backward kernel"), (_cpu, "_reduce_grads", "gradient sum")):
         timed(module, name, key)
 
 

@@ -57,24 +57,72 @@ def ssim_map(
         raise ConfigError(f"ssim: image shapes differ: {tuple(img1.shape)} vs {tuple(img2.shape)}")
     if padding not in ("same", "valid"):
         raise ConfigError(f"ssim: padding must be 'same' or 'valid', got {padding!r}")
-    d = img1.shape[-1]
-    x, y = img1.permute(0, 3, 1, 2), img2.permute(0, 3, 1, 2)
-    pad = window_size // 2 if padding == "same" else 0
     # The window is the outer product of a 1D Gaussian, so the 2D blur is a
     # column pass then a row pass (2 w instead of w^2 products per pixel; zero
-    # padding commutes with it), and the five blurred maps go through one call.
-    g = gaussian_window(window_size, sigma, torch.float64).sum(dim=1).to(x)
-    stack = torch.cat([x, y, x * x, y * y, x * y], dim=1)
-    c = stack.shape[1]
-    blurred = F.conv2d(stack, g.view(1, 1, -1, 1).expand(c, 1, window_size, 1), padding=(pad, 0), groups=c)
-    blurred = F.conv2d(blurred, g.view(1, 1, 1, -1).expand(c, 1, 1, window_size), padding=(0, pad), groups=c)
-    mu1, mu2, e11, e22, e12 = blurred.split(d, dim=1)
-    s11 = e11 - mu1 * mu1
-    s22 = e22 - mu2 * mu2
-    s12 = e12 - mu1 * mu2
-    num = (2 * mu1 * mu2 + SSIM_C1) * (2 * s12 + SSIM_C2)
-    den = (mu1 * mu1 + mu2 * mu2 + SSIM_C1) * (s11 + s22 + SSIM_C2)
-    return (num / den).permute(0, 2, 3, 1)
+    # padding commutes with it), and the blurred maps go through one call.
+    g = gaussian_window(window_size, sigma, torch.float64).sum(dim=1).to(img1)
+    if padding == "same":
+        return _SSIMSame.apply(img1, img2, g)
+    x, y = img1, img2
+    return _ssim_from_blurred(_blur(torch.cat([x, y, x * x, y * y, x * y], dim=-1), g, 0), x.shape[-1])[0]
+
+
+def _blur(stack: Tensor, g: Tensor, pad: int) -> Tensor:  # [B, H, W, c] -> blurred per channel
+    """Column then row pass of the 1D window `g` over each channel. The images stay
+    channels-last in memory, where the depthwise convolutions run several times
+    faster on CPU and the elementwise steps around them read contiguous memory."""
+    c, w = stack.shape[-1], g.shape[0]
+    nchw = stack.contiguous().permute(0, 3, 1, 2)  # channels-last strides
+    out = F.conv2d(nchw, g.view(1, 1, -1, 1).expand(c, 1, w, 1), padding=(pad, 0), groups=c)
+    out = F.conv2d(out, g.view(1, 1, 1, -1).expand(c, 1, 1, w), padding=(0, pad), groups=c)
+    return out.permute(0, 2, 3, 1).contiguous()
+
+
+def _ssim_from_blurred(blurred: Tensor, d: int) -> tuple[Tensor, tuple[Tensor, ...]]:
+    """SSIM from the blurred (x, y, x^2, y^2, xy) [..., 5 d], and the factors of its
+    fraction (2 mu1 mu2 + C1, 2 s12 + C2, mu1^2 + mu2^2 + C1, s11 + s22 + C2, mu1, mu2)."""
+    mu1, mu2, e11, e22, e12 = blurred.split(d, dim=-1)
+    a1 = 2 * mu1 * mu2 + SSIM_C1
+    a2 = 2 * (e12 - mu1 * mu2) + SSIM_C2
+    b1 = mu1 * mu1 + mu2 * mu2 + SSIM_C1
+    b2 = (e11 - mu1 * mu1) + (e22 - mu2 * mu2) + SSIM_C2
+    return (a1 * a2) / (b1 * b2), (a1, a2, b1, b2, mu1, mu2)
+
+
+class _SSIMSame(torch.autograd.Function):
+    """SSIM with zero "same" padding and its backward written out.
+
+    With zero "same" padding and a symmetric window the blur is its own
+    adjoint, so the gradient is the blur of the per-pixel gradients of the
+    blurred maps: dL/dx = B(g_mu1) + 2 x B(g_e11) + y B(g_e12) (and alike for
+    y). Three blurred maps per image instead of autograd's backward through
+    five, and no graph of the elementwise steps.
+    """
+
+    @staticmethod
+    def forward(ctx, x, y, g):  # [B, H, W, D] each, g [w]
+        d, pad = x.shape[-1], g.shape[0] // 2
+        ssim, parts = _ssim_from_blurred(_blur(torch.cat([x, y, x * x, y * y, x * y], dim=-1), g, pad), d)
+        ctx.save_for_backward(x, y, g, ssim, *parts)
+        return ssim
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, g, ssim, a1, a2, b1, b2, mu1, mu2 = ctx.saved_tensors
+        need_x, need_y = ctx.needs_input_grad[:2]
+        den = b1 * b2
+        g_a1, g_a2 = grad * a2 / den, grad * a1 / den
+        g_b1, g_b2 = -grad * ssim / b1, -grad * ssim / b2
+        # a2 = 2 s12 + C2, b2 = s11 + s22 + C2; s11 = e11 - mu1^2, s12 = e12 - mu1 mu2.
+        g_e12 = 2 * g_a2
+        g_mu1 = 2 * mu2 * g_a1 + 2 * mu1 * g_b1 - 2 * mu1 * g_b2 - mu2 * g_e12
+        g_mu2 = 2 * mu1 * g_a1 + 2 * mu2 * g_b1 - 2 * mu2 * g_b2 - mu1 * g_e12
+        maps = ([g_mu1] if need_x else []) + ([g_mu2] if need_y else []) + [g_b2, g_e12]
+        blurred = _blur(torch.cat(maps, dim=-1), g, g.shape[0] // 2).split(x.shape[-1], dim=-1)
+        b_e, b_e12 = blurred[-2], blurred[-1]
+        gx = blurred[0] + 2 * x * b_e + y * b_e12 if need_x else None
+        gy = blurred[-3] + 2 * y * b_e + x * b_e12 if need_y else None
+        return gx, gy, None
 
 
 def _mask_weights(mask: Tensor | None, like: Tensor) -> Tensor | None:
@@ -303,12 +351,17 @@ def penetration_loss(
     if points.shape[0] == 0 or vertices.shape[0] == 0:
         return points.sum() * 0.0 + vertices.sum() * 0.0
     with torch.no_grad():
-        d = torch.cdist(points.detach(), vertices.detach())
-        dist, idx = d.min(dim=1)
-        near = dist < radius
-    if not bool(near.any()):
+        # Only points inside the mesh's box grown by `radius` can be within
+        # `radius` of a vertex: the distances are taken for those alone.
+        pts, verts = points.detach(), vertices.detach()
+        lo, hi = verts.min(dim=0).values - radius, verts.max(dim=0).values + radius
+        candidates = torch.nonzero(((pts >= lo) & (pts <= hi)).all(dim=1))[:, 0]
+        dist, idx = torch.cdist(pts[candidates], verts).min(dim=1) if candidates.numel() else (pts[:0, 0], candidates)
+        close = dist < radius
+        near, i = candidates[close], idx[close]
+    if near.numel() == 0:
         return points.sum() * 0.0 + vertices.sum() * 0.0
-    p, i = points[near], idx[near]
+    p = points[near]
     signed = ((p - vertices[i]) * normals[i]).sum(-1)
     depth = F.relu(-signed - margin)
     if weights is not None:

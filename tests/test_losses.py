@@ -64,6 +64,62 @@ def test_ssim_same_padding_matches_scipy_reference():
     np.testing.assert_allclose(ours, _ssim_reference(a, b), atol=1e-10)
 
 
+def _ssim_autograd(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """The SSIM map as plain differentiable tensor ops (a 2D window, zero "same"
+    padding): the slow twin whose autograd gradient the fast backward must match."""
+    win = gaussian_window(11, 1.5, a.dtype)
+    d = a.shape[-1]
+    x, y = a.permute(0, 3, 1, 2), b.permute(0, 3, 1, 2)
+
+    def blur(t):
+        return torch.nn.functional.conv2d(t, win.expand(d, 1, 11, 11), padding=5, groups=d)
+
+    mx, my = blur(x), blur(y)
+    sxx, syy, sxy = blur(x * x) - mx**2, blur(y * y) - my**2, blur(x * y) - mx * my
+    out = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx**2 + my**2 + SSIM_C1) * (sxx + syy + SSIM_C2))
+    return out.permute(0, 2, 3, 1)
+
+
+@pytest.mark.parametrize("grad_of", ["render", "both"])
+def test_ssim_backward_matches_autograd_of_the_plain_formula(grad_of):
+    gen = torch.Generator().manual_seed(1)
+    a = torch.rand((2, 19, 23, 3), generator=gen, dtype=torch.float64)
+    b = (a + 0.3 * torch.rand(a.shape, generator=gen, dtype=torch.float64)).clamp(0, 1)
+    weight = torch.rand(a.shape, generator=gen, dtype=torch.float64)
+    grads = []
+    for fn in (ssim_map, _ssim_autograd):
+        x, y = a.clone().requires_grad_(True), b.clone().requires_grad_(grad_of == "both")
+        out = fn(x, y)
+        (out * weight).sum().backward()
+        grads.append((out.detach(), x.grad, y.grad))
+    (fast, gx, gy), (ref, rx, ry) = grads
+    torch.testing.assert_close(fast, ref, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(gx, rx, rtol=1e-9, atol=1e-12)
+    if grad_of == "both":
+        torch.testing.assert_close(gy, ry, rtol=1e-9, atol=1e-12)
+    else:
+        assert gy is None
+
+
+def test_ssim_gradcheck():
+    gen = torch.Generator().manual_seed(2)
+    a = torch.rand((1, 7, 6, 2), generator=gen, dtype=torch.float64, requires_grad=True)
+    b = torch.rand((1, 7, 6, 2), generator=gen, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda x, y: ssim_map(x, y), (a, b), eps=1e-6, atol=1e-7)
+
+
+def test_ssim_float32_gradient_matches_float64():
+    gen = torch.Generator().manual_seed(3)
+    a = torch.rand((1, 32, 30, 3), generator=gen, dtype=torch.float64)
+    b = (a + 0.2 * torch.rand(a.shape, generator=gen, dtype=torch.float64)).clamp(0, 1)
+    grads = []
+    for dtype in (torch.float32, torch.float64):
+        x = a.to(dtype).requires_grad_(True)
+        ssim_map(x, b.to(dtype)).mean().backward()
+        grads.append(x.grad.double())
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-3, atol=1e-7)
+
+
 def test_ssim_of_constant_images_by_hand():
     a, b = 0.3, 0.7
     ours = ssim_map(torch.full((1, 11, 11, 1), a, dtype=torch.float64), torch.full((1, 11, 11, 1), b, dtype=torch.float64),
@@ -267,6 +323,37 @@ def test_penetration_loss_by_hand():
     torch.testing.assert_close(weighted, torch.tensor(0.25 * 0.002 / 2 / 0.004, dtype=torch.float64),
                                atol=1e-9, rtol=0)
     assert not weighted.requires_grad  # the weights steer the points, they are not pushed themselves
+
+
+def _penetration_brute(points, vertices, normals, radius, scale, margin, weights):
+    """Every point against every vertex (no box prefilter): the slow twin."""
+    with torch.no_grad():
+        dist, idx = torch.cdist(points.detach(), vertices.detach()).min(dim=1)
+        near = dist < radius
+    signed = ((points[near] - vertices[idx[near]]) * normals[idx[near]]).sum(-1)
+    depth = torch.relu(-signed - margin)
+    if weights is not None:
+        depth = depth * weights.detach()[near]
+    return depth.mean() / scale
+
+
+@pytest.mark.parametrize("weighted", [False, True])
+def test_penetration_loss_matches_all_pairs_reference(weighted):
+    gen = torch.Generator().manual_seed(4)
+    verts = torch.rand((300, 3), generator=gen, dtype=torch.float64) * 0.05
+    normals = torch.nn.functional.normalize(torch.randn((300, 3), generator=gen, dtype=torch.float64), dim=1)
+    # Points around the mesh and far outside its box, some within the radius.
+    pts = torch.rand((2000, 3), generator=gen, dtype=torch.float64) * 0.2 - 0.075
+    weights = torch.rand(2000, generator=gen, dtype=torch.float64) if weighted else None
+    results = []
+    for fn in (penetration_loss, _penetration_brute):
+        p, v = pts.clone().requires_grad_(True), verts.clone().requires_grad_(True)
+        loss = fn(p, v, normals, 0.006, 0.004, 0.001, weights)
+        loss.backward()
+        results.append((loss.detach(), p.grad, v.grad))
+    assert float(results[1][0]) > 0  # some points are judged, so the check has teeth
+    for fast, ref in zip(*results):
+        torch.testing.assert_close(fast, ref, rtol=1e-12, atol=1e-15)
 
 
 def test_penetration_loss_empty_and_outside_are_zero_with_a_graph():

@@ -23,7 +23,7 @@ import torch
 from dytact_core.cameras import intrinsics, look_at
 from dytact_core.errors import KernelUnavailable, RenderError
 from dytact_core.render import CONVENTIONS, RenderOutput, normals_to_world, rasterize
-from dytact_core.render._cpu import rasterize_cpu
+from dytact_core.render._cpu import project_cpu, rasterize_cpu
 from dytact_core.render._project import Projection, project_surfels
 from dytact_core.render._torch import _rasterize_torch
 
@@ -396,6 +396,55 @@ def test_kernel_tile_size_never_changes_maps_or_gradients(kind, monkeypatch):
             torch.testing.assert_close(y, x, rtol=0, atol=1e-12, msg=f"{kind}: {name}")
         for k in PARAMS:
             torch.testing.assert_close(grads[k], ref_grads[k], rtol=1e-10, atol=1e-12, msg=f"{kind}: d{k}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("kind", SCENES)
+def test_fused_projection_matches_reference(kind, dtype):
+    """The CPU kernel's fused projection (convention "projected") against
+    ``project_surfels`` in float64: every field, and the gradients of a random
+    contraction of them with respect to means, quats and scales. The kernel
+    computes in float64 whatever the input dtype (so float32 inputs are
+    compared with the float64 reference: a float32 reference would flip the
+    normals of edge-on surfels by its own rounding)."""
+    scene = make_scene(kind)
+    W, H, far = scene["width"], scene["height"], scene["far"]
+    results = []
+    for fused in (True, False):
+        # The same (dtype-rounded) inputs on both sides.
+        dt = dtype if fused else torch.float64
+        leaves = {k: scene[k].to(dtype).to(dt).clone().requires_grad_(True) for k in ("means", "quats", "scales")}
+        vm, K, opac = (scene[k].to(dtype).to(dt) for k in ("viewmats", "Ks", "opacities"))
+        if fused:
+            proj = project_cpu(leaves["means"], leaves["quats"], leaves["scales"], opac, vm, K, W, H, 0.01, far)
+        else:
+            proj = project_surfels(leaves["means"], leaves["quats"], leaves["scales"], opac, vm, K, W, H, 0.01, far)
+        fields = [proj.Mu, proj.Mv, proj.means2d, proj.depths, proj.normals]
+        # Culled surfels' entries are unused downstream, but both sides keep them finite and equal.
+        _contract(fields).backward()
+        results.append((proj, {k: t.grad for k, t in leaves.items()}))
+    (fast, g_fast), (ref, g_ref) = results
+    tol = 1e-12 if dtype == torch.float64 else 1e-6
+    for name in ("Mu", "Mv", "means2d", "centres2d", "depths", "normals"):
+        a, b = getattr(fast, name).detach(), getattr(ref, name).detach()
+        assert a.dtype == dtype
+        torch.testing.assert_close(a.double(), b, rtol=tol, atol=tol * float(b.abs().max()), msg=name)
+    if dtype == torch.float64:  # float32 centres may round across a pixel boundary
+        assert torch.equal(fast.bbox, ref.bbox) and torch.equal(fast.radii, ref.radii)
+    for name in ("means", "quats", "scales"):
+        assert g_fast[name].dtype == dtype
+        assert _rel_err(g_ref[name], g_fast[name].double()) < (1e-10 if dtype == torch.float64 else 1e-6), name
+
+
+def test_rasterize_uses_the_reference_projection_when_cameras_need_gradients():
+    """Gradients reach viewmats and Ks (the fused projection gives them none)."""
+    scene = make_scene("overlap")
+    vm = scene["viewmats"].clone().requires_grad_(True)
+    K = scene["Ks"].clone().requires_grad_(True)
+    out = rasterize(scene["means"], scene["quats"], scene["scales"], scene["opacities"], scene["colors"], vm, K,
+                    scene["width"], scene["height"], near=0.01, far=scene["far"], backend="cpu")
+    _contract([out.colors]).backward()
+    assert float(vm.grad.abs().sum()) > 0 and float(K.grad.abs().sum()) > 0
 
 
 def test_means2d_gradient_is_projected_centre_gradient():

@@ -5,7 +5,9 @@ the surfels into every camera (``_project``, plain PyTorch), composites them
 per pixel with the chosen backend and assembles the maps:
 
 - ``"torch"``: ``_torch._rasterize_torch``, the readable dense reference;
-- ``"cpu"``: ``_cpu``, a tiled numba kernel with an explicit backward pass;
+- ``"cpu"``: ``_cpu``, a tiled numba kernel with an explicit backward pass
+  (with convention "projected" and cameras without gradient, the projection
+  too runs there, fused, ``_cpu.project_cpu``; ``_project`` is its reference);
 - ``"gsplat"``: ``gsplat.rasterization_2dgs`` on CUDA (``_gsplat``);
 - ``"auto"``: gsplat for CUDA tensors when it is installed, else the CPU kernel.
 
@@ -151,9 +153,16 @@ def rasterize(
             f"backend {backend!r} runs on CPU tensors; got device {means.device}"
         )
     convention = convention or DEFAULT_CONVENTION
-    proj = project_surfels(
-        means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention
-    )
+    if (backend == "cpu" and convention == "projected" and means.shape[0]
+            and not (viewmats.requires_grad or Ks.requires_grad)):
+        # The same projection on the numba kernels, forward and backward fused.
+        from dytact_core.render._cpu import project_cpu
+
+        proj = project_cpu(means, quats, scales, opacities, viewmats, Ks, width, height, near, far)
+    else:
+        proj = project_surfels(
+            means, quats, scales, opacities, viewmats, Ks, width, height, near, far, convention
+        )
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     C, N = proj.depths.shape
