@@ -122,7 +122,7 @@ class FitConfig:
         the tracked hand vertices within this distance (metres) of the object; 0 = copy
     retrack : fractions of a window's steps at which every frame's object pose is
         chosen again from its current pose and the poses carried from the
-        previous frame, by the training images (default (0.3, 0.6); () = never)
+        previous frame, by the training images (default (0.1, 0.3, 0.6); () = never)
     retrack_search : when re-tracking, refine each frame's chosen pose by a local search
         of steps this size (metres) and half of it, shifted along and turned
         about the world axes, kept where the training images agree (0: none)
@@ -215,7 +215,7 @@ class FitConfig:
     object_surfels: int = 0
     object_follow_distance: float = 0.01
     use_object_track: bool = True
-    retrack: tuple[float, ...] = (0.3, 0.6)
+    retrack: tuple[float, ...] = (0.1, 0.3, 0.6)
     retrack_search: float = 0.0
     cameras_per_step: int = 0
     image_scale: float = 1.0
