@@ -26,9 +26,9 @@ from dytact_core.diagnose import decomposition, format_decomposition, format_err
 from dytact_core.errors import DytactError
 from dytact_core.evaluate import heldout_metrics
 from dytact_core.fit import preset
+from dytact_core.fit.checkpoint import load_checkpoint, save_checkpoint
 from dytact_core.fit.cli import parse_overrides
 from dytact_core.fit.fields import field_types, typed_value
-from dytact_core.fit.window import load_checkpoint, save_checkpoint
 from dytact_core.pipeline import estimate_contacts
 from dytact_core.synth import SynthConfig, generate_capture
 

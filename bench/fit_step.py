@@ -27,7 +27,7 @@ import statistics
 import time
 
 from dytact_core.fit import fit_window, init_state, preset
-from dytact_core.fit.window import FitData
+from dytact_core.fit.data import FitData
 from dytact_core.render import _cpu
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -91,13 +91,14 @@ STAGES = {
     "projection": [("dytact_core.render", "project_surfels"), ("dytact_core.render._cpu", "_ProjectCPU.forward")],
     "raster fwd: numba kernels": [("dytact_core.render._cpu", "_bin_tiles"), ("dytact_core.render._cpu", "_forward")],
     "raster fwd: glue (checks, conversions, maps)": [("dytact_core.fit.window", "rasterize"),
+                                                     ("dytact_core.fit.views", "rasterize"),
                                                      ("dytact_core.render._cpu", "_RasterizeCPU.forward")],
     "raster bwd: numba kernels": [("dytact_core.render._cpu", "_backward"),
                                   ("dytact_core.render._cpu", "_reduce_grads")],
     "projection bwd (fused)": [("dytact_core.render._cpu", "_ProjectCPU.backward")],
     "raster bwd: glue (conversions, gradient sums)": [("dytact_core.render._cpu", "_RasterizeCPU.backward")],
     "losses: photometric (L1 + SSIM), compositing": [
-        ("dytact_core.fit.window", "photometric_loss"), ("dytact_core.fit.window", "FitData.composite")],
+        ("dytact_core.fit.window", "photometric_loss"), ("dytact_core.fit.data", "FitData.composite")],
     "losses: mask, distortion, normal": [
         ("dytact_core.fit.window", "mask_loss"), ("dytact_core.fit.window", "distortion_loss"),
         ("dytact_core.fit.window", "normal_consistency_loss")],

@@ -145,7 +145,7 @@ def fit(steps: int, deadline: float) -> bool:
     from dytact_core.benchmark import default_cases
     from dytact_core.evaluate import heldout_metrics
     from dytact_core.fit import fit_window, init_state, preset
-    from dytact_core.fit.window import FitData
+    from dytact_core.fit.data import FitData
     from dytact_core.synth import generate_capture
 
     t0 = time.perf_counter()

@@ -94,14 +94,14 @@ def chunk_start_object_points(capture: Capture, config: FitConfig, starts: Seque
 
     The object cloud is given at frame 0. From there the pose is carried frame
     by frame by the tracked hands alone, with the fitter's no-image rule
-    (:func:`dytact_core.fit.window.init_object_pose` without a score): a hand
+    (:func:`dytact_core.fit.tracking.init_object_pose` without a score): a hand
     that grasps the object moves it rigidly, a touch or an open hand does not.
     Nothing is fitted, so a chunk starts as cold as the tracker leaves it.
     (The fitter's image score, on the model as initialised, chose worse here:
     on bench/batch.py's capture it put frame 8's object 66 mm off, this rule 24 mm.)
     """
     from dytact_core.fit.model import DyTactModel
-    from dytact_core.fit.window import init_object_pose
+    from dytact_core.fit.tracking import init_object_pose
     from dytact_core.surfels.rotations import quat_to_matrix
 
     points = np.asarray(capture.object_points, dtype=np.float64)

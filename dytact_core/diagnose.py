@@ -51,7 +51,7 @@ from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.evaluate import contact_metrics, heldout_target, mesh_contact_map
 from dytact_core.fit.config import FitConfig
 from dytact_core.fit.model import DyTactModel, posed_vertices
-from dytact_core.fit.window import render_views
+from dytact_core.fit.views import render_views
 from dytact_core.geometry import MeshDistance
 from dytact_core.hands import load_hand_model
 from dytact_core.metrics import binary_iou_f1

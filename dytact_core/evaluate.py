@@ -27,7 +27,7 @@ from dytact_core.capture import Capture
 from dytact_core.contact import FACE_SAMPLES, contact_values, face_samples, frame_maps
 from dytact_core.errors import CaptureError
 from dytact_core.fit.model import DyTactModel, posed_vertices
-from dytact_core.fit.window import render_views
+from dytact_core.fit.views import render_views
 from dytact_core.geometry import MeshDistance
 from dytact_core.hands import load_hand_model
 from dytact_core.metrics import manus_contact_metrics, psnr, ssim

@@ -28,8 +28,8 @@ from dytact_core.capture import MANO_FIELDS, Capture, Frame, ManoSequence
 from dytact_core.contact import AccumulatedContact, ContactAccumulator, InstantContact
 from dytact_core.errors import CaptureError, ConfigError, FitError
 from dytact_core.fit import FitConfig, FitState, fit_window, init_state
+from dytact_core.fit.data import FitData
 from dytact_core.fit.health import fit_health
-from dytact_core.fit.window import FitData
 from dytact_core.pipeline import model_contacts
 
 

@@ -8,9 +8,10 @@ import torch
 
 from dytact_core.errors import ConfigError
 from dytact_core.fit import FitData, preset
-from dytact_core.fit.window import fit_window, init_state
 from dytact_core.fit.background import (boundary_weights, estimate_backgrounds, footprint_backgrounds, grow_masks,
                                         plate_backgrounds)
+from dytact_core.fit.state import init_state
+from dytact_core.fit.window import fit_window
 from dytact_core.fit.health import MIN_TRAINING_PSNR, fit_health, training_psnr
 from dytact_core.losses import mask_loss
 from dytact_core.pipeline import estimate_contacts
@@ -214,7 +215,7 @@ def test_training_psnr_is_the_psnr_of_the_pooled_views():
     config = preset("tiny", iterations=5, background_model="solid")
     result = estimate_contacts(capture, config, progress=False)
     data = FitData.from_capture(capture, config)
-    from dytact_core.fit.window import render_views
+    from dytact_core.fit.views import render_views
 
     se = []
     for j in range(capture.num_frames):
@@ -228,7 +229,7 @@ def test_training_psnr_is_the_psnr_of_the_pooled_views():
 
 
 def test_health_names_a_frame_whose_object_pose_went_astray():
-    from dytact_core.fit.window import render_views
+    from dytact_core.fit.views import render_views
 
     capture = generate_capture(_tiny())
     config = preset("tiny", iterations=10, background_model="solid")

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from dytact_core.fit import FitData, fit_window, init_state, load_checkpoint, preset, save_checkpoint
-from dytact_core.fit.window import render_views
+from dytact_core.fit.views import render_views
 from dytact_core.render import rasterize
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -75,7 +75,7 @@ def test_gains_have_a_geometric_mean_of_one(capture):
 def test_estimated_gains_recover_the_cameras_exposures(capture):
     """Images made from the model's own renders times known per-camera gains: the
     estimate gives those gains back, normalised to a geometric mean of 1."""
-    from dytact_core.fit.window import GAIN_MIN_ALPHA, estimate_camera_gains
+    from dytact_core.fit.appearance import GAIN_MIN_ALPHA, estimate_camera_gains
 
     config = preset("tiny", camera_gains=True)
     state = init_state(capture, config)

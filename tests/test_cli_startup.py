@@ -69,10 +69,12 @@ def test_the_probe_sees_a_lazy_name_load_torch():
 
 def test_lazy_names_are_the_submodules_own():
     import dytact_core.fit as fit
-    from dytact_core.fit import config, model, window
+    from dytact_core.fit import checkpoint, config, data, model, state, views, window
 
+    owners = {"checkpoint": checkpoint, "config": config, "data": data, "model": model, "state": state,
+              "views": views, "window": window}
     for name in fit.__all__:
-        owner = {"config": config, "model": model, "window": window}[fit._EXPORTS[name]]
+        owner = owners[fit._EXPORTS[name]]
         assert getattr(fit, name) is getattr(owner, name), name
     with pytest.raises(AttributeError, match="no_such_name"):
         fit.no_such_name

@@ -12,7 +12,7 @@ from dytact_core.diagnose import (ERROR_REGIONS, TrueDepths, decomposition, form
 from dytact_core.errors import CaptureError, ConfigError
 from dytact_core.evaluate import mano_baseline
 from dytact_core.fit import init_state, preset
-from dytact_core.fit.window import render_views
+from dytact_core.fit.views import render_views
 from dytact_core.synth.mesh_render import rasterize_mesh
 from dytact_core.synth import SynthConfig, generate_capture
 

@@ -10,7 +10,9 @@ import torch
 
 from dytact_core.errors import ConfigError, FitError
 from dytact_core.fit import FitConfig, fit_window, init_state, load_checkpoint, preset, save_checkpoint
-from dytact_core.fit.window import CHECKPOINT_VERSION, FitData, pose_smoothness
+from dytact_core.fit.checkpoint import CHECKPOINT_VERSION
+from dytact_core.fit.data import FitData
+from dytact_core.fit.window import pose_smoothness
 from dytact_core.pipeline import estimate_contacts, windows
 from dytact_core.synth import SynthConfig, generate_capture
 
@@ -190,7 +192,7 @@ def _rigid(seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def test_object_pose_follows_the_holding_hand(tiny_capture):
-    from dytact_core.fit.window import init_object_pose
+    from dytact_core.fit.tracking import init_object_pose
 
     state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
@@ -208,7 +210,7 @@ def test_object_pose_follows_the_holding_hand(tiny_capture):
 
 
 def test_object_pose_is_copied_when_no_hand_is_near(tiny_capture):
-    from dytact_core.fit.window import init_object_pose
+    from dytact_core.fit.tracking import init_object_pose
 
     state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
@@ -224,7 +226,8 @@ def test_training_images_choose_between_copy_and_follow(tiny_capture, truth):
     """A hand lying all around the object moves rigidly: the hold test alone would
     carry the object along. Images of the object left behind keep it copied;
     images of it carried pick the follow pose."""
-    from dytact_core.fit.window import _image_error, init_object_pose, render_views
+    from dytact_core.fit.tracking import _image_error, init_object_pose
+    from dytact_core.fit.views import render_views
 
     cfg = preset("tiny", hand_pose_refine=False)  # the hand's vertices are set below
     state = init_state(tiny_capture, cfg)
@@ -253,7 +256,7 @@ def test_training_images_choose_between_copy_and_follow(tiny_capture, truth):
 
 
 def test_object_pose_is_copied_when_the_hand_only_touches_one_side(tiny_capture):
-    from dytact_core.fit.window import init_object_pose
+    from dytact_core.fit.tracking import init_object_pose
 
     state = init_state(tiny_capture, preset("tiny", hand_pose_refine=False))  # vertices set below
     model, obj = state.model, state.model.objects[0]
@@ -359,7 +362,8 @@ def test_retracking_keeps_a_good_pose_and_replaces_a_bad_one(tiny_capture, truth
     """Images rendered at frame 1's true pose: re-tracking keeps that pose when the
     frame already holds it, and takes the previous frame's pose when that is the
     truth and the frame drifted 3 cm away."""
-    from dytact_core.fit.window import render_views, retrack_objects
+    from dytact_core.fit.tracking import retrack_objects
+    from dytact_core.fit.views import render_views
 
     cfg = preset("tiny", hand_pose_refine=False)
     state = init_state(tiny_capture, cfg)
@@ -400,6 +404,7 @@ def test_paper_preset_runs_a_few_steps(tiny_capture):
 
 @pytest.mark.parametrize("convention", [None, "gsplat"])
 def test_fit_renders_with_the_configured_convention(tiny_capture, monkeypatch, convention):
+    import dytact_core.fit.views as views
     import dytact_core.fit.window as window
     from dytact_core.render import rasterize
 
@@ -409,7 +414,8 @@ def test_fit_renders_with_the_configured_convention(tiny_capture, monkeypatch, c
         seen.append(kwargs.get("convention"))
         return rasterize(*args, **kwargs)
 
-    monkeypatch.setattr(window, "rasterize", spy)
+    for module in (window, views):  # the training step; the pose scores and estimates
+        monkeypatch.setattr(module, "rasterize", spy)
     cfg = preset("tiny", iterations=2, threads=1, convention=convention, retrack=())
     fit_window(tiny_capture, (0, 2), init_state(tiny_capture, cfg), progress=False)
     assert seen and set(seen) == {convention}
@@ -435,6 +441,7 @@ def test_fit_samples_frames_by_the_configured_order(tiny_capture, order):
 
 
 def test_coarse_steps_render_at_the_coarse_scale(tiny_capture, monkeypatch):
+    import dytact_core.fit.views as views
     import dytact_core.fit.window as window
     from dytact_core.render import rasterize
 
@@ -444,7 +451,8 @@ def test_coarse_steps_render_at_the_coarse_scale(tiny_capture, monkeypatch):
         sizes.append((args[7], args[8]))  # width, height
         return rasterize(*args, **kwargs)
 
-    monkeypatch.setattr(window, "rasterize", spy)
+    for module in (window, views):  # the training step; the pose scores and estimates
+        monkeypatch.setattr(module, "rasterize", spy)
     cfg = preset("tiny", iterations=5, threads=1, coarse_steps=2, coarse_scale=0.5, retrack=())
     data = FitData.from_capture(tiny_capture, cfg)
     assert (data.coarse.width, data.coarse.height) == (32, 32) and data.coarse.coarse is None
@@ -485,7 +493,7 @@ def moving_capture():
 
 
 def test_object_track_starts_the_object_poses(moving_capture, monkeypatch):
-    from dytact_core.fit import window
+    from dytact_core.fit import tracking, window
     from dytact_core.fit.window import _begin_window
 
     T = moving_capture.num_frames
@@ -502,10 +510,11 @@ def test_object_track_starts_the_object_poses(moving_capture, monkeypatch):
     # Re-tracking weighs it against the fitted pose: a pose moved off the track is put back.
     # The candidates are judged by a perfect judge (the true pose error) here: this tiny
     # model's renders at 32 x 32 cannot tell a pose 20 mm off (2 pixels) from the true one.
-    from dytact_core.fit.window import retrack_objects
+    from dytact_core.fit.tracking import retrack_objects
 
-    monkeypatch.setattr(window, "_image_error", lambda model, data, frame, config: (
-        lambda: _pose_error_mm(model, cap, frame)))
+    for module in (tracking, window):  # re-tracking's scores; a window's first choice below
+        monkeypatch.setattr(module, "_image_error", lambda model, data, frame, config: (
+            lambda: _pose_error_mm(model, cap, frame)))
     with torch.no_grad():
         state.model.objects[0].pose_trans[3] += torch.tensor([0.02, 0.0, 0.0]).to(state.model.objects[0].pose_trans)
     retrack_objects(state, data, 0, T)

@@ -447,7 +447,7 @@ def test_streaming_fit_reports_progress_with_an_eta(tiny_capture):
 
 
 def test_format_seconds():
-    from dytact_core.fit.window import format_seconds
+    from dytact_core.fit.progress import format_seconds
 
     assert [format_seconds(x) for x in (4.4, 65, 3725, float("nan"))] == ["4 s", "1 min 05 s", "1 h 02 min", "?"]
 

@@ -7,7 +7,7 @@ import torch
 
 from dytact_core.errors import ConfigError
 from dytact_core.fit import preset
-from dytact_core.fit.window import search_object_pose
+from dytact_core.fit.tracking import search_object_pose
 from dytact_core.surfels import matrix_to_quat
 from dytact_core.surfels.objects import ObjectSurfels
 
@@ -70,7 +70,8 @@ def test_retracking_searches_only_frames_whose_error_jumps(monkeypatch):
     from dataclasses import replace
 
     from dytact_core.fit import FitData
-    from dytact_core.fit.window import render_views, retrack_objects
+    from dytact_core.fit.tracking import retrack_objects
+    from dytact_core.fit.views import render_views
     from dytact_core.pipeline import estimate_contacts
     from dytact_core.synth import SynthConfig, generate_capture
 
@@ -103,7 +104,7 @@ def test_retracking_searches_only_frames_whose_error_jumps(monkeypatch):
     assert torch.equal(plain[0], searched[0]) and torch.equal(plain[1], searched[1])
     # Frame 5 pushed 9 mm off, with the candidate poses out of the way (each frame keeps its own):
     # its error jumps, so it and no other frame is searched, and the search lowers its error.
-    import dytact_core.fit.window as window
+    import dytact_core.fit.tracking as tracking
 
     searched_frames = []
 
@@ -111,12 +112,12 @@ def test_retracking_searches_only_frames_whose_error_jumps(monkeypatch):
         searched_frames.append(frame)
         return search_object_pose(obj, frame, score, step, **kw)
 
-    monkeypatch.setattr(window, "init_object_pose", lambda *args, **kwargs: None)
-    monkeypatch.setattr(window, "search_object_pose", spy)
+    monkeypatch.setattr(tracking, "init_object_pose", lambda *args, **kwargs: None)
+    monkeypatch.setattr(tracking, "search_object_pose", spy)
     shifted = poses[0].clone()
     shifted[5] += torch.tensor([0.009, 0.0, 0.0])
     restore(shifted)
-    error = window._image_error(state.model, data, 5, state.config)
+    error = tracking._image_error(state.model, data, 5, state.config)
     before = error()
     trans, _ = retrack(0.003)
     assert searched_frames == [5]

@@ -19,13 +19,13 @@ _EXPORTS = {
     "DyTactModel": "model",
     "Group": "model",
     "Scene": "model",
-    "FitData": "window",
-    "FitState": "window",
+    "FitData": "data",
+    "FitState": "state",
+    "init_state": "state",
     "fit_window": "window",
-    "init_state": "window",
-    "load_checkpoint": "window",
-    "render_views": "window",
-    "save_checkpoint": "window",
+    "load_checkpoint": "checkpoint",
+    "save_checkpoint": "checkpoint",
+    "render_views": "views",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -103,7 +103,7 @@ class FitConfig:
         applied to its renders of the hands and the object: a rig's cameras
         differ in exposure and white balance, and one colour per surfel cannot
         match them all. Estimated at each re-tracking step, in closed form,
-        from the frames fitted so far (fit.window.estimate_camera_gains); their
+        from the frames fitted so far (fit.appearance.estimate_camera_gains); their
         geometric mean over the cameras is 1, so held-out views and exports
         see the average camera. Off by default (docs/method.md has the numbers)
     hand_pose_refine : learn a per-frame correction of each hand's tracked pose

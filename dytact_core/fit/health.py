@@ -27,8 +27,10 @@ import numpy as np
 import torch
 
 from dytact_core.fit.config import FitConfig
+from dytact_core.fit.data import FitData
 from dytact_core.fit.model import DyTactModel
-from dytact_core.fit.window import FitData, _psnr, render_views
+from dytact_core.fit.views import render_views
+from dytact_core.fit.window import _psnr
 
 # Below this training-view PSNR the model does not explain what its cameras saw:
 # a clean fit reaches 30-40 dB on its own views, one whose surfels spread over an

@@ -140,7 +140,7 @@ class DyTactModel(nn.Module):
         self.refine = refine
         self.lighting = Lighting() if shading else None
         # Per training camera, the log of a colour gain on its renders (FitConfig.camera_gains).
-        # Estimated, not trained (fit.window.estimate_camera_gains); a parameter so checkpoints hold it.
+        # Estimated, not trained (fit.appearance.estimate_camera_gains); a parameter so checkpoints hold it.
         self.log_gains = nn.Parameter(torch.zeros(num_cameras, 3), requires_grad=False) if num_cameras else None
 
     @classmethod

@@ -85,7 +85,7 @@ def view_panel(state, capture, frame: int) -> np.ndarray:
     """Held-out views at `frame`: truth (top) and the fitted model's render (bottom)."""
     import torch
 
-    from dytact_core.fit.window import render_views
+    from dytact_core.fit.views import render_views
 
     gt = capture.gt
     cams = gt.heldout_cameras

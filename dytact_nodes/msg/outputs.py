@@ -421,7 +421,7 @@ PROGRESS_KEYS = ("window", "start", "stop", "step", "iterations", "loss", "psnr"
 
 def progress_text(values: Mapping[str, Any]) -> str:
     """One line: where a window's fit stands, with its ETA."""
-    from dytact_core.fit.window import format_seconds
+    from dytact_core.fit.progress import format_seconds
 
     return (f"window {values['window']} (frames {values['start']}-{values['stop'] - 1}): step "
             f"{values['step']}/{values['iterations']}, loss {values['loss']:.4f}, psnr {values['psnr']:.2f} dB, "
