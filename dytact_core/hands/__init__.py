@@ -15,8 +15,9 @@ import os
 import torch
 
 from dytact_core.errors import HandModelError
+from dytact_core.hands.clamp import clamp_pose
 from dytact_core.hands.lbs import batch_rodrigues, lbs
-from dytact_core.hands.limits import clamp_pose, joint_frames, limit_boxes
+from dytact_core.hands.limits import joint_frames, limit_boxes
 from dytact_core.hands.mano import (
     MANO_DIR_ENV,
     export_mano_pickle,

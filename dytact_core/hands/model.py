@@ -9,8 +9,8 @@ import torch
 from torch import Tensor, nn
 
 from dytact_core.errors import HandModelError
+from dytact_core.hands.clamp import clamp_pose
 from dytact_core.hands.lbs import lbs
-from dytact_core.hands.limits import clamp_pose
 from dytact_core.hands.skeleton import JOINT_NAMES, NUM_BETAS, NUM_JOINTS, NUM_POSE_PARAMS, PARENTS
 
 

@@ -127,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def grasp_pose_right() -> np.ndarray:
     """(45,) a power-grasp pose of the right procedural hand (fingers curled, thumb opposed)."""
-    from dytact_core.hands.limits import _procedural_frames
+    from dytact_core.hands.clamp import _procedural_frames
 
     frames = _procedural_frames("right")
     local = np.zeros((15, 3))  # per joint: flexion, abduction, twist (radians)
