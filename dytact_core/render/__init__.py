@@ -23,12 +23,12 @@ exact formulas and every difference.
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable, RenderError
+from dytact_core.render._output import RenderOutput
 from dytact_core.render._project import CONVENTIONS, Projection, project_surfels
 from dytact_core.render._torch import RasterMaps, _rasterize_torch
 
@@ -37,41 +37,6 @@ __all__ = ["rasterize", "RenderOutput", "normals_to_world", "BACKENDS", "CONVENT
 BACKENDS = ("auto", "torch", "cpu", "gsplat")
 # What the CPU backends compute when no convention is given.
 DEFAULT_CONVENTION = "projected"
-
-
-class RenderOutput(NamedTuple):
-    """What ``rasterize`` returns.
-
-    Attributes
-    ----------
-    colors : [C, H, W, D] composited colour plus ``T * background``.
-    alphas : [C, H, W, 1] accumulated opacity 1 - T.
-    depth_expected : [C, H, W, 1] sum_i w_i z_i / max(alpha, 1e-10), z_i camera
-        z in metres: the ray-splat intersection depth, or the centre depth with
-        convention "gsplat" (see ``_torch``).
-    depth_median : [C, H, W, 1] depth of the last contributor while T > 0.5, 0 if none.
-    normals : [C, H, W, 3] sum_i w_i n_i in the CAMERA frame (OpenCV axes), each
-        n_i a unit normal facing the camera; not renormalised. Use
-        ``normals_to_world`` for the world frame.
-    distortion : [C, H, W, 1] depth distortion, 2DGS's or gsplat's by convention
-        (see ``_torch``).
-    radii : [C, N] int32 screen radius in pixels; 0 where culled (not visible).
-    means2d : [C, N, 2] projected surfel centres in pixels. After ``backward``
-        its ``.grad`` holds the densification proxy: the gradient of the loss
-        with respect to the projected centre at fixed depth and tangent axes,
-        summed over pixels (2DGS's ``means2D`` gradient). None when nothing
-        requires grad (and with the gsplat backend, where gsplat's
-        ``meta["gradient_2dgs"]`` plays that role and is returned instead).
-    """
-
-    colors: Tensor
-    alphas: Tensor
-    depth_expected: Tensor
-    depth_median: Tensor
-    normals: Tensor
-    distortion: Tensor
-    radii: Tensor
-    means2d: Tensor
 
 
 def normals_to_world(

@@ -36,6 +36,7 @@ import torch
 from torch import Tensor
 
 from dytact_core.errors import KernelUnavailable
+from dytact_core.render._output import RenderOutput
 
 
 def gsplat_available() -> bool:
@@ -92,8 +93,6 @@ def render_with(
     far: float,
 ):
     """Call a function with gsplat 1.5's ``rasterization_2dgs`` signature; return ``RenderOutput``."""
-    from dytact_core.render import RenderOutput
-
     C, D = viewmats.shape[0], colors.shape[1]
     # gsplat takes three scales; the third (along the normal) is unused by 2DGS.
     scales3 = torch.cat([scales, torch.ones_like(scales[:, :1])], dim=1)
