@@ -25,7 +25,8 @@ import torch
 from dytact_core.diagnose import object_pose_errors
 from dytact_core.errors import DytactError
 from dytact_core.fit import FitData, preset
-from dytact_core.fit import window as W
+from dytact_core.fit import tracking, window
+from dytact_core.fit.state import init_state
 from dytact_core.fit.cli import parse_overrides
 from dytact_core.ladder import CASE_SETS, RUNGS, rung_case
 from dytact_core.surfels import matrix_to_quat
@@ -47,16 +48,16 @@ def true_pose_score(capture, obj, frame: int, score) -> float:
 
 def first_choices(capture, config) -> None:
     for label, data in (("by images", FitData.from_capture(capture, config)), ("by geometry", None)):
-        state = W.init_state(capture, config)
-        W._begin_window(state, 0, capture.num_frames, data)
+        state = init_state(capture, config)
+        window._begin_window(state, 0, capture.num_frames, data)
         errors = object_pose_errors(capture, state.model)
         print(f"first choice {label:11s}: max {max(errors):6.1f} mm, per frame " + " ".join(f"{e:.0f}" for e in errors))
 
 
 def traced_fit(capture, config) -> None:
-    state = W.init_state(capture, config)
+    state = init_state(capture, config)
     data = FitData.from_capture(capture, config)
-    image_error, choose = W._image_error, W.init_object_pose
+    image_error, choose = tracking._image_error, tracking.init_object_pose
     candidates: list[tuple[float, float]] = []
 
     def traced_error(model, data, frame, cfg):
@@ -81,11 +82,14 @@ def traced_fit(capture, config) -> None:
         print(f"  step {state.window_step:4d} frame {frame:2d}: chosen {chosen:5.1f} mm | candidates {shown} | "
               f"truth {truth:.4f}{lost}", flush=True)
 
-    W._image_error, W.init_object_pose = traced_error, traced_choice
+    # The window's first choice calls them from window, re-tracking from tracking.
+    for module in (window, tracking):
+        module._image_error, module.init_object_pose = traced_error, traced_choice
     try:
-        state = W.fit_window(capture, (0, capture.num_frames), state, config, data=data, progress=False)
+        state = window.fit_window(capture, (0, capture.num_frames), state, config, data=data, progress=False)
     finally:
-        W._image_error, W.init_object_pose = image_error, choose
+        for module in (window, tracking):
+            module._image_error, module.init_object_pose = image_error, choose
     print("final pose error per frame (mm): " + " ".join(f"{e:.1f}" for e in object_pose_errors(capture, state.model)))
 
 
