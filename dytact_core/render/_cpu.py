@@ -548,6 +548,15 @@ def _cstar(p0, p1, p2, q0, q1, q2, r2):
 
 
 @_jit(inline="always")
+def _to_camera(V, mean, R, mc, Rc):
+    """The surfel's centre mc and rotation Rc in the camera of view matrix V (in place)."""
+    for i in range(3):
+        mc[i] = V[i, 0] * mean[0] + V[i, 1] * mean[1] + V[i, 2] * mean[2] + V[i, 3]
+        for j in range(3):
+            Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
+
+
+@_jit(inline="always")
 def _footprint(Mu, Mv, m2, z, o, c, n, width, height, near, far, bbox, radii):
     """``_project._footprint_bbox`` for one surfel in one camera (convention
     "projected": the filter centre is the projected centre), same operations."""
@@ -599,10 +608,7 @@ def _project_forward(means, quats, scales, viewmats, Ks, near, far, opac, width,
         _rotmat(quats[n], R)
         for c in range(C):
             V, K = viewmats[c], Ks[c]
-            for i in range(3):
-                mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
-                for j in range(3):
-                    Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
+            _to_camera(V, means[n], R, mc, Rc)
             for i in range(3):
                 Mu[c, n, i] = (K[i, 0] * Rc[0, 0] + K[i, 1] * Rc[1, 0] + K[i, 2] * Rc[2, 0]) * scales[n, 0]
                 Mv[c, n, i] = (K[i, 0] * Rc[0, 1] + K[i, 1] * Rc[1, 1] + K[i, 2] * Rc[2, 1]) * scales[n, 1]
@@ -636,10 +642,7 @@ def _project_backward(means, quats, scales, viewmats, Ks, near, g_Mu, g_Mv, g_m2
         gs1 = 0.0
         for c in range(C):
             V, K = viewmats[c], Ks[c]
-            for i in range(3):
-                mc[i] = V[i, 0] * means[n, 0] + V[i, 1] * means[n, 1] + V[i, 2] * means[n, 2] + V[i, 3]
-                for j in range(3):
-                    Rc[i, j] = V[i, 0] * R[0, j] + V[i, 1] * R[1, j] + V[i, 2] * R[2, j]
+            _to_camera(V, means[n], R, mc, Rc)
             zc = mc[2]
             safe_z = zc if zc > near else 1.0
             # means2d = (K mc)[:2] / safe_z; depth = mc[2]. g_w = dL/d(K mc).
