@@ -80,6 +80,10 @@ from .base import DytactNode, Param, at_least, one_of, run_node
 from .qos import END_OF_STREAM, FIT_END_OF_STREAM, RELIABILITY_MODES, SEQUENCE, topic_qos
 
 CARRY_WAIT_S = 1.0  # seconds a complete frame of a new sequence waits for a per-sequence input before the last one's
+# Every topic having delivered the end-of-stream stamp ends a sequence once no input has come for this long:
+# frames published out of order can still be on their way (a player sent 0, 3, 1, 4, 2; under load frame 2's
+# last image came after every topic had reached frame 4, and the sequence ended without it).
+END_SETTLE_S = 0.3
 
 PARAMS = (
     Param("one_shot", False, "exit after the first sequence (what `dytact replay` runs); false: fit one sequence "
@@ -392,9 +396,10 @@ class FitNode(DytactNode):
         now = time.monotonic()
         # The last frame may still be in the reorder buffer: that every topic delivered its stamp is enough.
         reached = self.assembler.sync.reached_ns
-        ended = self.end_stamp is not None and ((reached is not None and reached >= self.end_stamp)
-                                                or now - max(self.end_since, self.last_input)
-                                                > self.param("end_grace"))
+        quiet = now - max(self.end_since, self.last_input)
+        ended = self.end_stamp is not None and ((reached is not None and reached >= self.end_stamp
+                                                 and quiet > min(END_SETTLE_S, self.param("end_grace")))
+                                                or quiet > self.param("end_grace"))
         idle = self.param("idle_timeout") and self.assembler.sync.received and \
             now - self.last_input > self.param("idle_timeout")
         if self._carried and self.assembler.held_frames:
