@@ -29,7 +29,6 @@ from dytact_core.fit import tracking, window
 from dytact_core.fit.state import init_state
 from dytact_core.fit.cli import parse_overrides
 from dytact_core.ladder import CASE_SETS, RUNGS, rung_case
-from dytact_core.surfels import matrix_to_quat
 from dytact_core.synth import generate_capture
 
 
@@ -39,8 +38,7 @@ def true_pose_score(capture, obj, frame: int, score) -> float:
     rel = gt.object_poses[frame] @ np.linalg.inv(gt.object_poses[0])
     q, t = obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone()
     with torch.no_grad():
-        obj.pose_quats[frame] = matrix_to_quat(torch.from_numpy(np.ascontiguousarray(rel[:3, :3]))).to(q)
-        obj.pose_trans[frame] = torch.from_numpy(rel[:3, 3]).to(t)
+        obj.pose_quats[frame], obj.pose_trans[frame] = tracking.pose_tensors(obj, rel)
         truth = score()
         obj.pose_quats[frame], obj.pose_trans[frame] = q, t
     return truth

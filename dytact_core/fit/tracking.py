@@ -147,6 +147,12 @@ def _image_error(model: DyTactModel, data: FitData, frame: int, config: FitConfi
     return score
 
 
+def pose_tensors(obj, pose: np.ndarray) -> tuple[Tensor, Tensor]:
+    """A 4 x 4 object-to-world motion (from frame 0) as `obj`'s per-frame quaternion and translation rows."""
+    return (matrix_to_quat(torch.from_numpy(np.ascontiguousarray(pose[:3, :3]))).to(obj.pose_quats),
+            torch.from_numpy(np.ascontiguousarray(pose[:3, 3])).to(obj.pose_trans))
+
+
 @torch.no_grad()
 def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float,
                      score: Callable[[], float] | None = None, keep_current: bool = False,
@@ -181,9 +187,7 @@ def init_object_pose(model: DyTactModel, obj, frame: int, follow_distance: float
     """
     current = (obj.pose_quats[frame].clone(), obj.pose_trans[frame].clone())
     obj.init_pose_from_previous(frame)
-    tracked = None if track is None else (
-        matrix_to_quat(torch.from_numpy(np.ascontiguousarray(track[:3, :3]))).to(obj.pose_quats),
-        torch.from_numpy(np.ascontiguousarray(track[:3, 3])).to(obj.pose_trans))
+    tracked = None if track is None else pose_tensors(obj, track)
     if tracked is not None and not keep_current:
         obj.pose_quats[frame], obj.pose_trans[frame] = tracked
         return
